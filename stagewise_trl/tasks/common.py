@@ -94,12 +94,14 @@ class SceneTask(base.Task):
             mujoco.mj_camlight(physics.model.ptr, physics.data.ptr)
 
     def after_step(self, physics: ScenePhysics) -> None:
-        data = physics.data.ptr
+        qvel = physics.data.ptr.qvel
         # MuJoCo resets and warns on NaN itself (dm_control turns that into PhysicsError); this also
         # catches finite-but-exploding states that slip between warnings.
-        if not math.isfinite(float(np.abs(data.qvel).sum())) or np.abs(data.qvel).max() > 1e4:
+        energy = float(qvel @ qvel)
+        if not (math.isfinite(energy) and energy < 1e8):
             raise control.PhysicsError("simulation diverged: non-finite or exploding joint velocities")
-        self.set_head(physics, self._head_q)  # undo any drift the integrator gave the head
+        # The head bodies are gravity-compensated and contact-free, so nothing moves them: their
+        # kinematic pose set in before_step holds without re-pinning.
         self.update_kinematics(physics, cameras=self.needs_cameras)
 
     @property
@@ -129,7 +131,7 @@ class SceneTask(base.Task):
             pos, mat = data.cam_xpos[cam], data.cam_xmat[cam]
             px, inside = scene.projection(pos, mat, point, self.image_size, self.image_size)
             visible = False
-            if inside:
+            if bool(inside):
                 direction = point - pos
                 mujoco.mj_ray(model, data, pos, direction, scene.RAY_GEOM_GROUPS, 1, -1, geom_id)
                 visible = int(geom_id[0]) in target_geoms
@@ -145,6 +147,14 @@ class SceneTask(base.Task):
 
     def observation_spec(self, physics):
         return self.observations()
+
+    @classmethod
+    def derive_batch(cls, tasks: list, observation: dict) -> None:
+        """Add observations computed over all robots of a batch at once (numpy arrays, in place).
+
+        The batched env calls this after stacking the per-robot observations; keys it adds must be
+        declared in ``observations()``. Default: nothing to add.
+        """
 
     def get_reward(self, physics) -> float:
         # The method's rewards are TensorDict transforms applied on top (stagewise_trl.transforms).

@@ -49,13 +49,20 @@ def _to_torch_spec(spec: Any, batch: torch.Size) -> Any:
 
 
 def _stack(observations: list[dict], spec: dict) -> dict:
+    """Per-robot observation dicts → one dict of stacked arrays (keys present in every robot)."""
     out = {}
     for key, sub in spec.items():
+        if key not in observations[0]:
+            continue  # derived over the batch afterwards (SceneTask.derive_batch)
         if isinstance(sub, dict):
             out[key] = _stack([o[key] for o in observations], sub)
         else:
-            out[key] = torch.from_numpy(np.stack([o[key] for o in observations]))
+            out[key] = np.stack([o[key] for o in observations])
     return out
+
+
+def _to_torch(values: dict) -> dict:
+    return {k: _to_torch(v) if isinstance(v, dict) else torch.from_numpy(v) for k, v in values.items()}
 
 
 class DMControlBatchEnv(EnvBase):
@@ -106,10 +113,15 @@ class DMControlBatchEnv(EnvBase):
         for i, env in enumerate(self._envs):
             if mask is None or mask[i] or self._last_obs[i] is None:
                 self._last_obs[i] = dict(env.reset().observation)
-        values = _stack(self._last_obs, self._obs_spec_np)
+        values = self._observation_batch()
         false = torch.zeros(self.num_envs, 1, dtype=torch.bool)
         values.update(done=false, terminated=false.clone(), truncated=false.clone())
         return self._batched(values)
+
+    def _observation_batch(self) -> dict:
+        values = _stack(self._last_obs, self._obs_spec_np)
+        type(self._envs[0].task).derive_batch(self.tasks, values)
+        return _to_torch(values)
 
     def _validate_action(self, action: torch.Tensor) -> np.ndarray:
         expected = tuple(self.batch_size) + self._action_shape
@@ -144,7 +156,7 @@ class DMControlBatchEnv(EnvBase):
                     terminated[i] = True
                 else:
                     truncated[i] = True
-        values = _stack(self._last_obs, self._obs_spec_np)
+        values = self._observation_batch()
         values.update(reward=torch.from_numpy(rewards), terminated=torch.from_numpy(terminated),
                       truncated=torch.from_numpy(truncated),
                       done=torch.from_numpy(terminated | truncated))

@@ -126,14 +126,14 @@ def _head_xml() -> str:
     for side, dy, joint, k in (("left", half, "head_pan_left", 1), ("right", -half, "head_pan_right", 2)):
         # MuJoCo cameras look along their -z with +y up; xyaxes points the camera along +x.
         cams.append(f"""
-    <body name="cam_{side}_body" pos="0 {dy} 0">
+    <body name="cam_{side}_body" pos="0 {dy} 0" gravcomp="1">
       <joint name="{joint}" axis="0 0 1" range="{lo[k]} {hi[k]}"/>
       <geom type="box" size="0.02 0.02 0.02" rgba="0.2 0.2 0.2 1" contype="0" conaffinity="0" mass="0.05"
             group="{HEAD_GEOM_GROUP}"/>
       <camera name="{side}" pos="0.021 0 0" xyaxes="0 -1 0 0 0 1" fovy="{CAMERA_FOVY_DEG}"/>
     </body>""")
     return f"""
-  <body name="head" pos="{HEAD_POS[0]} {HEAD_POS[1]} {HEAD_POS[2]}">
+  <body name="head" pos="{HEAD_POS[0]} {HEAD_POS[1]} {HEAD_POS[2]}" gravcomp="1">
     <joint name="head_tilt" axis="0 1 0" range="{lo[0]} {hi[0]}"/>
     <geom type="box" size="0.02 0.07 0.015" rgba="0.3 0.3 0.3 1" contype="0" conaffinity="0" mass="0.1"
           group="{HEAD_GEOM_GROUP}"/>
@@ -233,35 +233,41 @@ def build_scene_xml(options: SceneOptions) -> str:
 
 
 def projection(cam_pos: np.ndarray, cam_mat: np.ndarray, point: np.ndarray, width: int, height: int,
-               fovy_deg: float = CAMERA_FOVY_DEG) -> tuple[np.ndarray, bool]:
-    """Pixel position (x = column, y = row; pixel (i, j) is centred at (j, i)) of a world point.
+               fovy_deg: float = CAMERA_FOVY_DEG) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel positions (x = column, y = row; pixel (i, j) is centred at (j, i)) of world points.
 
-    Returns the position and whether the point lies in front of the camera and inside the image.
-    A point behind the camera has no projection: it gets the sentinel (-1, -1).
+    All arguments broadcast over leading dims (e.g. one camera per robot): ``cam_pos`` (..., 3),
+    ``cam_mat`` (..., 9) row-major, ``point`` (..., 3). Returns the positions (..., 2) and whether
+    each point lies in front of the camera and inside the image. A point behind the camera has no
+    projection: it gets the sentinel (-1, -1).
     """
-    local = cam_mat.reshape(3, 3).T @ (point - cam_pos)
-    depth = -local[2]  # MuJoCo cameras look along their -z
-    focal = (height / 2) / np.tan(np.deg2rad(fovy_deg) / 2)
-    if depth <= 1e-6:
-        return np.array([-1.0, -1.0]), False
-    x = width / 2 - 0.5 + focal * local[0] / depth
-    y = height / 2 - 0.5 - focal * local[1] / depth
-    inside = bool(-0.5 <= x <= width - 0.5 and -0.5 <= y <= height - 0.5)
-    return np.array([x, y]), inside
+    rotation = np.asarray(cam_mat).reshape(*np.shape(cam_mat)[:-1], 3, 3)
+    local = np.einsum("...ij,...i->...j", rotation, np.asarray(point) - cam_pos)  # world → camera frame
+    depth = -local[..., 2]  # MuJoCo cameras look along their -z
+    focal = (height / 2) / math.tan(math.radians(fovy_deg) / 2)
+    front = depth > 1e-6
+    safe = np.where(front, depth, 1.0)
+    x = width / 2 - 0.5 + focal * local[..., 0] / safe
+    y = height / 2 - 0.5 - focal * local[..., 1] / safe
+    px = np.where(front[..., None], np.stack([x, y], axis=-1), -1.0)
+    inside = front & (x >= -0.5) & (x <= width - 0.5) & (y >= -0.5) & (y <= height - 0.5)
+    return px, inside
 
 
 def fixation_angles(point: np.ndarray) -> np.ndarray:
     """Head angles (tilt, pan_left, pan_right) whose optical axes both pass through ``point``.
 
-    The tilt axis is the head's y axis, which holds both camera centres, so a shared tilt can put
-    the point in the plane of both optical axes; each pan then aims its camera within that plane.
+    ``point`` is (3,) or (k, 3). The tilt axis is the head's y axis, which holds both camera
+    centres, so a shared tilt can put the point in the plane of both optical axes; each pan then
+    aims its camera within that plane.
     """
-    rx, ry, rz = (float(v) for v in (point - HEAD_POS))
-    tilt = math.atan2(-rz, rx)  # > 0 looks down
+    rel = np.asarray(point) - HEAD_POS
+    rx, ry, rz = rel[..., 0], rel[..., 1], rel[..., 2]
+    tilt = np.arctan2(-rz, rx)  # > 0 looks down
     # Forward coordinate of the point in the tilted head frame (rotation by `tilt` about +y).
-    forward = math.cos(tilt) * rx - math.sin(tilt) * rz
+    forward = np.cos(tilt) * rx - np.sin(tilt) * rz
     half = CAMERA_BASELINE / 2
-    return np.array([tilt, math.atan2(ry - half, forward), math.atan2(ry + half, forward)])
+    return np.stack([tilt, np.arctan2(ry - half, forward), np.arctan2(ry + half, forward)], axis=-1)
 
 
 class SceneIndex:
@@ -297,6 +303,8 @@ class SceneIndex:
         self.robot_geoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in robot_bodies])
         self.is_robot_geom = np.zeros(model.ngeom, dtype=bool)
         self.is_robot_geom[self.robot_geoms] = True
+        self.is_robot_list = self.is_robot_geom.tolist()
+        self.is_table_list = [g in self.table_geoms for g in range(model.ngeom)]
         self.object_mocap = {}
         self.object_geom = {}
         for shape in OBJECT_SHAPES:

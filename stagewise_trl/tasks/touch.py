@@ -25,6 +25,7 @@ DEFAULT_BALL_XY = (0.6, 0.1)
 # pipeline replaces it with the stage-1 fixation (q_fix) on this scene.
 DEFAULT_CAMERA_POSE = tuple(np.deg2rad([35.0, -10.0, -10.0]))
 MAX_INITIAL_TRIES = 50
+COS_FACING = float(np.cos(np.deg2rad(45.0)))  # "palm faced the ball": normal within 45° (DESIGN §4)
 
 
 class TouchTask(SceneTask):
@@ -74,6 +75,7 @@ class TouchTask(SceneTask):
             raise RuntimeError(f"no contact-free initial pose in {MAX_INITIAL_TRIES} draws ({self.protocol})")
         mujoco.mj_camlight(model, data)
         self._camera_poses = [(data.cam_xpos[c].copy(), data.cam_xmat[c].copy()) for c in idx.cameras]
+        self._head_q32 = self._head_q.astype(np.float32)
         super().initialize_episode(physics)
 
     def _reset_state(self, physics, q_arm):
@@ -112,21 +114,19 @@ class TouchTask(SceneTask):
         idx = physics.index
         data = physics.data.ptr
         touch = blocked = other_ball = False
-        if data.ncon:
-            g1 = data.contact.geom1[: data.ncon]
-            g2 = data.contact.geom2[: data.ncon]
-            robot1, robot2 = idx.is_robot_geom[g1], idx.is_robot_geom[g2]
-            for a, b, ra, rb in zip(g1, g2, robot1, robot2):
-                if ra == rb:
-                    continue  # robot self-contact or environment-only contact
-                robot_geom, other = (a, b) if ra else (b, a)
+        ncon = data.ncon
+        if ncon:  # a handful of contacts: a Python loop beats numpy's per-call overhead here
+            is_robot, is_table = idx.is_robot_list, idx.is_table_list
+            for a, b in zip(data.contact.geom1[:ncon].tolist(), data.contact.geom2[:ncon].tolist()):
+                if is_robot[a] == is_robot[b]:
+                    continue  # robot self-contact, or ball ↔ table
+                robot, other = (a, b) if is_robot[a] else (b, a)
                 if other == idx.ball_geom:
-                    if robot_geom == idx.palm_pad:
+                    if robot == idx.palm_pad:
                         touch = True
                     else:
-                        other_ball = True
-                        blocked = True
-                elif other in idx.table_geoms:
+                        other_ball = blocked = True
+                elif is_table[other]:
                     blocked = True
         self._touch, self._blocked, self._other_ball_contact = touch, blocked, other_ball
 
@@ -160,13 +160,13 @@ class TouchTask(SceneTask):
     def get_observation(self, physics):
         idx = physics.index
         data = physics.data.ptr
-        palm = data.site_xpos[idx.palm_site].copy()
-        normal = data.site_xmat[idx.palm_site].reshape(3, 3)[:, 2].copy()
-        ball = data.qpos[idx.ball_qpos:idx.ball_qpos + 3].copy()
+        palm = data.site_xpos[idx.palm_site].astype(np.float32)
+        normal = data.site_xmat[idx.palm_site][2::3].astype(np.float32)  # the palm frame's z axis
+        ball = data.qpos[idx.ball_qpos:idx.ball_qpos + 3].astype(np.float32)
         to_ball = ball - palm
-        facing = float(normal @ to_ball) >= np.cos(np.deg2rad(45.0)) * np.linalg.norm(to_ball)
+        facing = float(normal @ to_ball) >= COS_FACING * float(np.sqrt(to_ball @ to_ball))
         obs = collections.OrderedDict(
-            q_camera=self._head_q.astype(np.float32),
+            q_camera=self._head_q32,
             q_robot=data.qpos[idx.arm_qpos].astype(np.float32),
             palm_touch=np.array([self._touch]),
             blocked=np.array([self._blocked]),
@@ -174,15 +174,30 @@ class TouchTask(SceneTask):
         if self.render:
             obs["pixels_left"], obs["pixels_right"] = self.render_pair(physics)
         obs["privileged"] = collections.OrderedDict(
-            palm_pos=palm.astype(np.float32), palm_normal=normal.astype(np.float32),
-            object_pos=ball.astype(np.float32),
+            palm_pos=palm, palm_normal=normal, object_pos=ball,
             palm_facing_object=np.array([facing]), other_contact_object=np.array([self._other_ball_contact]),
-            object_fixation_q_camera=scene.fixation_angles(ball).astype(np.float32),
-            hand_fixation_q_camera=scene.fixation_angles(palm).astype(np.float32),
         )
-        # The head is still during touch episodes: the camera poses cached at reset stay valid.
-        for name, (pos, mat) in zip(scene.CAMERAS, self._camera_poses):
-            size = self.image_size
-            obs["privileged"][f"object_px_{name}"] = scene.projection(pos, mat, ball, size, size)[0].astype(np.float32)
-            obs["privileged"][f"hand_px_{name}"] = scene.projection(pos, mat, palm, size, size)[0].astype(np.float32)
         return obs
+
+    DERIVED_PRIVILEGED = ("object_fixation_q_camera", "hand_fixation_q_camera",
+                          "object_px_left", "object_px_right", "hand_px_left", "hand_px_right")
+
+    @classmethod
+    def derive_batch(cls, tasks: list[TouchTask], observation: dict) -> None:
+        """Privileged quantities that are pure geometry of palm/ball positions, for all robots at once.
+
+        Per robot these few-element numpy calls would cost more than the physics step; over the
+        batch they cost about as much as for one robot.
+        """
+        privileged = observation["privileged"]
+        points = {"object": privileged["object_pos"], "hand": privileged["palm_pos"]}
+        for target, point in points.items():
+            privileged[f"{target}_fixation_q_camera"] = scene.fixation_angles(point).astype(np.float32)
+        size = tasks[0].image_size
+        for c, camera in enumerate(scene.CAMERAS):
+            # The head is still during touch episodes: the camera poses cached at reset stay valid.
+            pos = np.stack([t._camera_poses[c][0] for t in tasks])
+            mat = np.stack([t._camera_poses[c][1] for t in tasks])
+            for target, point in points.items():
+                px = scene.projection(pos, mat, point, size, size)[0]
+                privileged[f"{target}_px_{camera}"] = px.astype(np.float32)

@@ -1,0 +1,124 @@
+"""The main job: the stage-wise pipeline of the paper, stage by stage.
+
+    python recipes/touch.py                      # laptop-CPU defaults
+    python recipes/touch.py --out_dir runs/touch --ae_num_images 6000 --ae_epochs 40
+
+Stages (paper §III, DESIGN.md §1):
+  0  autoencoder of the object-free scene                      recipes/pretrain_autoencoder.py
+  1  object fixation policy from pixels (DDPG, eq. 6)          not implemented yet
+  2  hand fixation policy (DDPG, eq. 7) + hand-eye map f_η      not implemented yet
+  3  touch policy with r_cam (DDPG + inverting gradients)       not implemented yet
+
+What runs today: stage 0, then a check of what stage 1 will need — the autoencoder-anomaly
+detector finding the ball on the touch scene, measured against the privileged projection.
+The stages that do not exist yet are listed at the end; nothing is faked. Each stage's
+artifact is written atomically under ``out_dir``; a rerun with the same settings reuses it.
+"""
+
+from __future__ import annotations
+
+import stagewise_trl  # noqa: F401,I001  (first: chooses MUJOCO_GL before mujoco loads)
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stagewise_trl.artifacts import atomic_write_text
+from stagewise_trl.config import choice, param, parse_config, require, to_dict
+from stagewise_trl.models import load_autoencoder
+from stagewise_trl.tasks import PROTOCOLS, make_env
+from stagewise_trl.tasks import scene
+from stagewise_trl.transforms import AnomalyDetector
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import pretrain_autoencoder  # noqa: E402  (sibling recipe)
+
+REWARDS = ("r_cam", "r_cart", "r_sparsePen")
+MISSING_STAGES = (
+    "stage 1: object fixation policy from pixels (DDPG with the eq. 6 reward) and q_fix on the touch scene",
+    "stage 2: hand fixation policy (eq. 7 reward) and the hand-eye map f_eta learned from its fixations",
+    "stage 3: touch policy with r_cam / r_cart / r_sparsePen, the P1/P2 protocols and the paper's table",
+)
+
+
+@dataclasses.dataclass
+class TouchPipelineConfig:
+    """Stage-wise palm-touch learning (de La Bourdonnaye et al., 2018)."""
+
+    out_dir: str = param("runs/touch", "folder for every stage's artifacts and logs")
+    reward: str = param("r_cam", "touch reward: r_cam (paper's method) | r_cart | r_sparsePen (baselines)")
+    protocol: str = param("P1", "touch protocol: P1 (one initial pose) | P2 (uniform initial joints) (paper)")
+    image_size: int = param(64, "camera image size (our choice)")
+    seed: int = param(0, "seed of every stage")
+    ae_num_images: int = param(1600, "stage 0: object-free renders (our choice; small for a laptop CPU, "
+                                     "the full run uses 6000)")
+    ae_epochs: int = param(12, "stage 0: training epochs (our choice; the full run uses 40)")
+    check_scenes: int = param(20, "ball-detection check: touch scenes around the default gaze (our choice)")
+    threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)")
+
+    def __post_init__(self):
+        choice("reward", self.reward, REWARDS)
+        choice("protocol", self.protocol, PROTOCOLS)
+        require(self.image_size > 0, f"image_size must be > 0, got {self.image_size}")
+        require(self.ae_num_images >= 20 and self.ae_epochs >= 1, "ae_num_images ≥ 20 and ae_epochs ≥ 1")
+        require(self.check_scenes >= 1, f"check_scenes must be ≥ 1, got {self.check_scenes}")
+
+
+def stage0_autoencoder(cfg: TouchPipelineConfig, out: Path) -> Path:
+    path = out / f"autoencoder_{cfg.image_size}.pt"
+    pretrain_autoencoder.main([
+        "--image_size", str(cfg.image_size), "--num_images", str(cfg.ae_num_images),
+        "--epochs", str(cfg.ae_epochs), "--seed", str(cfg.seed), "--threads", str(cfg.threads),
+        "--out", str(path), "--log_dir", str(out / "logs"),
+    ])
+    return path
+
+
+@torch.no_grad()
+def check_ball_detection(cfg: TouchPipelineConfig, autoencoder_path: Path) -> dict:
+    """Pixel error of the anomaly detector on the touch scene's ball, gazes around the default."""
+    detector = AnomalyDetector(load_autoencoder(autoencoder_path, image_size=cfg.image_size))
+    env = make_env("touch", seed=cfg.seed, render=True, image_size=cfg.image_size)
+    task = env.dm_envs[0].task
+    rng = np.random.default_rng(cfg.seed)
+    errors = []
+    base_pose = np.asarray(task.camera_pose)
+    for _ in range(cfg.check_scenes):
+        task.camera_pose = base_pose + np.deg2rad(rng.uniform(-10, 10, size=3))
+        td = detector(env.reset())
+        for camera in scene.CAMERAS:
+            found = td[f"object_px_{camera}"].numpy()
+            truth = td["privileged", f"object_px_{camera}"].numpy()
+            errors.append(float(np.linalg.norm(found - truth)))
+    env.close()
+    errors = np.asarray(errors)
+    return {"ball_px_error_median": float(np.median(errors)), "ball_px_error_p90": float(np.percentile(errors, 90)),
+            "images": int(errors.size)}
+
+
+def main(cfg: TouchPipelineConfig) -> dict:
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"[stage 0] autoencoder of the object-free scene -> {out}")
+    ae_path = stage0_autoencoder(cfg, out)
+    print("[check] anomaly detection of the ball on the touch scene (privileged truth for scoring only)")
+    detection = check_ball_detection(cfg, ae_path)
+    print("        " + ", ".join(f"{k}={v:.3g}" for k, v in detection.items()))
+    summary = {"config": to_dict(cfg), "stage0_artifact": str(ae_path), "ball_detection": detection,
+               "missing": list(MISSING_STAGES)}
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    print(f"\nNot implemented yet (no result is reported for them; requested reward {cfg.reward}, "
+          f"protocol {cfg.protocol}):")
+    for line in MISSING_STAGES:
+        print(f"  - {line}")
+    print(f"summary: {out / 'summary.json'}")
+    return summary
+
+
+if __name__ == "__main__":
+    main(parse_config(TouchPipelineConfig))

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Set up a virtual environment with everything stagewise_trl needs (CPU only).
+#   bash scripts/setup.sh            # library + recipes
+#   bash scripts/setup.sh test       # + test tools
+#   bash scripts/setup.sh test,bench # + benchmark extras (stable-baselines3)
+# torch is installed first and pinned: an unpinned torch pulled in by a dependency would
+# download a multi-GB CUDA build (DEVELOPERS.md).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+extras="${1:-}"
+venv="${VENV:-.venv}"
+python="${PYTHON:-python3}"
+
+# Headless rendering needs EGL and Mesa (Debian: libegl1, libgl1-mesa-dri).
+if ! ldconfig -p 2>/dev/null | grep -q "libEGL.so.1"; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libgl1-mesa-dri >/dev/null
+  else
+    echo "warning: libEGL not found; install libegl1 and libgl1-mesa-dri for headless rendering" >&2
+  fi
+fi
+
+[ -x "$venv/bin/python" ] || "$python" -m venv "$venv"
+"$venv/bin/python" -m pip install -q --upgrade pip
+"$venv/bin/python" -m pip install -q "torch==2.13.0"
+spec="."
+[ -n "$extras" ] && spec=".[$extras]"
+"$venv/bin/python" -m pip install -q -c constraints.txt -e "$spec"
+echo "stagewise_trl set up in $venv"
