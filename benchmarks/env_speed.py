@@ -13,8 +13,10 @@ Last line: ``env_speed: object_fixation=<steps/s> hand_fixation=<steps/s> touch=
 
 from __future__ import annotations
 
-import stagewise_trl  # noqa: F401,I001  (first: chooses MUJOCO_GL before mujoco loads)
+# mujoco picks its GL backend when it is first imported: stagewise_trl sets the headless default.
+import stagewise_trl  # noqa: F401
 
+# isort: split
 import argparse
 import time
 
@@ -22,10 +24,9 @@ import mujoco
 import numpy as np
 import torch
 
-from stagewise_trl.tasks import TASKS, make_env, make_task
-from stagewise_trl.tasks import scene
+from stagewise_trl.tasks import TASKS, make_env, make_task, scene
 
-NUM_ENVS = {"touch": 16, "object_fixation": 4, "hand_fixation": 4}  # robots per env call
+NUM_ENVS = {"touch": 32, "object_fixation": 4, "hand_fixation": 4}  # robots per env call
 
 
 def raw_steps_per_s(name: str, steps: int) -> float:

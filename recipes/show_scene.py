@@ -5,6 +5,10 @@
 
 from __future__ import annotations
 
+# mujoco picks its GL backend when it is first imported: stagewise_trl sets the headless default.
+import stagewise_trl  # noqa: F401
+
+# isort: split
 import dataclasses
 from pathlib import Path
 
@@ -12,7 +16,6 @@ import cv2
 import mujoco
 import numpy as np
 
-import stagewise_trl  # noqa: F401,I001  (first: chooses MUJOCO_GL before mujoco loads)
 from stagewise_trl.config import param, parse_config, require
 from stagewise_trl.tasks import TASKS, make_env
 

@@ -17,8 +17,10 @@ artifact is written atomically under ``out_dir``; a rerun with the same settings
 
 from __future__ import annotations
 
-import stagewise_trl  # noqa: F401,I001  (first: chooses MUJOCO_GL before mujoco loads)
+# mujoco picks its GL backend when it is first imported: stagewise_trl sets the headless default.
+import stagewise_trl  # noqa: F401
 
+# isort: split
 import dataclasses
 import json
 import sys
@@ -30,8 +32,7 @@ import torch
 from stagewise_trl.artifacts import atomic_write_text
 from stagewise_trl.config import choice, param, parse_config, require, to_dict
 from stagewise_trl.models import load_autoencoder
-from stagewise_trl.tasks import PROTOCOLS, make_env
-from stagewise_trl.tasks import scene
+from stagewise_trl.tasks import PROTOCOLS, make_env, scene
 from stagewise_trl.transforms import AnomalyDetector
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -54,9 +55,9 @@ class TouchPipelineConfig:
     protocol: str = param("P1", "touch protocol: P1 (one initial pose) | P2 (uniform initial joints) (paper)")
     image_size: int = param(64, "camera image size (our choice)")
     seed: int = param(0, "seed of every stage")
-    ae_num_images: int = param(1600, "stage 0: object-free renders (our choice; small for a laptop CPU, "
-                                     "the full run uses 6000)")
-    ae_epochs: int = param(12, "stage 0: training epochs (our choice; the full run uses 40)")
+    ae_num_images: int = param(3000, "stage 0: object-free renders (our choice; small for a laptop CPU, "
+                                     "the full run uses 12000)")
+    ae_epochs: int = param(15, "stage 0: training epochs (our choice; the full run uses 50)")
     check_scenes: int = param(20, "ball-detection check: touch scenes around the default gaze (our choice)")
     threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)")
 

@@ -61,8 +61,8 @@ def _stack(observations: list[dict], spec: dict) -> dict:
     return out
 
 
-def _to_torch(values: dict) -> dict:
-    return {k: _to_torch(v) if isinstance(v, dict) else torch.from_numpy(v) for k, v in values.items()}
+def _map(values: dict, fn) -> dict:
+    return {k: _map(v, fn) if isinstance(v, dict) else fn(v) for k, v in values.items()}
 
 
 class DMControlBatchEnv(EnvBase):
@@ -103,8 +103,9 @@ class DMControlBatchEnv(EnvBase):
 
     # -- TorchRL hooks --------------------------------------------------------------------------
     def _batched(self, values: dict) -> TensorDict:
-        td = TensorDict(values, batch_size=torch.Size([self.num_envs]))
-        return td if self.batch_size else td[0]
+        if not self.batch_size:  # a single robot: drop the stacking dim (cheaper than td[0])
+            values = _map(values, lambda v: v[0])
+        return TensorDict(values, batch_size=self.batch_size)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None
@@ -121,7 +122,7 @@ class DMControlBatchEnv(EnvBase):
     def _observation_batch(self) -> dict:
         values = _stack(self._last_obs, self._obs_spec_np)
         type(self._envs[0].task).derive_batch(self.tasks, values)
-        return _to_torch(values)
+        return _map(values, torch.from_numpy)
 
     def _validate_action(self, action: torch.Tensor) -> np.ndarray:
         expected = tuple(self.batch_size) + self._action_shape

@@ -242,7 +242,9 @@ def projection(cam_pos: np.ndarray, cam_mat: np.ndarray, point: np.ndarray, widt
     projection: it gets the sentinel (-1, -1).
     """
     rotation = np.asarray(cam_mat).reshape(*np.shape(cam_mat)[:-1], 3, 3)
-    local = np.einsum("...ij,...i->...j", rotation, np.asarray(point) - cam_pos)  # world → camera frame
+    # world → camera frame: local_j = Σ_i R_ij (p - c)_i (matmul: einsum's parsing costs more at this size)
+    local = (np.asarray(point) - cam_pos)[..., None, :] @ rotation
+    local = local[..., 0, :]
     depth = -local[..., 2]  # MuJoCo cameras look along their -z
     focal = (height / 2) / math.tan(math.radians(fovy_deg) / 2)
     front = depth > 1e-6

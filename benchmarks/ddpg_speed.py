@@ -1,0 +1,282 @@
+"""DDPG speed: (a) one update of the library vs plain PyTorch, (b) the touch training loop vs SB3.
+
+(a) ``DDPGUpdate`` (InvertingGradientDDPGLoss + fused Adam + FastSoftUpdate, the trainer's own
+    update) against plain-PyTorch DDPG updates of the same networks (touch sizes: actor
+    10-200-150-7, critic 17-250-200-1) on the same pre-built batch of 32, with the same inverting
+    gradients. Three plain variants: textbook (critic step, then actor step) with default Adam,
+    the same with fused Adam, and one fused backward with fused Adam (the work DDPGLoss does).
+    Variants run interleaved in rounds; the headline ratio is the median over rounds of
+    ours / (fastest plain variant of that round), so load changes on a shared machine cancel.
+(b) Steps/s of the whole training loop on the touch env (``OffPolicyTrainer``: Collector +
+    replay buffer + one update per frame) against Stable-Baselines3 DDPG (same network sizes,
+    batch, warm-up, buffer, one gradient step per env step) on the same env through a gymnasium
+    adapter over the TorchRL touch env (headline). Also printed: SB3 with an adapter that steps
+    the dm_control environment directly (SB3 then pays no TorchRL env cost: the stricter
+    comparison) and, with ``--vec_envs N``, both with N robots per step (TorchRL batched env /
+    SB3 DummyVecEnv of direct adapters), one update per transition. ``nan`` when
+    stable-baselines3 is not installed.
+
+Usage: ``python benchmarks/ddpg_speed.py [--quick]``. The last line is
+``ddpg_speed: update_ratio_vs_plain=<f> loop_steps_per_s=<f> loop_ratio_vs_sb3=<f or nan>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import math
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from stagewise_trl.models import make_touch_actor, make_touch_critic  # noqa: E402
+from stagewise_trl.objectives import InvertingGradientDDPGLoss, invert_gradients  # noqa: E402
+from stagewise_trl.trainer import DDPGUpdate, OffPolicyTrainer, TrainerConfig  # noqa: E402
+
+B = 32
+
+
+def _touch_spec():
+    from torchrl.data import Bounded
+
+    bound = math.radians(5.0)
+    return Bounded(low=-bound, high=bound, shape=(7,))
+
+
+def _batch(gen: torch.Generator) -> TensorDict:
+    def r(*s):
+        return torch.randn(*s, generator=gen)
+
+    return TensorDict({"q_camera": r(B, 3), "q_robot": r(B, 7), "action": r(B, 7) * 0.05,
+                       "next": {"q_camera": r(B, 3), "q_robot": r(B, 7), "reward": r(B, 1),
+                                "done": r(B, 1) > 1.5, "terminated": r(B, 1) > 1.5}}, [B])
+
+
+class PlainDDPG:
+    """Textbook DDPG in plain PyTorch: critic step, then actor step through the updated critic."""
+
+    def __init__(self, actor_net, critic_net, low, high, *, fused: bool, fused_backward: bool = False,
+                 gamma=0.99, tau=0.001):
+        self.actor, self.critic = actor_net, critic_net
+        self.target_actor, self.target_critic = copy.deepcopy(actor_net), copy.deepcopy(critic_net)
+        for p in [*self.target_actor.parameters(), *self.target_critic.parameters()]:
+            p.requires_grad_(False)
+        kw = {"fused": True} if fused else {}
+        self.opt_a = torch.optim.Adam(self.actor.parameters(), lr=1e-4, **kw)
+        self.opt_c = torch.optim.Adam(self.critic.parameters(), lr=1e-3, **kw)
+        self.low, self.high, self.gamma, self.tau = low, high, gamma, tau
+        self.fused_backward = fused_backward
+        self.targets = [*self.target_actor.parameters(), *self.target_critic.parameters()]
+        self.sources = [*self.actor.parameters(), *self.critic.parameters()]
+        self.critic_params = list(self.critic.parameters())
+
+    def __call__(self, obs, act, next_obs, reward, terminated):
+        with torch.no_grad():
+            not_term = (~terminated).float()
+            y = reward + self.gamma * not_term * self.target_critic(*next_obs, self.target_actor(*next_obs))
+        loss_c = (self.critic(*obs, act) - y).pow(2).mean()
+        if self.fused_backward:  # one backward, critic frozen for the actor term (what DDPGLoss computes)
+            for p in self.critic_params:
+                p.requires_grad_(False)
+            loss_a = -self.critic(*obs, invert_gradients(self.actor(*obs), self.low, self.high)).mean()
+            for p in self.critic_params:
+                p.requires_grad_(True)
+            self.opt_a.zero_grad()
+            self.opt_c.zero_grad()
+            (loss_a + loss_c).backward()
+            self.opt_c.step()
+            self.opt_a.step()
+        else:
+            self.opt_c.zero_grad()
+            loss_c.backward()
+            self.opt_c.step()
+            loss_a = -self.critic(*obs, invert_gradients(self.actor(*obs), self.low, self.high)).mean()
+            self.opt_a.zero_grad()
+            loss_a.backward()
+            self.opt_a.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self.targets, self.sources, self.tau)
+
+
+def bench_update(rounds: int, n: int, warmup: int = 50) -> dict:
+    torch.manual_seed(0)
+    spec = _touch_spec()
+    gen = torch.Generator().manual_seed(0)
+    td = _batch(gen)
+    actor, critic = make_touch_actor(spec), make_touch_critic(spec)
+    loss = InvertingGradientDDPGLoss(actor, critic)
+    loss.make_value_estimator(gamma=0.99)
+    ours = DDPGUpdate(loss, actor_lr=1e-4, critic_lr=1e-3, tau=0.001)
+    low, high = loss.action_low, loss.action_high
+    obs = (td["q_camera"], td["q_robot"])
+    nxt = (td["next", "q_camera"], td["next", "q_robot"])
+    args = (obs, td["action"], nxt, td["next", "reward"], td["next", "terminated"])
+    plains = {
+        "plain": PlainDDPG(copy.deepcopy(actor.module), copy.deepcopy(critic.module), low, high, fused=False),
+        "plain_fusedadam": PlainDDPG(copy.deepcopy(actor.module), copy.deepcopy(critic.module), low, high,
+                                     fused=True),
+        "plain_fusedall": PlainDDPG(copy.deepcopy(actor.module), copy.deepcopy(critic.module), low, high,
+                                    fused=True, fused_backward=True),
+    }
+    loss_torchrl = InvertingGradientDDPGLoss(copy.deepcopy(actor), copy.deepcopy(critic), fast=False)
+    loss_torchrl.make_value_estimator(gamma=0.99)
+    ours_torchrl_path = DDPGUpdate(loss_torchrl, actor_lr=1e-4, critic_lr=1e-3, tau=0.001)
+    fns = {"ours": lambda: ours(td), "ours_torchrl_path": lambda: ours_torchrl_path(td),
+           **{k: (lambda p=p: p(*args)) for k, p in plains.items()}}
+    rates: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            for _ in range(warmup):
+                fn()
+            t = time.perf_counter()
+            for _ in range(n):
+                fn()
+            rates[name].append(n / (time.perf_counter() - t))
+    ratio = {k: statistics.median(o / p for o, p in zip(rates["ours"], rates[k], strict=True))
+             for k in rates if k != "ours"}
+    # headline: against the fastest plain variant of each round (the strictest comparison)
+    best_plain = [max(rates[k][i] for k in plains) for i in range(rounds)]
+    ratio["best_plain"] = statistics.median(o / p for o, p in zip(rates["ours"], best_plain, strict=True))
+    return {"rates": {k: statistics.median(v) for k, v in rates.items()}, "ratios": ratio}
+
+
+# -- (b) the whole loop on the touch env ---------------------------------------------------------
+def _touch_env_fn(seed=0, num_envs=1):
+    from stagewise_trl.tasks import make_env
+
+    return lambda: make_env("touch", num_envs=num_envs, protocol="P1", seed=seed)
+
+
+def bench_loop_ours(frames: int, warmup: int, buffer: int, num_envs: int = 1) -> float:
+    from stagewise_trl.models import make_touch_actor, make_touch_critic
+
+    env_fn = _touch_env_fn(num_envs=num_envs)
+    spec = _touch_env_fn()().action_spec
+    actor, critic = make_touch_actor(spec), make_touch_critic(spec)
+    with tempfile.TemporaryDirectory() as out:
+        cfg = TrainerConfig(total_frames=frames, frames_per_batch=100, init_random_frames=warmup,
+                            updates_per_frame=1.0, buffer_size=buffer, eval_episodes=0,
+                            eval_every_frames=frames, checkpoint_every_frames=frames, log_every_frames=frames,
+                            out_dir=out, wandb_mode="disabled", progress=False)
+        trainer = OffPolicyTrainer(cfg, env_fn, actor, critic)
+        t = time.perf_counter()
+        summary = trainer.train()
+        wall = time.perf_counter() - t
+        trainer.close()
+    assert summary["frames"] == frames
+    return frames / wall
+
+
+def bench_loop_sb3(frames: int, warmup: int, buffer: int, num_envs: int = 1, direct: bool = False) -> float:
+    try:
+        import gymnasium as gym
+        from stable_baselines3 import DDPG
+        from stable_baselines3.common.noise import NormalActionNoise, VectorizedActionNoise
+        from stable_baselines3.common.vec_env import DummyVecEnv
+    except ImportError:
+        return float("nan")
+
+    class TouchGym(gym.Env):
+        """Gymnasium adapter of the touch env: steps the TorchRL env (``direct=False``, the very env
+        our loop uses) or its dm_control environment (``direct=True``: no TorchRL cost for SB3)."""
+
+        def __init__(self, seed=0):
+            self.torchrl_env = _touch_env_fn(seed)()
+            self._td = None
+            self.dm = self.torchrl_env.dm_envs[0]
+            spec = self.dm.action_spec()
+            low = np.broadcast_to(spec.minimum, spec.shape).astype(np.float32)
+            high = np.broadcast_to(spec.maximum, spec.shape).astype(np.float32)
+            self.action_space = gym.spaces.Box(low, high)
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (10,), np.float32)
+
+        @staticmethod
+        def _obs(ts):
+            return np.concatenate([ts.observation["q_camera"], ts.observation["q_robot"]]).astype(np.float32)
+
+        @staticmethod
+        def _obs_td(td):
+            return torch.cat([td["q_camera"], td["q_robot"]], -1).numpy()
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            if not direct:
+                self._td = self.torchrl_env.reset()
+                return self._obs_td(self._td), {}
+            return self._obs(self.dm.reset()), {}
+
+        def step(self, action):
+            if not direct:
+                self._td.set("action", torch.as_tensor(action, dtype=torch.float32))
+                nxt = self.torchrl_env.step(self._td)["next"]
+                self._td = nxt.exclude("reward", "done", "terminated", "truncated")
+                return (self._obs_td(nxt), float(nxt["reward"]), bool(nxt["terminated"]),
+                        bool(nxt["truncated"]), {})
+            ts = self.dm.step(np.asarray(action, dtype=np.float32))
+            last = ts.last()
+            term = bool(last and (ts.discount == 0.0 or getattr(self.dm.task, "touched", False)))
+            return self._obs(ts), float(ts.reward or 0.0), term, bool(last and not term), {}
+
+    env = TouchGym() if num_envs == 1 else DummyVecEnv([lambda i=i: TouchGym(i) for i in range(num_envs)])
+    bound = float(np.max(env.action_space.high))
+    sigma = np.array([0.01] * 4 + [0.04] * 3) / bound  # SB3 adds noise in its [-1, 1] action scale
+    noise = NormalActionNoise(np.zeros(7), sigma)
+    if num_envs > 1:
+        noise = VectorizedActionNoise(noise, num_envs)
+    # gradient_steps=-1: as many updates as transitions collected (num_envs per step), i.e. UTD 1
+    model = DDPG("MlpPolicy", env, learning_rate=1e-3, buffer_size=buffer, learning_starts=warmup, batch_size=32,
+                 tau=0.001, gamma=0.99, train_freq=1, gradient_steps=1 if num_envs == 1 else -1,
+                 action_noise=noise,
+                 policy_kwargs={"net_arch": {"pi": [200, 150], "qf": [250, 200]}}, device="cpu", verbose=0, seed=0)
+    t = time.perf_counter()
+    model.learn(total_timesteps=frames)
+    return frames / (time.perf_counter() - t)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="short run (< 3 min)")
+    parser.add_argument("--skip_loop", action="store_true", help="only the update benchmark")
+    parser.add_argument("--vec_envs", type=int, default=4,
+                        help="also compare both loops with this many robots per env step (0: skip)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)  # two threads spin-wait on a shared 2-core machine
+    rounds, n = (5, 300) if args.quick else (11, 1000)
+    frames, warmup, buffer = (3000, 500, 100_000) if args.quick else (20_000, 1000, 100_000)
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, load avg {os.getloadavg()}")
+    res = bench_update(rounds, n)
+    for k, v in res["rates"].items():
+        print(f"update {k:18s} {v:8.1f} updates/s (median of {rounds} rounds x {n})")
+    for k, v in res["ratios"].items():
+        print(f"ratio ours / {k:18s} {v:.3f}")
+    loop, sb3 = float("nan"), float("nan")
+    if not args.skip_loop:
+        loop = bench_loop_ours(frames, warmup, buffer)
+        print(f"loop ours (OffPolicyTrainer, touch P1): {loop:.1f} steps/s over {frames} frames ({warmup} warm-up)")
+        sb3 = bench_loop_sb3(frames, warmup, buffer)
+        print(f"loop SB3 DDPG (gymnasium adapter over the same TorchRL touch env): {sb3:.1f} steps/s")
+        sb3_direct = bench_loop_sb3(frames, warmup, buffer, direct=True)
+        print(f"loop SB3 DDPG (adapter stepping the dm_control env directly, no TorchRL): {sb3_direct:.1f} "
+              f"steps/s; ours / that {loop / sb3_direct:.3f}")
+        if args.vec_envs > 1:
+            v_ours = bench_loop_ours(frames, warmup, buffer, args.vec_envs)
+            v_sb3 = bench_loop_sb3(frames, warmup, buffer, args.vec_envs, direct=True)
+            print(f"loop with {args.vec_envs} robots per step: ours {v_ours:.1f} steps/s (batched TorchRL env), "
+                  f"SB3 {v_sb3:.1f} steps/s (DummyVecEnv of direct dm_control adapters, gradient_steps=-1); "
+                  f"ratio {v_ours / v_sb3:.3f}")
+    print(f"load avg after {os.getloadavg()}")
+    print(f"ddpg_speed: update_ratio_vs_plain={res['ratios']['best_plain']:.3f} loop_steps_per_s={loop:.1f} "
+          f"loop_ratio_vs_sb3={loop / sb3 if sb3 == sb3 else float('nan'):.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,119 @@
+"""Fixation policy and critic from the two head-camera images and the camera joints.
+
+Inputs: ``pixels_left``, ``pixels_right`` (uint8, [..., H, W, 3]) and ``q_camera`` ([..., 3]);
+output: Δq_camera (3). The paper does not give this architecture; it is our choice, sized for
+a 2-core CPU: the two images are stacked into 6 channels and go through 3 stride-2 3x3
+convolutions with 16 channels (DESIGN §4 measured ~30 DDPG updates/s at 64x64 with separate
+encoders, 32 channels ~14), then one linear layer to a small feature vector.
+
+The actor *shares the critic's encoder* and reads it without gradient (detached): the
+encoder is trained by the critic's TD loss only, as in many pixel DDPG/SAC agents (e.g.
+SAC-AE, DrQ), because (1) one conv stack per update instead of two roughly halves the cost of
+an update here, and (2) the actor's -Q gradient through a shared encoder destabilises the
+critic's features. The actor still holds the encoder as a submodule, so a saved actor is a
+complete policy; optimizers must therefore take the shared parameters once (the trainer does).
+Within one loss evaluation the encoder runs once per observation (``models.cache``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import nn
+from torchrl.modules import Actor, ValueOperator
+
+from stagewise_trl.models.cache import cached
+from stagewise_trl.models.mlp import MLP, _small_last_layer
+
+__all__ = ["StereoEncoder", "FixationCriticNet", "FixationActorNet", "make_fixation_critic",
+           "make_fixation_actor", "make_fixation_actor_critic"]
+
+
+class StereoEncoder(nn.Module):
+    """Two uint8 HWC images -> feature vector: 3 stride-2 convs (16 ch) + linear + LayerNorm (our choice)."""
+
+    def __init__(self, image_size: Sequence[int] = (64, 64), channels: int = 16, num_layers: int = 3,
+                 feature_dim: int = 64) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = 6
+        for _ in range(num_layers):
+            layers += [nn.Conv2d(width, channels, 3, stride=2, padding=1), nn.ReLU()]
+            width = channels
+        self.convs = nn.Sequential(*layers)
+        with torch.no_grad():
+            flat = self.convs(torch.zeros(1, 6, *image_size)).numel()
+        self.image_size = tuple(image_size)
+        self.head = nn.Sequential(nn.Linear(flat, feature_dim), nn.LayerNorm(feature_dim))
+        self.feature_dim = feature_dim
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        # computed once per loss evaluation for Q(s,a), pi(s) and Q(s,pi(s)) (see models.cache)
+        return cached(self, (left, right), lambda: self._encode(left, right))
+
+    def _encode(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        lead = left.shape[:-3]
+        x = torch.cat([left, right], -1).reshape(-1, *left.shape[-3:-1], 6)
+        x = x.permute(0, 3, 1, 2).float().div_(255.0)  # uint8 HWC -> float CHW in [0, 1]
+        feat = self.head(self.convs(x).flatten(1))
+        return feat.reshape(*lead, self.feature_dim)
+
+
+class FixationCriticNet(nn.Module):
+    """Q(I_left, I_right, q_camera, a) = MLP([encoder(I), q_camera, a]); hidden 200 (our choice)."""
+
+    def __init__(self, image_size: Sequence[int] = (64, 64), channels: int = 16, feature_dim: int = 64,
+                 camera_dim: int = 3, action_dim: int = 3, hidden: Sequence[int] = (200,)) -> None:
+        super().__init__()
+        self.encoder = StereoEncoder(image_size, channels, 3, feature_dim)
+        self.q = MLP(feature_dim + camera_dim + action_dim, hidden, 1)
+        _small_last_layer(self.q, 3e-3)
+
+    def forward(self, left, right, q_camera, action):
+        return self.q(torch.cat([self.encoder(left, right), q_camera, action], -1))
+
+
+class FixationActorNet(nn.Module):
+    """pi(I_left, I_right, q_camera) -> Δq_camera, linear output; reads the critic's encoder detached."""
+
+    def __init__(self, encoder: StereoEncoder, camera_dim: int = 3, action_dim: int = 3,
+                 hidden: Sequence[int] = (200,)) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.pi = MLP(encoder.feature_dim + camera_dim, hidden, action_dim)
+        _small_last_layer(self.pi, 3e-3)
+
+    def forward(self, left, right, q_camera):
+        with torch.no_grad():  # shared encoder: trained by the critic only (see module docstring)
+            feat = self.encoder(left, right)
+        return self.pi(torch.cat([feat, q_camera], -1))
+
+
+_IN = ("pixels_left", "pixels_right", "q_camera")
+
+
+def make_fixation_critic(action_spec: Any, in_keys: Sequence[Any] = _IN, action_key: Any = "action",
+                         image_size: Sequence[int] = (64, 64), channels: int = 16,
+                         feature_dim: int = 64, hidden: Sequence[int] = (200,)) -> ValueOperator:
+    net = FixationCriticNet(image_size, channels, feature_dim, 3, int(action_spec.shape[-1]), hidden)
+    return ValueOperator(net, in_keys=[*in_keys, action_key])
+
+
+def make_fixation_actor(action_spec: Any, critic: ValueOperator, in_keys: Sequence[Any] = _IN,
+                        action_key: Any = "action", hidden: Sequence[int] = (200,)) -> Actor:
+    """The actor on top of ``critic``'s encoder (shared, detached)."""
+    encoder = critic.module.encoder
+    net = FixationActorNet(encoder, 3, int(action_spec.shape[-1]), hidden)
+    return Actor(net, in_keys=list(in_keys), out_keys=[action_key], spec=action_spec)
+
+
+def make_fixation_actor_critic(action_spec: Any, **kwargs: Any) -> tuple[Actor, ValueOperator]:
+    actor_kw = {k: kwargs.pop(k) for k in ("actor_hidden",) if k in kwargs}
+    critic = make_fixation_critic(action_spec, **kwargs)
+    in_keys = kwargs.get("in_keys", _IN)
+    action_key = kwargs.get("action_key", "action")
+    actor = make_fixation_actor(action_spec, critic, in_keys, action_key,
+                                hidden=actor_kw.get("actor_hidden", (200,)))
+    return actor, critic

@@ -1,0 +1,90 @@
+"""Fully connected networks of the touch stage and the hand-eye map (sizes from the paper)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import nn
+from torchrl.modules import Actor, ValueOperator
+
+__all__ = ["MLP", "TouchActorNet", "TouchCriticNet", "HandEyeMLP", "make_touch_actor", "make_touch_critic"]
+
+
+class MLP(nn.Sequential):
+    """Linear layers with ReLU between them and a linear output (no squashing)."""
+
+    def __init__(self, in_features: int, hidden: Sequence[int], out_features: int,
+                 activation: type[nn.Module] = nn.ReLU) -> None:
+        layers: list[nn.Module] = []
+        width = in_features
+        for h in hidden:
+            layers += [nn.Linear(width, h), activation()]
+            width = h
+        layers.append(nn.Linear(width, out_features))
+        super().__init__(*layers)
+
+
+def _small_last_layer(net: nn.Sequential, scale: float) -> None:
+    # Lillicrap et al. (2016) start the output layer near zero so initial actions/Q are ~0 (our choice).
+    last = net[-1]
+    nn.init.uniform_(last.weight, -scale, scale)
+    nn.init.uniform_(last.bias, -scale, scale)
+
+
+class TouchActorNet(nn.Module):
+    """pi(q_camera, q_robot) -> Δq_robot: 10 -> 200 -> 150 -> 7, linear output (paper; inverting gradients)."""
+
+    def __init__(self, obs_dims: Sequence[int] = (3, 7), action_dim: int = 7,
+                 hidden: Sequence[int] = (200, 150), init_scale: float = 3e-3) -> None:
+        super().__init__()
+        self.net = MLP(sum(obs_dims), hidden, action_dim)
+        _small_last_layer(self.net, init_scale)
+
+    def forward(self, *obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs[0] if len(obs) == 1 else torch.cat(obs, -1))
+
+
+class TouchCriticNet(nn.Module):
+    """Q(q_camera, q_robot, a): (10 + 7) -> 250 -> 200 -> 1 (paper). The last input is the action."""
+
+    def __init__(self, obs_dims: Sequence[int] = (3, 7), action_dim: int = 7,
+                 hidden: Sequence[int] = (250, 200), init_scale: float = 3e-3) -> None:
+        super().__init__()
+        self.net = MLP(sum(obs_dims) + action_dim, hidden, 1)
+        _small_last_layer(self.net, init_scale)
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat(inputs, -1))
+
+
+class HandEyeMLP(nn.Module):
+    """f_eta: q_robot (7) -> q_camera (3), hidden 10 and 5 (paper), ReLU (our choice; the paper names none)."""
+
+    def __init__(self, in_features: int = 7, hidden: Sequence[int] = (10, 5), out_features: int = 3) -> None:
+        super().__init__()
+        self.net = MLP(in_features, hidden, out_features)
+
+    def forward(self, q_robot: torch.Tensor) -> torch.Tensor:
+        return self.net(q_robot)
+
+
+def _dim(spec: Any) -> int:
+    return int(spec.shape[-1])
+
+
+def make_touch_actor(action_spec: Any, obs_keys: Sequence[Any] = ("q_camera", "q_robot"),
+                     obs_dims: Sequence[int] = (3, 7), action_key: Any = "action",
+                     hidden: Sequence[int] = (200, 150)) -> Actor:
+    """``Actor`` reading ``obs_keys`` (concatenated inside the net) and writing ``action_key``."""
+    net = TouchActorNet(obs_dims, _dim(action_spec), hidden)
+    return Actor(net, in_keys=list(obs_keys), out_keys=[action_key], spec=action_spec)
+
+
+def make_touch_critic(action_spec: Any, obs_keys: Sequence[Any] = ("q_camera", "q_robot"),
+                      obs_dims: Sequence[int] = (3, 7), action_key: Any = "action",
+                      hidden: Sequence[int] = (250, 200)) -> ValueOperator:
+    """``ValueOperator`` reading ``obs_keys`` + action and writing ``state_action_value``."""
+    net = TouchCriticNet(obs_dims, _dim(action_spec), hidden)
+    return ValueOperator(net, in_keys=[*obs_keys, action_key])

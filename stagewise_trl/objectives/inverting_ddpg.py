@@ -1,0 +1,290 @@
+"""DDPG with inverting gradients (Hausknecht & Stone, 2016) as a TorchRL ``DDPGLoss``.
+
+The actor's last layer is linear; instead of squashing actions with tanh, the gradient that
+reaches the action is rescaled by the distance to the bound it points at. With g = dQ/da:
+
+    g <- g * (a_max - a) / (a_max - a_min)   if g > 0   (Q wants a larger a)
+    g <- g * (a - a_min) / (a_max - a_min)   otherwise
+
+Outside the bounds the factor is negative, so the update pushes the action back inside.
+The loss minimises -Q, so autograd delivers dL/da = -g at the action: "Q wants a larger a"
+is dL/da < 0 there. :class:`InvertGradientFn` works on dL/da and flips the test accordingly.
+
+Two code paths compute the same numbers (``tests/test_inverting_ddpg.py`` checks this):
+
+* the TorchRL path (``DDPGLoss.forward`` with an overridden :meth:`loss_actor`), used for any
+  actor/critic/value estimator combination;
+* a lean path for the common case (single ``TensorDictModule`` actor and critic, TD(0), no
+  priority weights) that calls the wrapped ``nn.Module`` s on tensors. Target and
+  detached-critic networks are "shadow" copies of the modules whose tensors *are* the loss's
+  TensorDictParams (``to_module`` set once, not per call), so no parameter swapping happens per
+  update. It removes most of the ~1.4 ms TensorDict/functional overhead per update that matters
+  for the paper's small networks on a CPU (see ``benchmarks/ddpg_speed.py``).
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.objectives import DDPGLoss, SoftUpdate
+from torchrl.objectives.utils import ValueEstimators
+from torchrl.objectives.value import TD0Estimator
+
+from stagewise_trl.models.cache import feature_scope
+
+__all__ = ["InvertGradientFn", "invert_gradients", "InvertingGradientDDPGLoss", "FastSoftUpdate",
+           "action_bounds"]
+
+
+class InvertGradientFn(torch.autograd.Function):
+    """Identity forward; backward rescales dL/da (L = -Q) by the distance to the bound it points at."""
+
+    @staticmethod
+    def forward(ctx, action: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(action, low, high)
+        return action.view_as(action)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        action, low, high = ctx.saved_tensors
+        width = high - low
+        # grad = dL/da = -dQ/da: grad < 0 means Q grows with a, so scale by the room left above.
+        scale = torch.where(grad < 0, (high - action) / width, (action - low) / width)
+        return grad * scale, None, None
+
+
+def invert_gradients(action: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    return InvertGradientFn.apply(action, low, high)
+
+
+def action_bounds(spec: Any, action_key: Any = "action") -> tuple[torch.Tensor, torch.Tensor]:
+    """(low, high) float tensors from a Bounded spec or a Composite holding ``action_key``."""
+    if spec is None:
+        raise ValueError("inverting gradients needs a bounded action spec (pass action_spec= or an Actor with spec)")
+    leaf = spec
+    if hasattr(spec, "keys") and action_key in spec.keys(True, True):
+        leaf = spec[action_key]
+    space = getattr(leaf, "space", None)
+    low, high = getattr(space, "low", None), getattr(space, "high", None)
+    if low is None or high is None:
+        raise ValueError(f"action spec {type(leaf).__name__} has no bounds; inverting gradients needs Bounded")
+    low, high = low.detach().clone().float(), high.detach().clone().float()
+    if not (torch.isfinite(low).all() and torch.isfinite(high).all()) or high.abs().max() > 1e30:
+        raise ValueError(f"action spec {type(leaf).__name__} has no finite bounds; inverting gradients needs Bounded")
+    while low.ndim > 1:  # spec of a batched env: [num_envs, ..., action_dim], same bounds per env
+        if not (torch.equal(low, low[:1].expand_as(low)) and torch.equal(high, high[:1].expand_as(high))):
+            raise ValueError("the batched action spec has different bounds per env; pass low/high explicitly")
+        low, high = low[0], high[0]
+    if not torch.all(high > low):
+        raise ValueError(f"action spec needs high > low everywhere, got low={low.tolist()} high={high.tolist()}")
+    return low, high
+
+
+def _shadows(modules: tuple[nn.Module, ...], params: tuple[TensorDictBase, ...]) -> tuple[nn.Module, ...]:
+    """Copies of ``modules`` whose parameters share storage with ``params`` (set once), without grad.
+
+    The modules are copied together, so a submodule they share (the fixation actor reads the
+    critic's encoder) stays shared in the copies; as in TorchRL's own functional call, the last
+    params set win for it. ``to_module`` keeps the copies' Parameter objects and points their
+    data at ``params``; they must not require grad, or every actor backward would also compute
+    (and accumulate) weight gradients for the detached critic.
+    """
+    twins = copy.deepcopy(modules)
+    for twin, p in zip(twins, params, strict=True):
+        p.to_module(twin)
+    for twin in twins:
+        for p in twin.parameters():
+            p.requires_grad_(False)
+    return twins
+
+
+
+class InvertingGradientDDPGLoss(DDPGLoss):
+    """``DDPGLoss`` whose actor gradient is inverted at the action bounds (linear actor output).
+
+    Args:
+        actor_network: a TensorDictModule (e.g. ``torchrl.modules.Actor``) writing the action
+            with a linear output layer.
+        value_network: a ``ValueOperator`` reading observation keys and the action.
+        action_key: the action entry written by the actor and read by the critic.
+        action_spec: bounds to invert against; defaults to ``actor_network.spec`` (our choice:
+            the env's action spec, so the bounds are the env's Δq limits).
+        low, high: explicit bounds, overriding the spec.
+        delay_actor: target actor network, as in Lillicrap et al. (our choice; DDPGLoss's default is False).
+        fast: use the lean tensor path when the modules allow it (same numbers, fewer TensorDict ops).
+        Other keyword arguments go to ``DDPGLoss``.
+    """
+
+    def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
+                 action_spec: Any = None, low: torch.Tensor | None = None, high: torch.Tensor | None = None,
+                 action_key: Any = "action", delay_actor: bool = True, delay_value: bool = True,
+                 fast: bool = True, **kwargs: Any) -> None:
+        super().__init__(actor_network, value_network, delay_actor=delay_actor, delay_value=delay_value, **kwargs)
+        self.action_key = action_key
+        if low is None or high is None:
+            spec = action_spec if action_spec is not None else getattr(actor_network, "spec", None)
+            spec_low, spec_high = action_bounds(spec, action_key)
+            low = spec_low if low is None else low
+            high = spec_high if high is None else high
+        low = torch.as_tensor(low, dtype=torch.float32)
+        high = torch.as_tensor(high, dtype=torch.float32)
+        if not torch.all(high > low):
+            raise ValueError("inverting gradients needs high > low for every action dimension")
+        self.register_buffer("action_low", low)
+        self.register_buffer("action_high", high)
+        self.__dict__["_lean"] = None  # built lazily (value estimator / keys may change after __init__)
+        self.fast = fast
+
+    @property
+    def fast(self) -> bool:
+        return self.__dict__["_fast"]
+
+    @fast.setter
+    def fast(self, value: bool) -> None:
+        self.__dict__["_fast"] = bool(value)
+        self.__dict__["_lean"] = None
+
+    # -- TorchRL path -------------------------------------------------------------------------
+    def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """As ``DDPGLoss.loss_actor``, with the action passed through :class:`InvertGradientFn`."""
+        weights = self._maybe_get_priority_weight(tensordict)
+        td_copy = tensordict.select(*self.actor_in_keys, *self.value_exclusive_keys, strict=False).detach()
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            td_copy = self.actor_network(td_copy)
+        key = self.action_key
+        action = td_copy.get(key)
+        td_copy.set(key, invert_gradients(action, self.action_low.to(action), self.action_high.to(action)))
+        with self._cached_detached_value_params.to_module(self.value_network, preserve_module_state=False):
+            td_copy = self.value_network(td_copy)
+        loss_actor = -td_copy.get(self.tensor_keys.state_action_value).squeeze(-1)
+        loss_actor = self._reduce_loss(loss_actor, tensordict=tensordict, weights=weights)
+        return loss_actor, {}
+
+    # -- lean path ----------------------------------------------------------------------------
+    def _lean_supported(self) -> bool:
+        def plain(m):
+            return (type(m) is not TensorDictSequential and isinstance(m, TensorDictModule)
+                    and len(m.out_keys) == 1 and isinstance(m.module, nn.Module))
+
+        est = self._value_estimator
+        return (self.fast and plain(self.actor_network) and plain(self.value_network)
+                and self.actor_network.out_keys[0] == self.action_key
+                and self.value_network.out_keys[0] == self.tensor_keys.state_action_value
+                and self.action_key in self.value_network.in_keys
+                and (est is None or type(est) is TD0Estimator)
+                and self.loss_function in ("l2", "smooth_l1", "l1")
+                and self.reduction == "mean")
+
+    def _build_lean(self) -> dict:
+        if self._value_estimator is None:
+            self.make_value_estimator(ValueEstimators.TD0)
+        gamma = self._value_estimator.gamma
+        actor, critic = self.actor_network.module, self.value_network.module
+        target_actor, target_critic = _shadows(
+            (actor, critic), (self.target_actor_network_params["module"], self.target_value_network_params["module"]))
+        (detached_critic,) = _shadows((critic,), (self.value_network_params["module"].detach(),))
+        lean = {
+            "actor": actor,
+            "critic": critic,
+            "target_actor": target_actor,
+            "target_critic": target_critic,
+            "detached_critic": detached_critic,
+            "gamma": float(gamma) if not torch.is_tensor(gamma) else float(gamma.item()),
+            "actor_in": list(self.actor_network.in_keys),
+            "critic_obs": [k for k in self.value_network.in_keys if k != self.action_key],
+            "action_pos": list(self.value_network.in_keys).index(self.action_key),
+        }
+        self.__dict__["_lean"] = lean
+        return lean
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        super()._load_from_state_dict(*args, **kwargs)
+        self.__dict__["_lean"] = None  # re-point shadows at the (possibly new) tensors
+
+    def _apply(self, fn, *args, **kwargs):
+        self.__dict__["_lean"] = None
+        return super()._apply(fn, *args, **kwargs)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self.__dict__["_lean"] = None  # set_keys() was called
+        super()._forward_value_estimator_keys(**kwargs)
+
+    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
+        self.__dict__["_lean"] = None
+        return super().make_value_estimator(value_type, **hyperparams)
+
+    def _distance(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        if self.loss_function == "l2":
+            return (pred - target).pow(2)
+        if self.loss_function == "l1":
+            return (pred - target).abs()
+        return nn.functional.smooth_l1_loss(pred, target, reduction="none")
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        with feature_scope():  # encoders opting in (models.cache) run once per observation
+            return self._forward(tensordict)
+
+    def _forward(self, tensordict: TensorDictBase) -> TensorDict:
+        lean = self._lean
+        if lean is None:
+            if not self._lean_supported():
+                return super().forward(tensordict)
+            lean = self._build_lean()
+        if self.use_prioritized_weights and tensordict.get(self.tensor_keys.priority_weight, None) is not None:
+            return super().forward(tensordict)  # PRB weights: the TorchRL path handles them
+        keys = self.tensor_keys
+        nxt = tensordict.get("next")
+        critic_obs, action_pos = lean["critic_obs"], lean["action_pos"]
+
+        def critic_args(source, action):
+            args = [source.get(k) for k in critic_obs]
+            args.insert(action_pos, action)
+            return args
+
+        # Critic: Q(s, a) against r + gamma * (1 - terminated) * Q'(s', pi'(s')).
+        pred = lean["critic"](*critic_args(tensordict, tensordict.get(self.action_key))).squeeze(-1)
+        with torch.no_grad():
+            next_action = lean["target_actor"](*[nxt.get(k) for k in lean["actor_in"]])
+            next_q = lean["target_critic"](*critic_args(nxt, next_action))
+            not_term = (~nxt.get(keys.terminated)).to(next_q.dtype)
+            target = (nxt.get(keys.reward) + lean["gamma"] * not_term * next_q).squeeze(-1)
+        loss_value = self._distance(pred, target).mean()
+        # Actor: -Q(s, pi(s)) with the critic's tensors detached, gradient inverted at the bounds.
+        action = lean["actor"](*[tensordict.get(k) for k in lean["actor_in"]])
+        action = invert_gradients(action, self.action_low, self.action_high)
+        loss_actor = -lean["detached_critic"](*critic_args(tensordict, action)).mean()
+        with torch.no_grad():
+            pred = pred.detach()
+            td_error = (pred - target).pow(2)
+        tensordict.set(keys.priority, td_error)
+        return TensorDict({"loss_actor": loss_actor, "loss_value": loss_value, "td_error": td_error,
+                           "pred_value": pred, "target_value": target,
+                           "pred_value_max": pred.max(), "target_value_max": target.max()},
+                          batch_size=[])
+
+
+class FastSoftUpdate(SoftUpdate):
+    """``SoftUpdate`` with one ``torch._foreach_lerp_`` over all target tensors.
+
+    Same rule (target <- target + tau * (source - target)); the stock ``step`` loops over
+    TensorDict items (~300 us per call here vs ~30 us).
+    """
+
+    def step(self) -> None:
+        pairs = self.__dict__.get("_pairs")
+        if pairs is None:
+            for name in self._target_names:  # resolve lazy targets, as the parent does
+                getattr(self.loss_module, name)
+            sources, targets = [], []
+            for key, src in self._sources.items(True, True):
+                key = key if isinstance(key, tuple) else (key,)
+                tgt = self._targets.get(("target_" + key[0], *key[1:]))
+                sources.append(src.data)
+                targets.append(tgt.data)
+            pairs = self.__dict__["_pairs"] = (sources, targets)
+        torch._foreach_lerp_(pairs[1], pairs[0], 1.0 - self.eps)

@@ -1,0 +1,350 @@
+"""Weakly supervised localisation of the object (stage 1) and of the hand (stage 2) in pixels.
+
+Both detectors turn an error image into a position the same way (:func:`locate_peak`), the paper's
+"kernel density estimator on the error image, position at the maximal probability" (§III-C, D):
+
+* :class:`AnomalyDetector`: error = |I - AE(I)| with the object-free autoencoder (object = anomaly).
+* :class:`DifferenceDetector`: error = |I_before - I_after| around the pre-defined finger move.
+
+Pixel convention (shared with the env's ``privileged`` data): a position is (x, y) = (column, row)
+in pixels; the centre of pixel (row i, column j) is at (j, i).
+
+Outputs per camera: a position float32 (2,) and a confidence float32 (1,) in [0, 1]. The
+confidence says how much error is concentrated at the peak, relative to ``reference_mass``: an
+image without object (or a finger move that changed nothing visible) still has an argmax, but
+it comes with a low confidence instead of as a sure detection. For the difference detector
+"nothing changed" is exactly 0; for the anomaly detector the floor is the autoencoder's own
+residual on object-free scenes, which ``recipes/pretrain_autoencoder.py`` measures and stores
+in the artifact's metrics (``object_free_peak_mass_*``) and ``reference_mass`` sits above.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from torchrl.data import Bounded, Composite
+from torchrl.envs.transforms import Transform
+
+from stagewise_trl.models.autoencoder import ConvAutoencoder, load_autoencoder, to_float_image
+
+__all__ = ["Peak", "opening", "kde_density", "locate_peak", "AnomalyDetector", "DifferenceDetector"]
+
+
+class Peak(NamedTuple):
+    position: torch.Tensor    # (..., 2) float, (x=col, y=row)
+    confidence: torch.Tensor  # (..., 1) in [0, 1]
+    mass: torch.Tensor        # (..., 1) error summed around ``position`` with kernel weights (1 at the peak)
+
+
+def _kernel_1d(n: int, bandwidth: float, device, dtype) -> torch.Tensor:
+    i = torch.arange(n, device=device, dtype=dtype)
+    return torch.exp(-0.5 * ((i[:, None] - i[None, :]) / bandwidth) ** 2)
+
+
+def kde_density(error_map: torch.Tensor, bandwidth: float = 2.0) -> torch.Tensor:
+    """Gaussian KDE of pixel positions weighted by ``error_map`` (..., H, W), at every pixel centre.
+
+    Computed exactly as K_rows @ E @ K_cols (no kernel truncation; pixels outside the image carry
+    no weight) and divided by the kernel's area 2*pi*h^2, so the value is the kernel-weighted mean
+    error around each pixel (same units as the error map).
+    """
+    e = error_map if error_map.is_floating_point() else error_map.float()
+    h, w = e.shape[-2:]
+    ky = _kernel_1d(h, bandwidth, e.device, e.dtype)
+    kx = _kernel_1d(w, bandwidth, e.device, e.dtype)
+    return (ky @ e @ kx) / (2.0 * math.pi * bandwidth ** 2)
+
+
+def opening(error_map: torch.Tensor, radius: int) -> torch.Tensor:
+    """Grey-level morphological opening of (..., H, W) with a (2r+1)^2 square; ``radius`` 0: identity.
+
+    Erosion (min filter) then dilation (max filter): removes error structures thinner than 2r+1
+    pixels, such as the lines a blurry autoencoder leaves along every edge of the scene, and gives
+    blobs wider than that back their full extent (so a symmetric blob stays centred where it was).
+    Pixels outside the image take part in neither.
+    """
+    if radius <= 0:
+        return error_map
+    h, w = error_map.shape[-2:]
+    k = 2 * radius + 1
+    x = error_map.reshape(-1, 1, h, w)
+    # max_pool pads with -inf, so the outside never wins the min (on -x) nor the max
+    x = -F.max_pool2d(-x, k, stride=1, padding=radius)
+    x = F.max_pool2d(x, k, stride=1, padding=radius)
+    return x.reshape(error_map.shape)
+
+
+def locate_peak(error_map: torch.Tensor, bandwidth: float = 2.0, iterations: int = 20,
+                reference_mass: float = 4.0) -> Peak:
+    """Mode of the error-weighted Gaussian KDE, with sub-pixel precision, and a confidence.
+
+    1. density on the pixel grid (:func:`kde_density`), argmax = integer start;
+    2. mean-shift iterations x <- sum_j e_j K(p_j - x) p_j / sum_j e_j K(p_j - x), which climb to the
+       mode of the *continuous* KDE (for a symmetric blob: its centre, independently of the grid);
+    3. mass = sum_j e_j K(p_j - mode) with K = 1 at 0: the error concentrated at the mode, in
+       "pixels fully changed" (a blob much smaller than the kernel counts its whole error, so the
+       value hardly depends on the bandwidth; diffuse noise grows with bandwidth^2);
+       confidence = mass^2 / (mass^2 + reference_mass^2), 0.5 at ``reference_mass``.
+
+    ``error_map``: (..., H, W), non-negative. Returns :class:`Peak` with leading dims kept.
+    """
+    if bandwidth <= 0 or iterations < 0 or reference_mass <= 0:
+        raise ValueError(f"bandwidth ({bandwidth}) and reference_mass ({reference_mass}) must be > 0, "
+                         f"iterations ({iterations}) >= 0")
+    e = error_map if error_map.is_floating_point() else error_map.float()
+    lead, (h, w) = e.shape[:-2], e.shape[-2:]
+    e = e.reshape(-1, h, w).clamp_min(0)
+    dens = kde_density(e, bandwidth)
+    idx = dens.flatten(1).argmax(1)
+    y = torch.div(idx, w, rounding_mode="floor").to(e.dtype)
+    x = (idx % w).to(e.dtype)
+    rows = torch.arange(h, device=e.device, dtype=e.dtype)
+    cols = torch.arange(w, device=e.device, dtype=e.dtype)
+    tiny = torch.finfo(e.dtype).tiny
+
+    def weights(x, y):
+        wx = torch.exp(-0.5 * ((cols - x[:, None]) / bandwidth) ** 2)   # (N, W)
+        wy = torch.exp(-0.5 * ((rows - y[:, None]) / bandwidth) ** 2)   # (N, H)
+        return wx, wy
+
+    for _ in range(iterations):
+        wx, wy = weights(x, y)
+        per_row = torch.einsum("nhw,nw->nh", e, wx)        # error weighted along x, per row
+        mass = (wy * per_row).sum(1)
+        num_y = (wy * per_row * rows).sum(1)
+        num_x = torch.einsum("nh,nhw,nw->n", wy, e, wx * cols)
+        ok = mass > tiny                                   # all-zero map: keep the argmax start
+        safe = mass.clamp_min(tiny)
+        x = torch.where(ok, num_x / safe, x)
+        y = torch.where(ok, num_y / safe, y)
+    wx, wy = weights(x, y)
+    mass = torch.einsum("nh,nhw,nw->n", wy, e, wx)
+    conf = mass ** 2 / (mass ** 2 + reference_mass ** 2)
+    pos = torch.stack([x, y], -1)
+    return Peak(pos.reshape(*lead, 2), conf.reshape(*lead, 1), mass.reshape(*lead, 1))
+
+
+class _PeakDetector(Transform):
+    """Shared plumbing: error maps per camera -> :func:`locate_peak` -> position/confidence keys.
+
+    Works in a ``TransformedEnv`` (``_call`` on step, ``_reset`` at reset) and on any TensorDict
+    via ``forward`` (replay-buffer batches: the root keys and, when present, the nested "next" keys).
+    """
+
+    def __init__(self, camera_inputs: Sequence[Sequence[str]], position_keys: Sequence[str],
+                 confidence_keys: Sequence[str], *, bandwidth: float, iterations: int,
+                 reference_mass: float, opening_radius: int, channels_last: bool):
+        camera_inputs = [tuple(c) for c in camera_inputs]
+        if not (len(camera_inputs) == len(position_keys) == len(confidence_keys)) or not camera_inputs:
+            raise ValueError(f"one position and one confidence key per camera: got {len(camera_inputs)} cameras, "
+                             f"{len(position_keys)} position keys, {len(confidence_keys)} confidence keys")
+        if bandwidth <= 0 or iterations < 0 or reference_mass <= 0:
+            raise ValueError(f"bandwidth ({bandwidth}) and reference_mass ({reference_mass}) must be > 0, "
+                             f"iterations ({iterations}) >= 0")
+        in_keys = [k for cam in camera_inputs for k in cam]
+        super().__init__(in_keys=in_keys, out_keys=list(position_keys) + list(confidence_keys))
+        self.camera_inputs = camera_inputs
+        self.position_keys = list(position_keys)
+        self.confidence_keys = list(confidence_keys)
+        self.bandwidth = float(bandwidth)
+        self.iterations = int(iterations)
+        self.reference_mass = float(reference_mass)
+        if opening_radius < 0:
+            raise ValueError(f"opening_radius must be >= 0, got {opening_radius}")
+        self.opening_radius = int(opening_radius)
+        self.channels_last = bool(channels_last)
+
+    # -- subclass hook -------------------------------------------------------------------------
+    def error_maps(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """(*batch, n_cameras, H, W) non-negative error images read from ``tensordict``."""
+        raise NotImplementedError
+
+    def _check_image_size(self, h: int, w: int) -> None:
+        """Subclasses that depend on a fixed size (the autoencoder) raise here."""
+
+    # -- detection ----------------------------------------------------------------------------
+    def _image_hw(self, shape: torch.Size) -> tuple[int, int]:
+        return (shape[-3], shape[-2]) if self.channels_last else (shape[-2], shape[-1])
+
+    def filtered_error_maps(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The error maps the KDE sees (after the optional morphological opening)."""
+        return opening(self.error_maps(tensordict), self.opening_radius)
+
+    def detect(self, tensordict: TensorDictBase) -> Peak:
+        """Run the detector on ``tensordict`` (inputs at its root); (*batch, n_cameras, ...) outputs."""
+        return locate_peak(self.filtered_error_maps(tensordict), self.bandwidth, self.iterations,
+                           self.reference_mass)
+
+    def _write(self, tensordict: TensorDictBase) -> TensorDictBase:
+        peak = self.detect(tensordict)
+        for cam, (pk, ck) in enumerate(zip(self.position_keys, self.confidence_keys, strict=True)):
+            tensordict.set(pk, peak.position[..., cam, :].float())
+            tensordict.set(ck, peak.confidence[..., cam, :].float())
+        return tensordict
+
+    def _has_inputs(self, tensordict: TensorDictBase) -> bool:
+        keys = tensordict.keys(include_nested=True)
+        return all(k in keys for k in self.in_keys)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._write(next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        # the base _reset does not call _call: without this the keys are missing after reset
+        return self._write(tensordict_reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        done_any = False
+        if self._has_inputs(tensordict):
+            self._write(tensordict)
+            done_any = True
+        nxt = tensordict.get("next", None)
+        if isinstance(nxt, TensorDictBase) and self._has_inputs(nxt):
+            self._write(nxt)
+            done_any = True
+        if not done_any:
+            raise KeyError(f"{type(self).__name__}: none of the tensordict's root or 'next' entries holds all "
+                           f"of {self.in_keys}")
+        return tensordict
+
+    # -- specs --------------------------------------------------------------------------------
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        batch = tuple(observation_spec.shape)
+        for cam, (pk, ck) in enumerate(zip(self.position_keys, self.confidence_keys, strict=True)):
+            src = observation_spec[self.camera_inputs[cam][0]]
+            h, w = self._image_hw(src.shape)
+            self._check_image_size(h, w)
+            for other in self.camera_inputs[cam][1:]:
+                if self._image_hw(observation_spec[other].shape) != (h, w):
+                    raise ValueError(f"{type(self).__name__}: {other!r} has another image size than "
+                                     f"{self.camera_inputs[cam][0]!r}")
+            high = torch.tensor([w - 1.0, h - 1.0], device=src.device).expand(*batch, 2)
+            observation_spec[pk] = Bounded(low=torch.zeros_like(high), high=high.clone(), shape=(*batch, 2),
+                                           dtype=torch.float32, device=src.device)
+            observation_spec[ck] = Bounded(low=0.0, high=1.0, shape=(*batch, 1), dtype=torch.float32,
+                                           device=src.device)
+        return observation_spec
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(cameras={self.camera_inputs}, out={self.out_keys}, "
+                f"bandwidth={self.bandwidth}, reference_mass={self.reference_mass})")
+
+
+UNCALIBRATED_REFERENCE_MASS = 6.0
+
+
+class AnomalyDetector(_PeakDetector):
+    """Object position per camera as the anomaly of the object-free autoencoder (paper §III-C).
+
+    Args:
+        autoencoder: a :class:`ConvAutoencoder` (frozen here) or the path of its artifact.
+        in_keys: uint8 (*, H, W, 3) images, one per camera.
+        position_keys / confidence_keys: outputs, float32 (2,) (x=col, y=row) / (1,) in [0, 1].
+        bandwidth: Gaussian kernel std in pixels (our choice, for 64x64: about the radius of a small
+            object; scale it with the image size).
+        iterations: mean-shift refinement steps (our choice).
+        reference_mass: concentrated error (see :func:`locate_peak`; RGB-summed, in "pixels fully
+            changed") at which the confidence is 0.5. ``None`` (default): the autoencoder's own
+            calibration, a quantile (0.95 by default) of its peak mass on held-out object-free
+            scenes (:meth:`calibrate`, run by ``recipes/pretrain_autoencoder.py``), so that share of
+            empty views comes out unsure whatever the autoencoder's quality; an uncalibrated one falls
+            back to ``UNCALIBRATED_REFERENCE_MASS`` (our choice: a well-trained 64×64 autoencoder
+            peaks at 3.8 (median) / 5.6 (p90) on empty views, visible objects at ≥ 9 in 90 %).
+        opening_radius: grey morphological opening of the error map before the KDE (our choice,
+            1 = 3x3 square; 0 = the paper's plain |I - AE(I)|): a blurry autoencoder leaves 1-2 px
+            wide error lines along every edge of the scene, an object is a blob of >= 4 px.
+    """
+
+    def __init__(self, autoencoder: ConvAutoencoder | str | Path,
+                 in_keys: Sequence[str] = ("pixels_left", "pixels_right"),
+                 position_keys: Sequence[str] = ("object_px_left", "object_px_right"),
+                 confidence_keys: Sequence[str] = ("object_conf_left", "object_conf_right"), *,
+                 bandwidth: float = 2.5, iterations: int = 20, reference_mass: float | None = None,
+                 opening_radius: int = 1, channels_last: bool = True):
+        if isinstance(autoencoder, (str, Path)):
+            autoencoder = load_autoencoder(autoencoder)
+        if reference_mass is None:
+            calibrated = float(autoencoder.object_free_peak_mass)
+            reference_mass = calibrated if math.isfinite(calibrated) else UNCALIBRATED_REFERENCE_MASS
+        super().__init__([(k,) for k in in_keys], position_keys, confidence_keys, bandwidth=bandwidth,
+                         iterations=iterations, reference_mass=reference_mass, opening_radius=opening_radius,
+                         channels_last=channels_last)
+        self.autoencoder = autoencoder.eval().requires_grad_(False)
+
+    @torch.no_grad()
+    def peak_masses(self, images: torch.Tensor) -> torch.Tensor:
+        """Peak error mass of each image (..., H, W, 3), exactly as this detector measures it."""
+        errors = opening(self.autoencoder.reconstruction_error(images, channels_last=self.channels_last),
+                         self.opening_radius)
+        return locate_peak(errors, self.bandwidth, self.iterations, self.reference_mass).mass.flatten()
+
+    @classmethod
+    def calibrate(cls, autoencoder: ConvAutoencoder, object_free_images: torch.Tensor,
+                  quantile: float = 0.99, **detector_kwargs) -> torch.Tensor:
+        """Store in ``autoencoder`` the ``quantile`` of its peak mass on object-free images.
+
+        Detectors built on it afterwards with ``reference_mass=None`` put confidence 0.5 there.
+        Returns the peak mass of every image.
+        """
+        detector = cls(autoencoder, in_keys=("pixels",), position_keys=("px",), confidence_keys=("conf",),
+                       reference_mass=UNCALIBRATED_REFERENCE_MASS, **detector_kwargs)
+        masses = torch.cat([detector.peak_masses(chunk) for chunk in object_free_images.split(256)])
+        autoencoder.object_free_peak_mass.fill_(float(masses.quantile(quantile)))
+        return masses
+
+    def _check_image_size(self, h: int, w: int) -> None:
+        s = self.autoencoder.image_size
+        if (h, w) != (s, s):
+            raise ValueError(f"AnomalyDetector: the autoencoder was trained on {s}x{s} images but the "
+                             f"images are {h}x{w} (H x W)")
+
+    @torch.no_grad()
+    def error_maps(self, tensordict: TensorDictBase) -> torch.Tensor:
+        imgs = torch.stack([tensordict.get(cam[0]) for cam in self.camera_inputs], -4)
+        self._check_image_size(*self._image_hw(imgs.shape))
+        dev = next(self.autoencoder.parameters()).device
+        # stack cameras so that one autoencoder call serves both
+        return self.autoencoder.reconstruction_error(imgs.to(dev), channels_last=self.channels_last)
+
+
+class DifferenceDetector(_PeakDetector):
+    """Hand position per camera from |I_before - I_after| around the finger move (paper §III-D).
+
+    Args:
+        before_keys / after_keys: uint8 (*, H, W, 3) images before / after the finger move.
+        position_keys / confidence_keys: outputs, float32 (2,) / (1,).
+        bandwidth: Gaussian kernel std in pixels (our choice, for 64x64: about the hand's size in
+            the image, so the separate finger blobs merge into one hand estimate instead of the mode
+            sitting on one finger; scale it with the image size).
+        iterations: as for :class:`AnomalyDetector`.
+        reference_mass: concentrated difference at which the confidence is 0.5 (our choice: 1, one
+            pixel fully changed; the renders are deterministic, so nothing but the fingers changes
+            and a visible finger move measures >= 3.5 at 64x64).
+        opening_radius: as for :class:`AnomalyDetector`, default 0: fingers are only 1-2 px wide.
+    """
+
+    def __init__(self, before_keys: Sequence[str] = ("pixels_left", "pixels_right"),
+                 after_keys: Sequence[str] = ("pixels_left_after", "pixels_right_after"),
+                 position_keys: Sequence[str] = ("hand_px_left", "hand_px_right"),
+                 confidence_keys: Sequence[str] = ("hand_conf_left", "hand_conf_right"), *,
+                 bandwidth: float = 6.0, iterations: int = 20, reference_mass: float = 1.0,
+                 opening_radius: int = 0, channels_last: bool = True):
+        if len(before_keys) != len(after_keys):
+            raise ValueError(f"one 'after' key per 'before' key: {before_keys} vs {after_keys}")
+        super().__init__(list(zip(before_keys, after_keys, strict=True)), position_keys, confidence_keys,
+                         bandwidth=bandwidth, iterations=iterations, reference_mass=reference_mass,
+                         opening_radius=opening_radius, channels_last=channels_last)
+
+    @torch.no_grad()
+    def error_maps(self, tensordict: TensorDictBase) -> torch.Tensor:
+        maps = []
+        for before, after in self.camera_inputs:
+            a = to_float_image(tensordict.get(before), self.channels_last)
+            b = to_float_image(tensordict.get(after), self.channels_last)
+            maps.append((a - b).abs().sum(-3))
+        return torch.stack(maps, -3)

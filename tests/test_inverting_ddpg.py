@@ -1,0 +1,213 @@
+"""InvertingGradientDDPGLoss: the gradient at the actor output is the inverted one (Hausknecht & Stone)."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Bounded, Unbounded
+from torchrl.modules import Actor, ValueOperator
+from torchrl.objectives import DDPGLoss, SoftUpdate
+
+from stagewise_trl.models import make_touch_actor, make_touch_critic
+from stagewise_trl.objectives import FastSoftUpdate, InvertingGradientDDPGLoss
+
+LOW = torch.tensor([-0.5, -1.0, -1.0, -0.1, -1.0, -1.0, -1.0])
+HIGH = torch.tensor([2.0, 1.0, 1.0, 0.1, 1.0, 1.0, 1.0])
+SPEC = Bounded(low=LOW, high=HIGH, shape=(7,))
+B = 32
+
+
+def _batch(seed=0):
+    g = torch.Generator().manual_seed(seed)
+
+    def r(*s):
+        return torch.randn(*s, generator=g)
+
+    return TensorDict({"q_camera": r(B, 3), "q_robot": r(B, 7), "action": r(B, 7) * 0.5,
+                       "next": {"q_camera": r(B, 3), "q_robot": r(B, 7), "reward": r(B, 1),
+                                "done": r(B, 1) > 0.5, "terminated": r(B, 1) > 0.8}}, [B])
+
+
+class OffsetNet(nn.Module):
+    """Linear policy with a big bias so that some actions leave the bounds."""
+
+    def __init__(self, bias):
+        super().__init__()
+        self.lin = nn.Linear(10, 7)
+        nn.init.normal_(self.lin.weight, std=0.05)
+        with torch.no_grad():
+            self.lin.bias.copy_(bias)
+
+    def forward(self, qc, qr):
+        return self.lin(torch.cat([qc, qr], -1))
+
+
+def _expected_inverted(critic_net, obs_c, obs_r, action):
+    """dL/da by hand: L = -mean Q, g = dQ/da, factor from the bound g points at."""
+    a = action.detach().clone().requires_grad_(True)
+    q = critic_net(obs_c, obs_r, a).sum()
+    (g,) = torch.autograd.grad(q, a)
+    width = HIGH - LOW
+    factor = torch.where(g > 0, (HIGH - a.detach()) / width, (a.detach() - LOW) / width)
+    return -(g * factor) / a.shape[0], -g / a.shape[0]
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_actor_output_gradient_is_inverted(fast):
+    torch.manual_seed(0)
+    # dims 0 and 3 start outside their bounds (above high / below low)
+    actor = Actor(OffsetNet(torch.tensor([2.6, 0.0, 0.0, -0.7, 0.0, 0.0, 0.0])),
+                  in_keys=["q_camera", "q_robot"], spec=SPEC)
+    critic = make_touch_critic(SPEC)
+    loss = InvertingGradientDDPGLoss(actor, critic, fast=fast)
+    td = _batch()
+    captured = {}
+    lin = actor.module.lin
+
+    def hook(_module, _inp, out):
+        if out.requires_grad:  # the target-network pass runs without grad
+            out.register_hook(lambda g: captured.setdefault("grad", g.clone()))
+
+    handle = lin.register_forward_hook(hook)
+    out = loss(td)
+    handle.remove()
+    captured.clear()
+    handle = lin.register_forward_hook(hook)
+    loss_actor = loss(td)["loss_actor"]
+    handle.remove()
+    loss_actor.backward()
+    with torch.no_grad():
+        action = actor.module(td["q_camera"], td["q_robot"])
+    assert (action[:, 0] > HIGH[0]).all() and (action[:, 3] < LOW[3]).all()
+    expected, raw = _expected_inverted(critic.module, td["q_camera"], td["q_robot"], action)
+    assert torch.allclose(captured["grad"], expected, atol=1e-9, rtol=1e-5)
+    assert not torch.allclose(captured["grad"], raw)  # inversion actually changed it
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in critic.parameters())  # critic untouched
+    assert torch.isfinite(out["loss_value"])
+
+
+class LinearQ(nn.Module):
+    """Q = sum(w * a): dQ/da = w everywhere, so the sign of the push is known."""
+
+    def __init__(self, w):
+        super().__init__()
+        self.register_buffer("w", w)
+        self.dummy = nn.Linear(1, 1)  # a parameter, so DDPGLoss has something to target
+
+    def forward(self, qc, qr, a):
+        return (a * self.w).sum(-1, keepdim=True) + 0 * self.dummy(qc[..., :1])
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_out_of_bound_actions_are_pushed_back_in(fast):
+    torch.manual_seed(1)
+    # Q increases with a on every dim; dims 0 starts above high, dim 3 below low, others inside.
+    w = torch.ones(7)
+    actor = Actor(OffsetNet(torch.tensor([2.6, 0.0, 0.9, -0.4, 0.0, 0.0, 0.0])),
+                  in_keys=["q_camera", "q_robot"], spec=SPEC)
+    critic = ValueOperator(LinearQ(w), in_keys=["q_camera", "q_robot", "action"])
+    loss = InvertingGradientDDPGLoss(actor, critic, fast=fast)
+    opt = torch.optim.SGD(actor.parameters(), lr=0.05)
+    td = _batch(3)
+
+    def mean_action():
+        with torch.no_grad():
+            return actor.module(td["q_camera"], td["q_robot"]).mean(0)
+
+    start = mean_action()
+    for _ in range(400):
+        opt.zero_grad()
+        loss(td)["loss_actor"].backward()
+        opt.step()
+    end = mean_action()
+    assert end[0] < start[0] and end[0] <= HIGH[0] + 0.05  # above high although Q wants more: pushed down
+    assert end[3] > start[3]  # below low, Q wants more: moves up (the ordinary direction)
+    assert end[2] > start[2] and end[2] <= HIGH[2] + 0.05  # inside: rises to the bound, not past it
+    # a plain DDPGLoss (no inversion) would drive dim 0 further up
+    actor2 = Actor(OffsetNet(torch.tensor([2.6, 0.0, 0.9, -0.4, 0.0, 0.0, 0.0])),
+                   in_keys=["q_camera", "q_robot"], spec=SPEC)
+    plain = DDPGLoss(actor2, ValueOperator(LinearQ(w), in_keys=["q_camera", "q_robot", "action"]))
+    before = actor2.module(td["q_camera"], td["q_robot"]).mean(0)[0].item()
+    plain(td)["loss_actor"].backward()
+    torch.optim.SGD(actor2.parameters(), lr=0.05).step()
+    assert actor2.module(td["q_camera"], td["q_robot"]).mean(0)[0].item() > before
+
+
+def test_fast_path_matches_torchrl_path():
+    torch.manual_seed(2)
+    actor, critic = make_touch_actor(SPEC), make_touch_critic(SPEC)
+    loss = InvertingGradientDDPGLoss(actor, critic)
+    SoftUpdate(loss, tau=0.1)
+    for p in loss.target_value_network_params.values(True, True):
+        p.data.add_(0.01)  # targets differ from online nets
+    results = []
+    for fast in (True, False):
+        loss.fast = fast
+        loss.zero_grad(set_to_none=True)
+        td = _batch(5)
+        out = loss(td)
+        (out["loss_actor"] + out["loss_value"]).backward()
+        results.append((out.detach(), [p.grad.clone() for p in loss.parameters() if p.grad is not None], td))
+    (o1, g1, td1), (o2, g2, td2) = results
+    for key in ("loss_actor", "loss_value", "target_value", "pred_value", "td_error"):
+        assert torch.allclose(o1[key], o2[key], atol=1e-6), key
+    assert len(g1) == len(g2) > 0
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(g1, g2, strict=True))
+    assert torch.allclose(td1["td_error"], td2["td_error"])
+    # the lean path's target/detached copies share storage but never collect gradients
+    loss.fast = True
+    loss(_batch(6))["loss_actor"].backward()
+    for name in ("target_actor", "target_critic", "detached_critic"):
+        assert all(p.grad is None and not p.requires_grad for p in loss._lean[name].parameters()), name
+
+
+def test_fast_path_follows_loaded_state_and_soft_updates():
+    torch.manual_seed(3)
+    loss = InvertingGradientDDPGLoss(make_touch_actor(SPEC), make_touch_critic(SPEC))
+    updater = FastSoftUpdate(loss, tau=0.5)
+    td = _batch(7)
+    loss(td)  # builds the lean path
+    other = InvertingGradientDDPGLoss(make_touch_actor(SPEC), make_touch_critic(SPEC))
+    other.make_value_estimator(gamma=0.99)
+    loss.load_state_dict(other.state_dict())
+    for p in loss.value_network_params.values(True, True):
+        p.data.mul_(1.5)
+    updater.step()
+    fast = loss(td.clone())["target_value"]
+    loss.fast = False
+    slow = loss(td.clone())["target_value"]
+    assert torch.allclose(fast, slow, atol=1e-6)
+
+
+def test_fast_soft_update_equals_lerp():
+    torch.manual_seed(4)
+    loss = InvertingGradientDDPGLoss(make_touch_actor(SPEC), make_touch_critic(SPEC))
+    reference = InvertingGradientDDPGLoss(make_touch_actor(SPEC), make_touch_critic(SPEC))
+    reference.load_state_dict(loss.state_dict())
+    fast, slow = FastSoftUpdate(loss, tau=0.01), SoftUpdate(reference, tau=0.01)
+    for p, q in zip(loss.parameters(), reference.parameters(), strict=True):
+        p.data.add_(1.0)
+        q.data.add_(1.0)
+    for _ in range(3):
+        fast.step()
+        slow.step()
+    sd1, sd2 = loss.state_dict(), reference.state_dict()
+    assert sd1.keys() == sd2.keys()
+    assert all(torch.allclose(sd1[k], sd2[k]) for k in sd1)
+    assert not torch.allclose(sd1["target_value_network_params.module.net.0.weight"],
+                              sd1["value_network_params.module.net.0.weight"])
+
+
+def test_bounds_come_from_the_spec_and_must_exist():
+    actor, critic = make_touch_actor(SPEC), make_touch_critic(SPEC)
+    loss = InvertingGradientDDPGLoss(actor, critic)
+    assert torch.equal(loss.action_low, LOW) and torch.equal(loss.action_high, HIGH)
+    unbounded = Actor(OffsetNet(torch.zeros(7)), in_keys=["q_camera", "q_robot"], spec=Unbounded(shape=(7,)))
+    with pytest.raises(ValueError, match="bounds"):
+        InvertingGradientDDPGLoss(unbounded, make_touch_critic(SPEC))
+    explicit = InvertingGradientDDPGLoss(unbounded, make_touch_critic(SPEC), low=-torch.ones(7), high=torch.ones(7))
+    assert torch.equal(explicit.action_high, torch.ones(7))
+    plain = TensorDictModule(OffsetNet(torch.zeros(7)), in_keys=["q_camera", "q_robot"], out_keys=["action"])
+    via_spec = InvertingGradientDDPGLoss(plain, make_touch_critic(SPEC), action_spec=SPEC)
+    assert torch.equal(via_spec.action_low, LOW)

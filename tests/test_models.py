@@ -1,0 +1,130 @@
+"""Network sizes, key wiring and the fixation actor's shared (detached) encoder."""
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+
+from stagewise_trl.models import (
+    HandEyeMLP,
+    make_fixation_actor_critic,
+    make_touch_actor,
+    make_touch_critic,
+)
+from stagewise_trl.objectives import InvertingGradientDDPGLoss
+from stagewise_trl.trainer import DDPGUpdate
+
+
+def _linear_sizes(module):
+    return [(m.in_features, m.out_features) for m in module.modules() if isinstance(m, torch.nn.Linear)]
+
+
+def test_touch_networks_have_paper_sizes_and_linear_output():
+    spec = Bounded(low=-0.09, high=0.09, shape=(7,))
+    actor, critic = make_touch_actor(spec), make_touch_critic(spec)
+    assert _linear_sizes(actor) == [(10, 200), (200, 150), (150, 7)]
+    assert _linear_sizes(critic) == [(17, 250), (250, 200), (200, 1)]
+    assert not isinstance(list(actor.module.net)[-1], (torch.nn.Tanh, torch.nn.ReLU))
+    td = TensorDict({"q_camera": torch.randn(5, 3), "q_robot": torch.randn(5, 7)}, [5])
+    actor(td)
+    critic(td)
+    assert td["action"].shape == (5, 7) and td["state_action_value"].shape == (5, 1)
+    assert _linear_sizes(HandEyeMLP()) == [(7, 10), (10, 5), (5, 3)]
+    assert HandEyeMLP()(torch.randn(4, 7)).shape == (4, 3)
+
+
+def _pixel_batch(b, size=32):
+    return TensorDict({"pixels_left": torch.randint(0, 256, (b, size, size, 3), dtype=torch.uint8),
+                       "pixels_right": torch.randint(0, 256, (b, size, size, 3), dtype=torch.uint8),
+                       "q_camera": torch.randn(b, 3), "action": torch.rand(b, 3) * 0.1 - 0.05}, [b])
+
+
+def test_fixation_actor_reads_critic_encoder_without_gradient():
+    spec = Bounded(low=-0.05, high=0.05, shape=(3,))
+    actor, critic = make_fixation_actor_critic(spec, image_size=(32, 32))
+    assert actor.module.encoder is critic.module.encoder
+    td = _pixel_batch(4)
+    critic(td.clone())
+    out = actor(td.clone())
+    assert out["action"].shape == (4, 3)
+    out["action"].sum().backward()
+    assert all(p.grad is None for p in critic.module.encoder.parameters())
+    assert all(p.grad is not None for p in actor.module.pi.parameters())
+    # leading batch dims are kept ([T, B] from a collector)
+    td2 = _pixel_batch(6).reshape(2, 3)
+    assert actor(td2)["action"].shape == (2, 3, 3)
+
+
+def test_fixation_networks_train_in_the_loss_with_shared_params_once():
+    torch.manual_seed(0)
+    spec = Bounded(low=-0.05, high=0.05, shape=(3,))
+    actor, critic = make_fixation_actor_critic(spec, image_size=(32, 32))
+    loss = InvertingGradientDDPGLoss(actor, critic)
+    loss.make_value_estimator(gamma=0.99)
+    update = DDPGUpdate(loss, actor_lr=1e-3, critic_lr=1e-3, tau=0.01)
+    ids = [id(p) for g in update.optimizer.param_groups for p in g["params"]]
+    assert len(ids) == len(set(ids))  # the shared encoder appears once (critic group)
+    td = _pixel_batch(8)
+    td["next"] = _pixel_batch(8).exclude("action")
+    td["next", "reward"] = torch.randn(8, 1)
+    td["next", "done"] = torch.zeros(8, 1, dtype=torch.bool)
+    td["next", "terminated"] = torch.zeros(8, 1, dtype=torch.bool)
+    enc_before = critic.module.encoder.convs[0].weight.detach().clone()
+    pi_before = actor.module.pi[0].weight.detach().clone()
+    fast = update(td.clone())
+    loss.fast = False
+    slow = loss(td.clone())
+    assert torch.isfinite(fast["loss_value"]) and torch.isfinite(slow["loss_value"])
+    assert not torch.equal(enc_before, critic.module.encoder.convs[0].weight)
+    assert not torch.equal(pi_before, actor.module.pi[0].weight)
+
+
+def _fixation_transition_batch(b=8):
+    td = _pixel_batch(b)
+    td["next"] = _pixel_batch(b).exclude("action")
+    td["next", "reward"] = torch.randn(b, 1)
+    td["next", "done"] = torch.zeros(b, 1, dtype=torch.bool)
+    td["next", "terminated"] = torch.zeros(b, 1, dtype=torch.bool)
+    return td
+
+
+def test_encoder_reuse_inside_the_loss_gives_the_same_losses_and_gradients():
+    torch.manual_seed(1)
+    spec = Bounded(low=-0.05, high=0.05, shape=(3,))
+    actor, critic = make_fixation_actor_critic(spec, image_size=(32, 32))
+    loss = InvertingGradientDDPGLoss(actor, critic)
+    loss.make_value_estimator(gamma=0.99)
+    for params in (loss.target_actor_network_params, loss.target_value_network_params):
+        for p in params.values(True, True):
+            p.data.add_(0.01)  # targets differ from the online nets (both copies of the shared encoder alike)
+    td = _fixation_transition_batch()
+    calls = {"n": 0}
+    online_convs = critic.module.encoder.convs
+
+    def count(_module, _inputs, _output):  # the loss's copies (targets, detached critic) carry it too
+        calls["n"] += 1
+
+    online_convs.register_forward_hook(count)
+    results = {}
+    for name, run in (("cached", lambda t: loss(t)), ("uncached", lambda t: loss._forward(t))):
+        loss.zero_grad(set_to_none=True)
+        calls["n"] = 0
+        out = run(td.clone())
+        (out["loss_actor"] + out["loss_value"]).backward()
+        results[name] = (out.detach(), {n: p.grad.clone() for n, p in loss.named_parameters() if p.grad is not None},
+                         calls["n"])
+    loss.fast = False
+    loss.zero_grad(set_to_none=True)
+    out = loss(td.clone())
+    (out["loss_actor"] + out["loss_value"]).backward()
+    results["torchrl"] = (out.detach(), {n: p.grad.clone() for n, p in loss.named_parameters() if p.grad is not None},
+                          None)
+    ref_out, ref_grads, _ = results["uncached"]
+    for name in ("cached", "torchrl"):
+        out, grads, _ = results[name]
+        for key in ("loss_actor", "loss_value", "target_value"):
+            assert torch.allclose(out[key], ref_out[key], atol=1e-6), (name, key)
+        assert grads.keys() == ref_grads.keys()
+        assert all(torch.allclose(grads[k], ref_grads[k], atol=1e-6) for k in grads), name
+    # conv passes: s for Q(s,a), pi(s), Q(s,pi(s)) and s' for pi'(s'), Q'(s',.) = 5 without reuse;
+    # with it, once on s and once on s' (target actor and critic share the target encoder copy)
+    assert results["uncached"][2] == 5 and results["cached"][2] == 2

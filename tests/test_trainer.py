@@ -1,0 +1,189 @@
+"""OffPolicyTrainer: learning, evaluation/best policy, logging, resume after SIGKILL, bad input."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.transforms import Transform
+from toy_env import PointReachEnv, make_toy_models
+
+from stagewise_trl.artifacts import ArtifactError, load_artifact
+from stagewise_trl.config import ConfigError
+from stagewise_trl.trainer import DDPGUpdate, NonFiniteError, OffPolicyTrainer, TrainerConfig, load_policy
+
+torch.set_num_threads(1)  # two threads spin-wait when other jobs share the 2 cores
+HERE = Path(__file__).parent
+ROOT = HERE.parent
+
+
+def _config(tmp_path, **kw):
+    base = dict(total_frames=1000, frames_per_batch=100, init_random_frames=200, eval_every_frames=500,
+                eval_episodes=5, eval_max_steps=30, success_key="success", noise_sigma=(0.03,),
+                checkpoint_every_frames=500, log_every_frames=100, out_dir=str(tmp_path / "run"),
+                wandb_mode="disabled", tau=0.005, actor_lr=1e-3, critic_lr=1e-3, progress=False)
+    base.update(kw)
+    return TrainerConfig(**base)
+
+
+def _random_success(episodes=200, seed=0):
+    env = PointReachEnv()
+    env.set_seed(seed)
+    hits = 0
+    for _ in range(episodes):
+        roll = env.rollout(30, break_when_any_done=True)  # no policy: uniform random actions
+        hits += bool(roll["next", "success"].any())
+    return hits / episodes
+
+
+def test_training_reaches_success_a_random_policy_does_not(tmp_path):
+    torch.manual_seed(0)
+    actor, critic = make_toy_models()
+    cfg = _config(tmp_path, total_frames=3000, eval_every_frames=500, eval_episodes=20)
+    trainer = OffPolicyTrainer(cfg, lambda: PointReachEnv(), actor, critic)
+    untrained = trainer.evaluate(episodes=20, seed=123)["success_rate"]
+    summary = trainer.train()
+    random_rate = _random_success()
+    best = summary["best_success_rate"]
+    print(f"random={random_rate:.3f} untrained={untrained:.2f} best={best:.2f} history={summary['eval_history']}")
+    assert random_rate < 0.15 and untrained < 0.2
+    assert best >= 0.8
+    assert summary["frames"] == 3000 and summary["updates"] == 3000 - 200 + 100
+    # the best policy is its own artifact and reproduces its score
+    payload = load_policy(tmp_path / "run" / "best_policy.pt", actor)
+    assert payload["success_rate"] == best
+    # CSV logs exist for the documented metrics
+    scalars = tmp_path / "run" / "logs" / "ddpg" / "scalars"
+    for name in ("eval/success_rate", "eval/best_success_rate", "eval/drop_from_best", "train/loss_value",
+                 "time/frames_per_s", "train/episode_success_rate"):
+        assert (scalars / f"{name}.csv").is_file(), name
+
+
+def test_collapse_is_logged_and_warned(tmp_path):
+    actor, critic = make_toy_models()
+    trainer = OffPolicyTrainer(_config(tmp_path), lambda: PointReachEnv(), actor, critic)
+    trainer.best_success = 1.0  # as if an earlier evaluation had been perfect
+    with pytest.warns(RuntimeWarning, match="collapsed"):
+        metrics = trainer._run_eval()  # the untrained actor barely moves: ~0 success
+    assert metrics["eval/drop_from_best"] >= 0.5 and metrics["eval/best_success_rate"] == 1.0
+
+
+def test_callbacks_replay_transform_and_wandb_offline(tmp_path):
+    seen = []
+
+    class ZeroReward(Transform):
+        def forward(self, td: TensorDictBase) -> TensorDictBase:
+            td["next", "reward"] = torch.zeros_like(td["next", "reward"])
+            return td
+
+    def on_batch(data):
+        seen.append(data.batch_size.numel())
+        return {"custom_metric": 1.5}
+
+    actor, critic = make_toy_models()
+    cfg = _config(tmp_path, total_frames=400, eval_every_frames=400, wandb_mode="offline")
+    trainer = OffPolicyTrainer(cfg, lambda: PointReachEnv(), actor, critic, on_batch=[on_batch],
+                               replay_transform=ZeroReward())
+    trainer.train()
+    assert seen == [100] * 4
+    assert torch.all(trainer.replay.sample(32)["next", "reward"] == 0)
+    assert (tmp_path / "run" / "logs" / "ddpg" / "scalars" / "train" / "custom_metric.csv").is_file()
+    assert list((tmp_path / "run" / "wandb").glob("offline-run-*"))
+
+
+def _checkpoint_frames(path):
+    try:
+        return load_artifact(path, kind="checkpoint")["payload"]["frames"]
+    except ArtifactError:
+        return None
+
+
+def test_resume_after_sigkill_ends_with_same_total_frames(tmp_path):
+    out = tmp_path / "run"
+    args = ["--total_frames", "3000", "--frames_per_batch", "100", "--init_random_frames", "200",
+            "--checkpoint_every_frames", "500", "--eval_every_frames", "1000", "--eval_episodes", "2",
+            "--eval_max_steps", "30", "--success_key", "success", "--noise_sigma", "0.03",
+            "--wandb_mode", "disabled", "--progress", "false", "--out_dir", str(out)]
+    cmd = [sys.executable, str(HERE / "resume_run.py"), *args]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    ckpt = out / "checkpoint.pt"
+    deadline = time.time() + 120
+    killed_at = None
+    while time.time() < deadline and proc.poll() is None:
+        frames = _checkpoint_frames(ckpt) if ckpt.exists() else None
+        if frames is not None and frames >= 1000:
+            proc.send_signal(signal.SIGKILL)
+            killed_at = frames
+            break
+        time.sleep(0.2)
+    proc.wait(timeout=30)
+    assert killed_at is not None and proc.returncode == -signal.SIGKILL, proc.stdout.read().decode()[-2000:]
+    assert not (out / "summary.json").exists()
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    line = [ln for ln in done.stdout.splitlines() if ln.startswith("DONE")][-1]
+    frames, updates, resumed_from = line.split()[1:]
+    assert int(frames) == 3000
+    assert int(resumed_from) >= killed_at and int(resumed_from) < 3000
+    assert int(updates) == 3000 - 200 + 100  # no update lost or repeated across the restart
+    assert _checkpoint_frames(ckpt) == 3000
+
+
+def test_nan_in_sampled_batch_stops_with_clear_error_and_keeps_checkpoint(tmp_path):
+    actor, critic = make_toy_models()
+    cfg = _config(tmp_path, total_frames=1000, checkpoint_every_frames=100, init_random_frames=200)
+    trainer = OffPolicyTrainer(cfg, lambda: PointReachEnv(nan_reward_after=300), actor, critic)
+    with pytest.raises(NonFiniteError, match=r"sampled batch at update \d+ \(frame 400\).*'next', 'reward'"):
+        trainer.train()
+    saved = load_artifact(tmp_path / "run" / "checkpoint.pt", kind="checkpoint")["payload"]
+    assert saved["frames"] == 300
+    assert all(torch.isfinite(v).all() for v in saved["update"]["loss"].values() if v.is_floating_point())
+
+
+def test_nan_loss_stops_before_the_optimizer_step(tmp_path):
+    actor, critic = make_toy_models()
+    trainer = OffPolicyTrainer(_config(tmp_path), lambda: PointReachEnv(), actor, critic)
+    env = PointReachEnv()
+    batch = env.rollout(40, break_when_any_done=False)
+    with torch.no_grad():
+        critic.module.net[0].weight[0, 0] = float("nan")
+    before = actor.module.net[0].weight.detach().clone()
+    with pytest.raises(NonFiniteError, match="non-finite loss"):
+        trainer.update(batch, frame=7)
+    assert torch.equal(before, actor.module.net[0].weight)
+    assert isinstance(trainer.update, DDPGUpdate)
+
+
+def test_checkpoint_from_another_configuration_is_refused(tmp_path):
+    actor, critic = make_toy_models()
+    OffPolicyTrainer(_config(tmp_path, total_frames=200, init_random_frames=100, checkpoint_every_frames=100,
+                             eval_every_frames=100, eval_episodes=1),
+                     lambda: PointReachEnv(), actor, critic).train()
+    actor, critic = make_toy_models()
+    other = OffPolicyTrainer(_config(tmp_path, total_frames=200, init_random_frames=100, checkpoint_every_frames=100,
+                                     eval_every_frames=100, eval_episodes=1, batch_size=64),
+                             lambda: PointReachEnv(), actor, critic)
+    with pytest.raises(ArtifactError, match=r"another configuration.*trainer.batch_size: saved=32 current=64"):
+        other.train()
+    # cosmetic fields (progress bar, wandb mode) may change on resume
+    actor, critic = make_toy_models()
+    same = OffPolicyTrainer(_config(tmp_path, total_frames=200, init_random_frames=100, checkpoint_every_frames=100,
+                                    eval_every_frames=100, eval_episodes=1, progress=True),
+                            lambda: PointReachEnv(), actor, critic)
+    assert same.train()["resumed_from"] == 200
+
+
+def test_config_errors_fail_at_start(tmp_path):
+    with pytest.raises(ConfigError, match="multiple of frames_per_batch"):
+        _config(tmp_path, total_frames=1050)
+    with pytest.raises(ConfigError, match="wandb_mode"):
+        _config(tmp_path, wandb_mode="cloud")
+    actor, critic = make_toy_models()
+    with pytest.raises(ConfigError, match="noise_sigma has 3 values"):
+        OffPolicyTrainer(_config(tmp_path, noise_sigma=(0.1, 0.1, 0.1)), lambda: PointReachEnv(), actor, critic)
