@@ -10,7 +10,7 @@ Stages (paper §III, DESIGN.md §1):
   3  touch policy with r_cam (DDPG + inverting gradients)       not implemented yet
 
 What runs today: stage 0, then a check of what stage 1 will need — the autoencoder-anomaly
-detector finding the ball on the touch scene, measured against the privileged projection.
+detector locating objects on fresh stage-1 scenes, scored against the privileged projection.
 The stages that do not exist yet are listed at the end; nothing is faked. Each stage's
 artifact is written atomically under ``out_dir``; a rerun with the same settings reuses it.
 """
@@ -55,10 +55,10 @@ class TouchPipelineConfig:
     protocol: str = param("P1", "touch protocol: P1 (one initial pose) | P2 (uniform initial joints) (paper)")
     image_size: int = param(64, "camera image size (our choice)")
     seed: int = param(0, "seed of every stage")
-    ae_num_images: int = param(3000, "stage 0: object-free renders (our choice; small for a laptop CPU, "
+    ae_num_images: int = param(2400, "stage 0: object-free renders (our choice; small for a laptop CPU, "
                                      "the full run uses 12000)")
-    ae_epochs: int = param(15, "stage 0: training epochs (our choice; the full run uses 50)")
-    check_scenes: int = param(20, "ball-detection check: touch scenes around the default gaze (our choice)")
+    ae_epochs: int = param(40, "stage 0: training epochs (our choice; the full run uses 50)")
+    check_scenes: int = param(40, "detection check: fresh object-fixation scenes (our choice)")
     threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)")
 
     def __post_init__(self):
@@ -80,25 +80,25 @@ def stage0_autoencoder(cfg: TouchPipelineConfig, out: Path) -> Path:
 
 
 @torch.no_grad()
-def check_ball_detection(cfg: TouchPipelineConfig, autoencoder_path: Path) -> dict:
-    """Pixel error of the anomaly detector on the touch scene's ball, gazes around the default."""
+def check_object_detection(cfg: TouchPipelineConfig, autoencoder_path: Path) -> dict:
+    """Pixel error of the anomaly detector on fresh stage-1 scenes (objects in view only).
+
+    The privileged projection scores the detector here; nothing of it reaches the detector.
+    """
     detector = AnomalyDetector(load_autoencoder(autoencoder_path, image_size=cfg.image_size))
-    env = make_env("touch", seed=cfg.seed, render=True, image_size=cfg.image_size)
-    task = env.dm_envs[0].task
-    rng = np.random.default_rng(cfg.seed)
-    errors = []
-    base_pose = np.asarray(task.camera_pose)
-    for _ in range(cfg.check_scenes):
-        task.camera_pose = base_pose + np.deg2rad(rng.uniform(-10, 10, size=3))
+    env = make_env("object_fixation", num_envs=4, seed=cfg.seed + 10_000, image_size=cfg.image_size)
+    errors, unsure = [], 0
+    for _ in range(max(1, cfg.check_scenes // 4)):
         td = detector(env.reset())
         for camera in scene.CAMERAS:
-            found = td[f"object_px_{camera}"].numpy()
-            truth = td["privileged", f"object_px_{camera}"].numpy()
-            errors.append(float(np.linalg.norm(found - truth)))
+            visible = td["privileged", f"object_visible_{camera}"].squeeze(-1)
+            error = (td[f"object_px_{camera}"] - td["privileged", f"object_px_{camera}"]).norm(dim=-1)
+            errors.append(error[visible])
+            unsure += int((td[f"object_conf_{camera}"].squeeze(-1)[visible] < 0.5).sum())
     env.close()
-    errors = np.asarray(errors)
-    return {"ball_px_error_median": float(np.median(errors)), "ball_px_error_p90": float(np.percentile(errors, 90)),
-            "images": int(errors.size)}
+    errors = torch.cat(errors).numpy()
+    return {"object_px_error_median": float(np.median(errors)), "object_px_error_p90": float(np.percentile(errors, 90)),
+            "visible_views": int(errors.size), "unsure_share": unsure / max(int(errors.size), 1)}
 
 
 def main(cfg: TouchPipelineConfig) -> dict:
@@ -107,10 +107,10 @@ def main(cfg: TouchPipelineConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     print(f"[stage 0] autoencoder of the object-free scene -> {out}")
     ae_path = stage0_autoencoder(cfg, out)
-    print("[check] anomaly detection of the ball on the touch scene (privileged truth for scoring only)")
-    detection = check_ball_detection(cfg, ae_path)
+    print("[check] anomaly detection on fresh stage-1 scenes (privileged truth for scoring only)")
+    detection = check_object_detection(cfg, ae_path)
     print("        " + ", ".join(f"{k}={v:.3g}" for k, v in detection.items()))
-    summary = {"config": to_dict(cfg), "stage0_artifact": str(ae_path), "ball_detection": detection,
+    summary = {"config": to_dict(cfg), "stage0_artifact": str(ae_path), "object_detection": detection,
                "missing": list(MISSING_STAGES)}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     print(f"\nNot implemented yet (no result is reported for them; requested reward {cfg.reward}, "
