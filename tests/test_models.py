@@ -54,28 +54,13 @@ def test_fixation_actor_reads_critic_encoder_without_gradient():
     assert actor(td2)["action"].shape == (2, 3, 3)
 
 
-def test_fixation_networks_train_in_the_loss_with_shared_params_once():
-    torch.manual_seed(0)
+def _fixation_loss(seed):
+    torch.manual_seed(seed)
     spec = Bounded(low=-0.05, high=0.05, shape=(3,))
     actor, critic = make_fixation_actor_critic(spec, image_size=(32, 32))
     loss = InvertingGradientDDPGLoss(actor, critic)
     loss.make_value_estimator(gamma=0.99)
-    update = DDPGUpdate(loss, actor_lr=1e-3, critic_lr=1e-3, tau=0.01)
-    ids = [id(p) for g in update.optimizer.param_groups for p in g["params"]]
-    assert len(ids) == len(set(ids))  # the shared encoder appears once (critic group)
-    td = _pixel_batch(8)
-    td["next"] = _pixel_batch(8).exclude("action")
-    td["next", "reward"] = torch.randn(8, 1)
-    td["next", "done"] = torch.zeros(8, 1, dtype=torch.bool)
-    td["next", "terminated"] = torch.zeros(8, 1, dtype=torch.bool)
-    enc_before = critic.module.encoder.convs[0].weight.detach().clone()
-    pi_before = actor.module.pi[0].weight.detach().clone()
-    fast = update(td.clone())
-    loss.fast = False
-    slow = loss(td.clone())
-    assert torch.isfinite(fast["loss_value"]) and torch.isfinite(slow["loss_value"])
-    assert not torch.equal(enc_before, critic.module.encoder.convs[0].weight)
-    assert not torch.equal(pi_before, actor.module.pi[0].weight)
+    return actor, critic, loss
 
 
 def _fixation_transition_batch(b=8):
@@ -87,12 +72,24 @@ def _fixation_transition_batch(b=8):
     return td
 
 
+def test_fixation_networks_train_in_the_loss_with_shared_params_once():
+    actor, critic, loss = _fixation_loss(0)
+    update = DDPGUpdate(loss, actor_lr=1e-3, critic_lr=1e-3, tau=0.01)
+    ids = [id(p) for g in update.optimizer.param_groups for p in g["params"]]
+    assert len(ids) == len(set(ids))  # the shared encoder appears once (critic group)
+    td = _fixation_transition_batch()
+    enc_before = critic.module.encoder.convs[0].weight.detach().clone()
+    pi_before = actor.module.pi[0].weight.detach().clone()
+    fast = update(td.clone())
+    loss.fast = False
+    slow = loss(td.clone())
+    assert torch.isfinite(fast["loss_value"]) and torch.isfinite(slow["loss_value"])
+    assert not torch.equal(enc_before, critic.module.encoder.convs[0].weight)
+    assert not torch.equal(pi_before, actor.module.pi[0].weight)
+
+
 def test_encoder_reuse_inside_the_loss_gives_the_same_losses_and_gradients():
-    torch.manual_seed(1)
-    spec = Bounded(low=-0.05, high=0.05, shape=(3,))
-    actor, critic = make_fixation_actor_critic(spec, image_size=(32, 32))
-    loss = InvertingGradientDDPGLoss(actor, critic)
-    loss.make_value_estimator(gamma=0.99)
+    actor, critic, loss = _fixation_loss(1)
     for params in (loss.target_actor_network_params, loss.target_value_network_params):
         for p in params.values(True, True):
             p.data.add_(0.01)  # targets differ from the online nets (both copies of the shared encoder alike)
