@@ -1,7 +1,7 @@
 """The main job: the stage-wise pipeline of the paper, stage by stage.
 
     python recipes/touch.py                      # laptop-CPU defaults
-    python recipes/touch.py --out_dir runs/touch --ae_num_images 6000 --ae_epochs 40
+    python recipes/touch.py --out_dir runs/touch --ae_num_images 12000 --ae_epochs 50   # full stage 0
 
 Stages (paper §III, DESIGN.md §1):
   0  autoencoder of the object-free scene                      recipes/pretrain_autoencoder.py
