@@ -2,15 +2,14 @@
 
 Tasks are dm_control suite-style: a ``base.Task`` drives a ``mujoco.Physics``; all randomness
 comes from the task's ``random`` (``np.random.RandomState``), so ``env.set_seed`` reproduces
-episodes. Observations are declared once per task in ``OBSERVATIONS`` (name → spec), from which
-both ``observation_spec`` and the TorchRL specs are built.
+episodes. Observations are declared once per task in ``observations()`` (name → spec), from
+which both ``observation_spec`` and the TorchRL specs are built.
 """
 
 from __future__ import annotations
 
 import collections
 import math
-from typing import Any
 
 import mujoco
 import numpy as np
@@ -139,8 +138,6 @@ class SceneTask(base.Task):
         return out
 
     # -- spec -----------------------------------------------------------------------------------
-    OBSERVATIONS: dict[str, Any] = {}
-
     def observations(self) -> collections.OrderedDict:
         """The task's observation specs (also the TorchRL env's observation spec)."""
         raise NotImplementedError

@@ -12,6 +12,7 @@ import collections
 import colorsys
 
 import numpy as np
+from dm_env import specs
 
 from stagewise_trl.tasks import scene
 from stagewise_trl.tasks.common import SceneTask, flag, image, vector
@@ -35,8 +36,6 @@ class _FixationTask(SceneTask):
         self._arm_q = np.deg2rad(scene.HOME_DEG)
 
     def action_spec(self, physics):
-        from dm_env import specs
-
         return specs.BoundedArray((3,), np.float32, -self.action_bound, self.action_bound, name="delta_q_camera")
 
     def place_arm(self, physics, q_arm: np.ndarray, fingers: float = scene.FINGER_OPEN) -> None:

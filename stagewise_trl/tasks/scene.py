@@ -302,10 +302,8 @@ class SceneIndex:
                             for g in ("table_top", "table_leg")} - {-1}
         robot_bodies = {mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b)
                         for b in [link[0] for link in ARM_LINKS] + ["palm", *FINGERS]}
-        self.robot_geoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in robot_bodies])
-        self.is_robot_geom = np.zeros(model.ngeom, dtype=bool)
-        self.is_robot_geom[self.robot_geoms] = True
-        self.is_robot_list = self.is_robot_geom.tolist()
+        # Plain lists: the contact loop indexes them per contact, faster than numpy scalars.
+        self.is_robot_list = [bool(model.geom_bodyid[g] in robot_bodies) for g in range(model.ngeom)]
         self.is_table_list = [g in self.table_geoms for g in range(model.ngeom)]
         self.object_mocap = {}
         self.object_geom = {}
