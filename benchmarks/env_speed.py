@@ -3,7 +3,8 @@
     python benchmarks/env_speed.py [--quick]
 
 The raw baseline does the physics and rendering work a step needs and nothing else — no
-Python task logic, no TensorDicts: ``mj_step`` with the task's substeps (touch), or setting
+Python task logic, no TensorDicts: ``mj_step`` with the task's substeps on the same episodes
+(touch: 100-step episodes from the P1 pose, uniform actions over the bounds), or setting
 the head, kinematics and rendering both cameras with one reused renderer (fixation; twice
 around the finger move for hand fixation). Steps are robot-steps: an env call with
 ``num_envs`` robots counts ``num_envs`` steps. Baseline and env alternate in repeats, and the
@@ -40,9 +41,20 @@ def raw_steps_per_s(name: str, steps: int) -> float:
     mujoco.mj_forward(model, data)
     rng = np.random.default_rng(0)
     if name == "touch":
-        actions = rng.uniform(-0.08, 0.08, size=(steps, 7))
+        # Same workload as the env: episodes of episode_length steps from the P1 pose (ball reset too),
+        # uniform actions over the bounds, servo target = measured angle + action.
+        bound = task.action_bound
+        actions = rng.uniform(-bound, bound, size=(steps, 7))
+        ball = idx.ball_qpos
+        initial_ball = data.qpos[ball:ball + 7].copy()
         start = time.perf_counter()
-        for a in actions:
+        for i, a in enumerate(actions):
+            if i % task.episode_length == 0:
+                mujoco.mj_resetData(model, data)
+                data.qpos[idx.arm_qpos] = q_home
+                data.ctrl[idx.arm_act] = q_home
+                data.qpos[ball:ball + 7] = initial_ball
+                mujoco.mj_forward(model, data)
             data.ctrl[idx.arm_act] = data.qpos[idx.arm_qpos] + a
             mujoco.mj_step(model, data, task.n_sub_steps)
         return steps / (time.perf_counter() - start)
