@@ -31,6 +31,7 @@ from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
 from stagewise_trl.models.autoencoder import ConvAutoencoder, load_autoencoder, to_float_image
+from stagewise_trl.transforms._offline import write_root_and_next
 
 __all__ = ["Peak", "opening", "kde_density", "locate_peak", "AnomalyDetector", "DifferenceDetector"]
 
@@ -187,10 +188,6 @@ class _PeakDetector(Transform):
             tensordict.set(ck, peak.confidence[..., cam, :].float())
         return tensordict
 
-    def _has_inputs(self, tensordict: TensorDictBase) -> bool:
-        keys = tensordict.keys(include_nested=True)
-        return all(k in keys for k in self.in_keys)
-
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self._write(next_tensordict)
 
@@ -199,18 +196,7 @@ class _PeakDetector(Transform):
         return self._write(tensordict_reset)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        done_any = False
-        if self._has_inputs(tensordict):
-            self._write(tensordict)
-            done_any = True
-        nxt = tensordict.get("next", None)
-        if isinstance(nxt, TensorDictBase) and self._has_inputs(nxt):
-            self._write(nxt)
-            done_any = True
-        if not done_any:
-            raise KeyError(f"{type(self).__name__}: none of the tensordict's root or 'next' entries holds all "
-                           f"of {self.in_keys}")
-        return tensordict
+        return write_root_and_next(tensordict, self.in_keys, self._write, root=True, what=type(self).__name__)
 
     # -- specs --------------------------------------------------------------------------------
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:

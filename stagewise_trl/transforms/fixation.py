@@ -20,6 +20,8 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
+from stagewise_trl.transforms._offline import write_root_and_next
+
 __all__ = ["fixation_reward", "FixationReward"]
 
 
@@ -108,24 +110,11 @@ class FixationReward(Transform):
         # a reward is not part of a reset; an observation key must be, like every observation
         return tensordict_reset if self._is_reward else self._write(tensordict_reset)
 
-    def _has_inputs(self, tensordict: TensorDictBase) -> bool:
-        keys = tensordict.keys(include_nested=True)
-        return all(k in keys for k in self.in_keys)
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Relabel a batch: rewards go to ("next", out_key); an observation key also to the root."""
-        nxt = tensordict.get("next", None)
-        done_any = False
-        if isinstance(nxt, TensorDictBase) and self._has_inputs(nxt):
-            self._write(nxt)
-            done_any = True
-        if (not self._is_reward or nxt is None) and self._has_inputs(tensordict):
-            self._write(tensordict)
-            done_any = True
-        if not done_any:
-            raise KeyError(f"FixationReward: the tensordict holds {self.in_keys} neither at its root nor "
-                           f"under 'next' (run the detector first)")
-        return tensordict
+        root = not self._is_reward or tensordict.get("next", None) is None
+        return write_root_and_next(tensordict, self.in_keys, self._write, root=root,
+                                   what="FixationReward (run the detector first)")
 
     def _spec(self, like: Composite) -> Bounded:
         # fallback lies in [-1, 1], so each camera stays in [-1, 1] and the sum in [-2, 2]
