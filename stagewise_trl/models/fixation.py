@@ -24,6 +24,7 @@ import torch
 from torch import nn
 from torchrl.modules import Actor, ValueOperator
 
+from stagewise_trl.models.autoencoder import to_float_image
 from stagewise_trl.models.cache import cached
 from stagewise_trl.models.mlp import MLP, _small_last_layer
 
@@ -56,7 +57,7 @@ class StereoEncoder(nn.Module):
     def _encode(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         lead = left.shape[:-3]
         x = torch.cat([left, right], -1).reshape(-1, *left.shape[-3:-1], 6)
-        x = x.permute(0, 3, 1, 2).float().div_(255.0)  # uint8 HWC -> float CHW in [0, 1]
+        x = to_float_image(x)  # uint8 HWC -> float CHW in [0, 1]
         feat = self.head(self.convs(x).flatten(1))
         return feat.reshape(*lead, self.feature_dim)
 
