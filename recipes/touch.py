@@ -26,13 +26,13 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from stagewise_trl.artifacts import atomic_write_text
 from stagewise_trl.config import choice, param, parse_config, require, to_dict
+from stagewise_trl.evaluation import score_detector
 from stagewise_trl.models import load_autoencoder
-from stagewise_trl.tasks import PROTOCOLS, make_env, scene
+from stagewise_trl.tasks import PROTOCOLS, make_env
 from stagewise_trl.transforms import AnomalyDetector
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -87,18 +87,10 @@ def check_object_detection(cfg: TouchPipelineConfig, autoencoder_path: Path) -> 
     """
     detector = AnomalyDetector(load_autoencoder(autoencoder_path, image_size=cfg.image_size))
     env = make_env("object_fixation", num_envs=4, seed=cfg.seed + 10_000, image_size=cfg.image_size)
-    errors, unsure = [], 0
-    for _ in range(max(1, cfg.check_scenes // 4)):
-        td = detector(env.reset())
-        for camera in scene.CAMERAS:
-            visible = td["privileged", f"object_visible_{camera}"].squeeze(-1)
-            error = (td[f"object_px_{camera}"] - td["privileged", f"object_px_{camera}"]).norm(dim=-1)
-            errors.append(error[visible])
-            unsure += int((td[f"object_conf_{camera}"].squeeze(-1)[visible] < 0.5).sum())
+    scenes = torch.cat([env.reset() for _ in range(max(1, cfg.check_scenes // 4))])
     env.close()
-    errors = torch.cat(errors).numpy()
-    return {"object_px_error_median": float(np.median(errors)), "object_px_error_p90": float(np.percentile(errors, 90)),
-            "visible_views": int(errors.size), "unsure_share": unsure / max(int(errors.size), 1)}
+    score = score_detector(detector, scenes, "object")
+    return {k: score[k] for k in ("visible_views", "median", "p90", "visible_unsure")}
 
 
 def main(cfg: TouchPipelineConfig) -> dict:
