@@ -25,11 +25,11 @@ import time
 import torch
 
 import stagewise_trl  # noqa: F401  (MUJOCO_GL default before mujoco loads)
+from stagewise_trl.evaluation import score_detector
 from stagewise_trl.models import load_autoencoder
 from stagewise_trl.tasks import make_env
+from stagewise_trl.tasks.scene import CAMERAS
 from stagewise_trl.transforms import AnomalyDetector, DifferenceDetector
-
-CAMERAS = ("left", "right")
 
 
 def draw_scenes(stage: str, target: str, num_scenes: int, image_size: int, seed: int, num_envs: int,
@@ -52,33 +52,6 @@ def draw_scenes(stage: str, target: str, num_scenes: int, image_size: int, seed:
         tds.append(td.reshape(-1))
     env.close()
     return torch.cat(tds), shown
-
-
-def evaluate(detector, data, target: str, min_confidence: float) -> dict:
-    t0 = time.perf_counter()
-    out = detector(data.clone())
-    dt = time.perf_counter() - t0
-    errs, vis_all, conf_all = [], [], []
-    for c in CAMERAS:
-        det = out[detector.position_keys[CAMERAS.index(c)]]
-        true = data["privileged", f"{target}_px_{c}"]
-        errs.append((det - true).norm(dim=-1))
-        vis_all.append(data["privileged", f"{target}_visible_{c}"].squeeze(-1))
-        conf_all.append(out[detector.confidence_keys[CAMERAS.index(c)]].squeeze(-1))
-    err, vis, conf = torch.cat(errs), torch.cat(vis_all), torch.cat(conf_all)
-    e = err[vis]
-    sure = conf >= min_confidence
-    return {
-        "scenes": data.shape[0], "views": err.numel(), "visible_views": int(vis.sum()),
-        "hidden_views": int((~vis).sum()),
-        "median": float(e.median()) if e.numel() else float("nan"),
-        "p90": float(e.quantile(0.9)) if e.numel() else float("nan"),
-        "within_2px": float((e <= 2).float().mean()) if e.numel() else float("nan"),
-        "visible_unsure": float((~sure[vis]).float().mean()) if vis.any() else float("nan"),
-        "visible_sure_median": float(err[vis & sure].median()) if (vis & sure).any() else float("nan"),
-        "hidden_sure": float(sure[~vis].float().mean()) if (~vis).any() else float("nan"),
-        "images": 2 * data.shape[0] * (2 if isinstance(detector, DifferenceDetector) else 1), "seconds": dt,
-    }
 
 
 def report(name: str, r: dict) -> None:
@@ -105,6 +78,7 @@ def main(argv=None) -> None:
     p.add_argument("--min_confidence", type=float, default=0.5, help="FixationReward's threshold")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    torch.manual_seed(args.seed)  # the random camera actions come from torch's global generator
     n = args.num_scenes or (60 if args.quick else 300)
     kw = {} if args.bandwidth is None else {"bandwidth": args.bandwidth}
 
@@ -117,7 +91,7 @@ def main(argv=None) -> None:
                                   max_resets=10 * n, random_steps=args.random_steps)
         print(f"[{stage}] drew {data.shape[0]} scenes ({shown} show the {target}) in "
               f"{time.perf_counter() - t0:.1f} s")
-        results[target] = evaluate(detector, data, target, args.min_confidence)
+        results[target] = score_detector(detector, data, target, args.min_confidence)
         results_detectors[target] = detector
         report(target, results[target])
 
