@@ -3,8 +3,8 @@
     python recipes/touch.py                      # laptop-CPU defaults
     python recipes/touch.py --out_dir runs/touch --ae_num_images 12000 --ae_epochs 50   # full stage 0
 
-Stages (paper §III, DESIGN.md §1):
-  0  autoencoder of the object-free scene                      recipes/pretrain_autoencoder.py
+Stages (paper §III; each a library function in stagewise_trl.stages):
+  0  autoencoder of the object-free scene                      stages.autoencoder.run
   1  object fixation policy from pixels (DDPG, eq. 6)          not implemented yet
   2  hand fixation policy (DDPG, eq. 7) + hand-eye map f_η      not implemented yet
   3  touch policy with r_cam (DDPG + inverting gradients)       not implemented yet
@@ -23,7 +23,6 @@ import stagewise_trl  # noqa: F401
 # isort: split
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 import torch
@@ -32,11 +31,9 @@ from stagewise_trl.artifacts import atomic_write_text
 from stagewise_trl.config import choice, param, parse_config, require, to_dict
 from stagewise_trl.evaluation import score_detector
 from stagewise_trl.models import load_autoencoder
+from stagewise_trl.stages import autoencoder as stage0
 from stagewise_trl.tasks import PROTOCOLS, make_env
 from stagewise_trl.transforms import AnomalyDetector
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import pretrain_autoencoder  # noqa: E402  (sibling recipe)
 
 REWARDS = ("r_cam", "r_cart", "r_sparsePen")
 MISSING_STAGES = (
@@ -60,6 +57,7 @@ class TouchPipelineConfig:
     ae_epochs: int = param(40, "stage 0: training epochs (our choice; the full run uses 50)")
     check_scenes: int = param(40, "detection check: fresh object-fixation scenes (our choice)")
     threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)")
+    progress: bool = param(True, "tqdm progress bars (our choice)")
 
     def __post_init__(self):
         choice("reward", self.reward, REWARDS)
@@ -67,16 +65,14 @@ class TouchPipelineConfig:
         require(self.image_size > 0, f"image_size must be > 0, got {self.image_size}")
         require(self.ae_num_images >= 20 and self.ae_epochs >= 1, "ae_num_images ≥ 20 and ae_epochs ≥ 1")
         require(self.check_scenes >= 1, f"check_scenes must be ≥ 1, got {self.check_scenes}")
+        self.stage0_config()  # every stage's config is validated now, before any stage runs
 
-
-def stage0_autoencoder(cfg: TouchPipelineConfig, out: Path) -> Path:
-    path = out / f"autoencoder_{cfg.image_size}.pt"
-    pretrain_autoencoder.main([
-        "--image_size", str(cfg.image_size), "--num_images", str(cfg.ae_num_images),
-        "--epochs", str(cfg.ae_epochs), "--seed", str(cfg.seed), "--threads", str(cfg.threads),
-        "--out", str(path), "--log_dir", str(out / "logs"),
-    ])
-    return path
+    def stage0_config(self) -> stage0.PretrainAutoencoderConfig:
+        out = Path(self.out_dir)
+        return stage0.PretrainAutoencoderConfig(
+            image_size=self.image_size, num_images=self.ae_num_images, epochs=self.ae_epochs, seed=self.seed,
+            threads=self.threads, out=str(out / f"autoencoder_{self.image_size}.pt"), log_dir=str(out / "logs"),
+            progress=self.progress)
 
 
 @torch.no_grad()
@@ -98,7 +94,7 @@ def main(cfg: TouchPipelineConfig) -> dict:
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     print(f"[stage 0] autoencoder of the object-free scene -> {out}")
-    ae_path = stage0_autoencoder(cfg, out)
+    ae_path = Path(stage0.run(cfg.stage0_config())["artifact"])
     print("[check] anomaly detection on fresh stage-1 scenes (privileged truth for scoring only)")
     detection = check_object_detection(cfg, ae_path)
     print("        " + ", ".join(f"{k}={v:.3g}" for k, v in detection.items()))

@@ -1,15 +1,21 @@
-"""Scoring against simulator truths — for evaluation and baselines only.
+"""Evaluation: episode success, training-time success counts, and scoring against simulator truths.
 
-Everything here reads the envs' ``privileged`` data; nothing of the weakly supervised pipeline
-does.
+The noise-free evaluations here are what :class:`~stagewise_trl.trainer.OffPolicyTrainer` calls to
+pick its best policy. Scores that read the envs' ``privileged`` data are for evaluation and
+baselines only; nothing of the weakly supervised pipeline reads them.
 """
 
 from __future__ import annotations
 
+import collections
 import time
+from collections.abc import Callable
+from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
 
 from stagewise_trl.tasks.scene import CAMERAS
 from stagewise_trl.transforms import DifferenceDetector
@@ -43,3 +49,238 @@ def score_detector(detector, data: TensorDictBase, target: str, min_confidence: 
         "hidden_sure": float(sure[~vis].float().mean()) if (~vis).any() else float("nan"),
         "images": 2 * data.shape[0] * (2 if isinstance(detector, DifferenceDetector) else 1), "seconds": dt,
     }
+
+
+def nested_key(text: str | tuple) -> Any:
+    """``"a.b"`` -> ``("a", "b")`` (a TensorDict nested key); a plain name or tuple unchanged."""
+    if isinstance(text, tuple):
+        return text
+    parts = tuple(text.split("."))
+    return parts[0] if len(parts) == 1 else parts
+
+
+def first_episodes(rollout: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
+    """A batched rollout ``[num_envs, T]`` and a mask of the steps up to each env's first done."""
+    roll = rollout.reshape(-1, rollout.shape[-1])
+    done = roll["next", "done"].reshape(roll.shape)
+    before_end = (done.cumsum(-1) - done.long()) == 0  # steps up to and including the first done
+    return roll, before_end
+
+
+class EpisodeSuccess:
+    """Noise-free episodes scored by ``next[success_key]`` true at any step (e.g. a palm touch).
+
+    The policy is run as given (the trainer runs it under ``ExplorationType.DETERMINISTIC``). On a
+    batched env each sub-env contributes its first episode of each rollout.
+
+    Args:
+        env_fn: builds the evaluation env (built once, on the first call).
+        success_key: the success flag (``"a.b"`` nests).
+        max_steps: step cap of an episode (paper: N_eps = 100 for touching).
+        collapse_drop: the trainer warns when the success rate falls this far below the best (our choice).
+    """
+
+    score_name = "success_rate"
+
+    def __init__(self, env_fn: Callable[[], EnvBase], success_key: str = "palm_touch", max_steps: int = 100,
+                 collapse_drop: float = 0.5) -> None:
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        if not 0.0 < collapse_drop <= 1.0:
+            raise ValueError(f"collapse_drop must lie in (0, 1], got {collapse_drop}")
+        self.env_fn = env_fn
+        self.success_key = nested_key(success_key)
+        self.max_steps = int(max_steps)
+        self.collapse_drop = float(collapse_drop)
+        self._env: EnvBase | None = None
+
+    def __call__(self, policy, *, episodes: int, seed: int) -> dict[str, float]:
+        if self._env is None:
+            self._env = self.env_fn()
+        env = self._env
+        env.set_seed(seed)
+        successes: list[bool] = []
+        lengths: list[int] = []
+        with torch.no_grad():
+            while len(successes) < episodes:
+                if env.batch_size.numel() <= 1 and len(env.batch_size) == 0:
+                    roll = env.rollout(self.max_steps, policy, break_when_any_done=True)
+                    successes.append(bool(roll["next", self.success_key].any()))
+                    lengths.append(roll.shape[-1])
+                else:
+                    roll = env.rollout(self.max_steps, policy, break_when_any_done=False)
+                    roll, before_end = first_episodes(roll)
+                    hit = roll["next", self.success_key].reshape(before_end.shape) & before_end
+                    successes += hit.any(-1).tolist()
+                    lengths += before_end.sum(-1).tolist()
+        successes, lengths = successes[:episodes], lengths[:episodes]
+        return {"success_rate": float(np.mean(successes)) if successes else 0.0,
+                "episode_length": float(np.mean(lengths)) if lengths else 0.0}
+
+    def close(self) -> None:
+        if self._env is not None and not self._env.is_closed:
+            self._env.close()
+        self._env = None
+
+
+class FixationError:
+    """Noise-free fixation episodes scored by the final pixel error of the target, per camera.
+
+    The error is the distance of the privileged (true) projection ``privileged/<target>_px_<cam>``
+    from the image centre after the episode's last step; a target out of view counts as the
+    largest distance in the image (d_max, the centre-to-corner distance). Score: minus the median
+    over episodes of the two cameras' mean error (higher is better), so the trainer keeps the
+    policy that fixates best. Also reported: median and p90 per camera, and the share of episodes
+    ending with both cameras within ``within_px`` (our choice: 2 px).
+
+    Args:
+        env_fn: builds the evaluation env (a fixation task: head actions, privileged projections).
+        target: ``"object"`` (stage 1) or ``"hand"`` (stage 2).
+        max_steps: steps per episode (our choice: the task's episode length).
+        collapse_drop: warn when the score falls this many pixels below the best (our choice: 5).
+    """
+
+    score_name = "neg_fixation_error_px"
+
+    def __init__(self, env_fn: Callable[[], EnvBase], target: str = "object", max_steps: int = 30,
+                 within_px: float = 2.0, collapse_drop: float = 5.0) -> None:
+        if target not in ("object", "hand"):
+            raise ValueError(f"unknown target {target!r}; valid: 'object', 'hand'")
+        if max_steps < 1 or within_px <= 0 or collapse_drop <= 0:
+            raise ValueError("max_steps must be >= 1, within_px and collapse_drop > 0")
+        self.env_fn, self.target = env_fn, target
+        self.max_steps, self.within_px, self.collapse_drop = int(max_steps), float(within_px), float(collapse_drop)
+        self._env: EnvBase | None = None
+
+    def final_errors(self, policy, *, episodes: int, seed: int) -> dict[str, torch.Tensor]:
+        """Per camera, the final (and initial) pixel errors of ``episodes`` episodes (policy None: no move)."""
+        if self._env is None:
+            self._env = self.env_fn()
+        env = self._env
+        env.set_seed(seed)
+        first: dict[str, list] = {c: [] for c in CAMERAS}
+        last: dict[str, list] = {c: [] for c in CAMERAS}
+        size = None
+        with torch.no_grad():
+            while len(last[CAMERAS[0]]) < episodes:
+                roll = env.rollout(self.max_steps, policy, break_when_any_done=False)
+                roll = roll.reshape(-1, roll.shape[-1])
+                size = roll["pixels_left"].shape[-3:-1]
+                for c in CAMERAS:
+                    start = _error_px(roll[:, 0]["privileged"], self.target, c, size)
+                    end = _error_px(roll[:, -1]["next", "privileged"], self.target, c, size)
+                    first[c].append(start)
+                    last[c].append(end)
+        return {**{f"initial_{c}": torch.cat(first[c])[:episodes] for c in CAMERAS},
+                **{f"final_{c}": torch.cat(last[c])[:episodes] for c in CAMERAS}}
+
+    def __call__(self, policy, *, episodes: int, seed: int) -> dict[str, float]:
+        errors = self.final_errors(policy, episodes=episodes, seed=seed)
+        return fixation_summary(errors, self.within_px)
+
+    def close(self) -> None:
+        if self._env is not None and not self._env.is_closed:
+            self._env.close()
+        self._env = None
+
+
+def _error_px(privileged: TensorDictBase, target: str, camera: str, size) -> torch.Tensor:
+    h, w = int(size[0]), int(size[1])
+    centre = torch.tensor([(w - 1) / 2.0, (h - 1) / 2.0])
+    d_max = float(centre.norm())
+    px = privileged[f"{target}_px_{camera}"]
+    err = (px - centre).norm(dim=-1)
+    inside = (px[..., 0] >= -0.5) & (px[..., 0] <= w - 0.5) & (px[..., 1] >= -0.5) & (px[..., 1] <= h - 0.5)
+    return torch.where(inside, err, torch.full_like(err, d_max))
+
+
+def fixation_summary(errors: dict[str, torch.Tensor], within_px: float = 2.0) -> dict[str, float]:
+    """Median/p90 per camera (final and initial), the share within ``within_px`` in both, and the score."""
+    out: dict[str, float] = {}
+    for when in ("final", "initial"):
+        for c in CAMERAS:
+            e = errors[f"{when}_{c}"]
+            out[f"{when}_median_px_{c}"] = float(e.median())
+            out[f"{when}_p90_px_{c}"] = float(e.quantile(0.9))
+    both = torch.stack([errors[f"final_{c}"] for c in CAMERAS])
+    out["within_2px_both" if within_px == 2.0 else f"within_{within_px:g}px_both"] = float(
+        (both <= within_px).all(0).float().mean())
+    out["neg_fixation_error_px"] = -float(both.mean(0).median())
+    return out
+
+
+class TrainSuccessCounter:
+    """Training-episode successes, for the trainer's ``on_batch``: counts and the sliding-window rate.
+
+    The paper's learning curve is the touching frequency over the training episodes; here over the
+    last ``window`` finished episodes (our choice: 50). A success is ``next[success_key]`` true on the
+    episode's last step (the touch ends the episode). Checkpointed with the trainer.
+    """
+
+    def __init__(self, success_key: str = "palm_touch", window: int = 50) -> None:
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        self.success_key = nested_key(success_key)
+        self.window = int(window)
+        self.episodes = 0
+        self.successes = 0
+        self.recent: collections.deque[bool] = collections.deque(maxlen=self.window)
+
+    def __call__(self, data: TensorDictBase) -> dict[str, float]:
+        done = data["next", "done"].reshape(-1)
+        if self.success_key not in data["next"].keys(True):
+            raise KeyError(f"TrainSuccessCounter: no {self.success_key!r} under 'next'; "
+                           f"keys: {sorted(map(str, data['next'].keys(True, True)))}")
+        hit = data["next", self.success_key].reshape(-1) & done
+        for h in hit[done].tolist():
+            self.recent.append(bool(h))
+        self.episodes += int(done.sum())
+        self.successes += int(hit.sum())
+        rate = float(np.mean(self.recent)) if self.recent else 0.0
+        return {"train/success_count": self.successes, f"train/success_rate_last{self.window}": rate}
+
+    def summary(self) -> dict[str, float]:
+        return {"episodes": self.episodes, "successes": self.successes,
+                "success_rate_window": float(np.mean(self.recent)) if self.recent else 0.0}
+
+    def state_dict(self) -> dict:
+        return {"episodes": self.episodes, "successes": self.successes, "recent": list(self.recent)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.episodes, self.successes = int(state["episodes"]), int(state["successes"])
+        self.recent = collections.deque(state["recent"], maxlen=self.window)
+
+
+def random_touch_rate(protocol: str, episodes: int = 200, num_envs: int = 20, seed: int = 1,
+                      **env_options: Any) -> dict[str, float]:
+    """How often a uniformly random policy touches the ball: the floor drawn under every touch curve.
+
+    Actions are uniform over the action bounds (DESIGN: the random rate from the P1 pose makes
+    early learning curves look better than they are, so it is reported beside them).
+    """
+    from stagewise_trl.tasks import make_env
+
+    if episodes < 1 or num_envs < 1:
+        raise ValueError(f"episodes and num_envs must be >= 1, got {episodes}, {num_envs}")
+    env = make_env("touch", num_envs=num_envs, protocol=protocol, seed=seed, **env_options)
+    gen = torch.Generator().manual_seed(seed)
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+    touched = blocked = done_episodes = 0
+    episode_touch = torch.zeros(num_envs, dtype=torch.bool)
+    episode_block = torch.zeros(num_envs, dtype=torch.bool)
+    td = env.reset()
+    while done_episodes < episodes:
+        td["action"] = low + (high - low) * torch.rand(low.shape, generator=gen)
+        step, td = env.step_and_maybe_reset(td)
+        nxt = step["next"]
+        episode_touch |= nxt["palm_touch"].reshape(-1)
+        episode_block |= nxt["blocked"].reshape(-1)
+        done = nxt["done"].reshape(-1)
+        done_episodes += int(done.sum())
+        touched += int(episode_touch[done].sum())
+        blocked += int(episode_block[done].sum())
+        episode_touch[done] = False
+        episode_block[done] = False
+    env.close()
+    return {"touch_rate": touched / done_episodes, "blocked_episode_rate": blocked / done_episodes,
+            "episodes": done_episodes}

@@ -1,9 +1,12 @@
-"""One off-policy (DDPG) trainer for every stage: TorchRL Collector + replay buffer + loss.
+"""One off-policy trainer for every stage: TorchRL Collector + replay buffer + an injected update.
 
-Used by the fixation stages (pixels) and the touch stage (joint angles). What differs between
-stages comes in as arguments: the env factory, the actor and critic, an exploration module,
-callbacks on each collected batch (stage 2 stores hand-eye samples there), a replay-buffer
-transform (reward relabelling at sample time) and a separate eval env factory.
+Used by the fixation stages (pixels, 3-D camera actions) and the touch stage (joint angles,
+7-D arm actions). What differs between stages and algorithms comes in as objects: the env
+factory, the actor, the update (:func:`make_ddpg_update` builds the paper's DDPG with inverting
+gradients; any object with the :class:`Update` methods drops in, e.g. TD3), the exploration
+module, the replay buffer, the :class:`Evaluation` that picks the best policy (a success rate
+for touching, a negative pixel error for fixating), and callbacks on each collected batch
+(stage 2 stores hand-eye samples there).
 
 Reliability:
 * a checkpoint every ``checkpoint_every_frames`` holds everything needed to continue
@@ -25,19 +28,20 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import random
 import time
 import warnings
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.objectives.utils import ValueEstimators
 
@@ -45,13 +49,16 @@ from stagewise_trl.artifacts import ArtifactError, atomic_write_text, load_artif
 from stagewise_trl.config import choice, param, require, to_dict
 from stagewise_trl.exploration import NoisyActor, PerDimGaussianNoise
 from stagewise_trl.objectives import FastSoftUpdate, InvertingGradientDDPGLoss
+from stagewise_trl.objectives.inverting_ddpg import action_bounds
 
-__all__ = ["TrainerConfig", "OffPolicyTrainer", "DDPGUpdate", "NonFiniteError", "find_nonfinite", "load_policy"]
+__all__ = ["TrainerConfig", "DDPGConfig", "OffPolicyTrainer", "Update", "DDPGUpdate", "Evaluation", "NonFiniteError",
+           "find_nonfinite", "load_policy", "make_ddpg_update", "make_exploration", "make_replay_buffer"]
 
 log = logging.getLogger("stagewise_trl.trainer")
 
-# Fields that change how a run is displayed, never what it computes: a resumed run may differ here.
-COSMETIC_FIELDS = ("progress", "wandb_mode", "wandb_project", "log_every_frames", "num_threads", "out_dir", "exp_name")
+# Fields a resumed run may change: how it is displayed, and total_frames (to train a finished run longer).
+RESUMABLE_FIELDS = ("progress", "wandb_mode", "wandb_project", "wandb_group", "log_every_frames", "num_threads",
+                    "out_dir", "exp_name", "total_frames")
 
 
 class NonFiniteError(RuntimeError):
@@ -60,29 +67,21 @@ class NonFiniteError(RuntimeError):
 
 @dataclasses.dataclass
 class TrainerConfig:
-    """Off-policy DDPG trainer (inverting gradients) on a TorchRL env."""
+    """The off-policy loop: collection, replay, update schedule, evaluation cadence, checkpoints, logs.
+
+    What is learned and how (loss, optimizer, exploration noise, evaluation metric, replay storage)
+    is injected into :class:`OffPolicyTrainer`, so one trainer serves every stage and algorithm.
+    """
 
     total_frames: int = param(40_000, "env steps in all, across resumes (our choice; paper P1: 4000 episodes x 100)")
     frames_per_batch: int = param(100, "frames collected between update phases (our choice: one episode)")
     init_random_frames: int = param(1_000, "uniformly random warm-up frames before the policy acts (our choice)")
     updates_per_frame: float = param(1.0, "gradient updates per collected frame, UTD (our choice, as DDPG)")
     batch_size: int = param(32, "minibatch size N_b (paper, Table I)")
-    buffer_size: int = param(1_000_000, "replay capacity in transitions (our choice, as Lillicrap et al.)")
-    gamma: float = param(0.99, "discount (paper)")
-    tau: float = param(0.001, "soft target update rate (our choice, as Lillicrap et al.)")
-    actor_lr: float = param(1e-4, "actor Adam learning rate (our choice, as Lillicrap et al.)")
-    critic_lr: float = param(1e-3, "critic Adam learning rate (our choice, as Lillicrap et al.)")
-    critic_weight_decay: float = param(0.0, "critic L2 weight decay (our choice)")
-    loss_function: str = param("l2", "critic TD loss: l2 | smooth_l1 | l1 (our choice)")
-    noise_sigma: tuple[float, ...] = param(
-        (0.01, 0.01, 0.01, 0.01, 0.04, 0.04, 0.04),
-        "per-dim Gaussian exploration std, one value or one per action dim (paper: sigma_trans 0.01, "
-        "sigma_rot 0.04; wrist = last 3 joints is our choice)")
+    buffer_size: int = param(1_000_000, "capacity of the default replay buffer, in transitions (our choice, as "
+                                        "Lillicrap et al.; pixel stages pass a smaller buffer)")
     eval_every_frames: int = param(5_000, "frames between noise-free evaluations (our choice)")
     eval_episodes: int = param(10, "episodes per evaluation (our choice; paper test: 300 P1 / 1000 P2)")
-    eval_max_steps: int = param(100, "step cap of an eval episode (paper: N_eps = 100)")
-    success_key: str = param("palm_touch", "eval success: this key in 'next' true at any step ('a.b' nests; our choice)")
-    collapse_drop: float = param(0.5, "warn when eval success falls this far below the best (our choice)")
     checkpoint_every_frames: int = param(10_000, "frames between checkpoints (our choice)")
     checkpoint_replay: bool = param(True, "store the replay buffer in checkpoints (our choice; for pixel stages it is "
                                           "GBs: off makes a resumed run refill the buffer from scratch)")
@@ -91,14 +90,14 @@ class TrainerConfig:
     exp_name: str = param("ddpg", "logger experiment name (our choice)")
     wandb_mode: str = param("offline", "wandb: offline | online | disabled (our choice: offline, no account needed)")
     wandb_project: str = param("stagewise_trl", "wandb project (our choice)")
-    seed: int = param(0, "seed of torch/numpy/python RNGs, envs and noise (our choice)")
+    wandb_group: str = param("", "wandb run group, e.g. one grid of runs (our choice: none)")
+    seed: int = param(0, "seed of torch/numpy/python RNGs and of the envs (our choice)")
     num_threads: int = param(1, "torch CPU threads; 0 keeps torch's default (our choice: 1, two spin-wait under load)")
-    fast_loss: bool = param(True, "lean tensor path in the loss (same numbers, ~1.5x faster updates; our choice)")
     progress: bool = param(True, "tqdm progress bar (our choice)")
 
     def __post_init__(self) -> None:
         for name in ("total_frames", "frames_per_batch", "batch_size", "buffer_size", "eval_every_frames",
-                     "checkpoint_every_frames", "eval_max_steps", "log_every_frames"):
+                     "checkpoint_every_frames", "log_every_frames"):
             require(getattr(self, name) > 0, f"{name} must be > 0, got {getattr(self, name)}")
         require(self.init_random_frames >= 0, "init_random_frames must be >= 0")
         require(self.num_threads >= 0, "num_threads must be >= 0")
@@ -107,18 +106,27 @@ class TrainerConfig:
             require(getattr(self, name) % self.frames_per_batch == 0,
                     f"{name}={getattr(self, name)} must be a multiple of frames_per_batch={self.frames_per_batch}")
         require(self.updates_per_frame >= 0, "updates_per_frame must be >= 0")
-        require(0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}")
-        require(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
-        require(self.actor_lr > 0 and self.critic_lr > 0, "learning rates must be > 0")
-        require(len(self.noise_sigma) >= 1 and all(s >= 0 for s in self.noise_sigma), "noise_sigma must be >= 0")
-        require(0.0 <= self.collapse_drop <= 1.0, "collapse_drop must be in [0, 1]")
-        choice("loss_function", self.loss_function, ("l2", "smooth_l1", "l1"))
         choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
 
 
-def _key(text: str) -> Any:
-    parts = tuple(text.split("."))
-    return parts[0] if len(parts) == 1 else parts
+@dataclasses.dataclass
+class DDPGConfig:
+    """DDPG with inverting gradients (paper §III-E; Hausknecht & Stone 2016): the update's hyperparameters."""
+
+    gamma: float = param(0.99, "discount (paper)")
+    tau: float = param(0.001, "soft target update rate (our choice, as Lillicrap et al.)")
+    actor_lr: float = param(1e-4, "actor Adam learning rate (our choice, as Lillicrap et al.)")
+    critic_lr: float = param(1e-3, "critic Adam learning rate (our choice, as Lillicrap et al.)")
+    critic_weight_decay: float = param(0.0, "critic L2 weight decay (our choice)")
+    loss_function: str = param("l2", "critic TD loss: l2 | smooth_l1 | l1 (our choice)")
+    fast_loss: bool = param(True, "lean tensor path in the loss (same numbers, ~1.5x faster updates; our choice)")
+
+    def __post_init__(self) -> None:
+        require(0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}")
+        require(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
+        require(self.actor_lr > 0 and self.critic_lr > 0, "learning rates must be > 0")
+        require(self.critic_weight_decay >= 0, "critic_weight_decay must be >= 0")
+        choice("loss_function", self.loss_function, ("l2", "smooth_l1", "l1"))
 
 
 def find_nonfinite(td: TensorDictBase) -> list[Any]:
@@ -130,17 +138,34 @@ def find_nonfinite(td: TensorDictBase) -> list[Any]:
     return bad
 
 
+class Update(Protocol):
+    """What the trainer needs of an algorithm: one gradient update per call, checkpointable.
+
+    ``__call__`` returns a mapping of tensors; its 0-dim entries are logged under ``train/`` and a
+    ``pred_value`` entry is logged as ``train/q_mean``. ``hparams()`` enters the checkpoint's
+    configuration, so a resume under other hyperparameters is refused.
+    """
+
+    count: int
+
+    def __call__(self, batch: TensorDictBase, *, frame: int | None = None) -> Mapping[str, torch.Tensor]: ...
+    def state_dict(self) -> dict: ...
+    def load_state_dict(self, state: Mapping[str, Any]) -> None: ...
+    def hparams(self) -> dict: ...
+
+
 class DDPGUpdate:
     """One DDPG update: loss forward, one backward of (actor + critic), one fused Adam step, soft targets.
 
     One optimizer with two parameter groups (actor lr, critic lr) and ``fused=True`` where the
     platform has it: measured faster than two default Adams for these small networks. Parameters
     shared by actor and critic (the fixation actor reads the critic's encoder) belong to the
-    critic group only.
+    critic group only. Any loss returning ``loss_actor`` and ``loss_value`` with ``actor_network``
+    and ``value_network`` attributes fits (e.g. a TD3-style loss).
     """
 
-    def __init__(self, loss: InvertingGradientDDPGLoss, *, actor_lr: float, critic_lr: float, tau: float,
-                 critic_weight_decay: float = 0.0) -> None:
+    def __init__(self, loss: Any, *, actor_lr: float, critic_lr: float, tau: float,
+                 critic_weight_decay: float = 0.0, hparams: Mapping[str, Any] | None = None) -> None:
         self.loss = loss
         critic_params = list(loss.value_network.parameters())
         critic_ids = {id(p) for p in critic_params}
@@ -153,6 +178,8 @@ class DDPGUpdate:
             self.optimizer = torch.optim.Adam(groups, foreach=True)
         self.target_updater = FastSoftUpdate(loss, tau=tau)
         self.count = 0
+        self._hparams = dict(hparams or {"actor_lr": actor_lr, "critic_lr": critic_lr, "tau": tau,
+                                         "critic_weight_decay": critic_weight_decay})
 
     def __call__(self, batch: TensorDictBase, *, frame: int | None = None) -> TensorDictBase:
         out = self.loss(batch)
@@ -168,6 +195,9 @@ class DDPGUpdate:
         self.count += 1
         return out
 
+    def hparams(self) -> dict:
+        return dict(self._hparams)
+
     def state_dict(self) -> dict:
         return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(), "count": self.count}
 
@@ -175,6 +205,52 @@ class DDPGUpdate:
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.count = int(state["count"])
+
+
+def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_spec: Any,
+                     config: DDPGConfig | None = None, **loss_kwargs: Any) -> DDPGUpdate:
+    """DDPG + inverting gradients (bounds from ``action_spec``), TD(0) targets, as the paper trains."""
+    config = config or DDPGConfig()
+    loss = InvertingGradientDDPGLoss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
+                                     fast=config.fast_loss, **loss_kwargs)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
+    return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
+                      critic_weight_decay=config.critic_weight_decay,
+                      hparams={"algorithm": "ddpg", **to_dict(config)})
+
+
+def make_exploration(action_spec: Any, sigma: float | Sequence[float], *, seed: int = 0) -> PerDimGaussianNoise:
+    """Additive Gaussian noise, one value for every action dim or one per dim (clear error otherwise)."""
+    sigma_t = torch.as_tensor(sigma, dtype=torch.float32).reshape(-1)
+    low, _ = action_bounds(action_spec)
+    dim = low.shape[-1]
+    require(sigma_t.numel() in (1, dim),
+            f"noise sigma has {sigma_t.numel()} values, the action has {dim} dims (give 1 or {dim})")
+    require(bool(torch.all(sigma_t >= 0)) and bool(torch.isfinite(sigma_t).all()), "noise sigma must be finite, >= 0")
+    return PerDimGaussianNoise(action_spec, sigma_t.expand(dim).clone(), seed=seed)
+
+
+def make_replay_buffer(capacity: int, *, transform: Any = None, scratch_dir: str | Path | None = None
+                       ) -> TensorDictReplayBuffer:
+    """Uniform replay (as the paper): in RAM, or memory-mapped under ``scratch_dir`` (pixel stages)."""
+    require(capacity > 0, f"replay capacity must be > 0, got {capacity}")
+    storage = (LazyTensorStorage(capacity) if scratch_dir is None
+               else LazyMemmapStorage(capacity, scratch_dir=str(scratch_dir), existsok=True))
+    return TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), transform=transform)
+
+
+class Evaluation(Protocol):
+    """A noise-free evaluation that scores a policy; the trainer keeps the policy of the best ``score``.
+
+    ``__call__`` returns metrics (logged under ``eval/``) holding ``score_name`` (higher is better:
+    a success rate, a negative pixel error, ...). A score ``collapse_drop`` below the best warns.
+    """
+
+    score_name: str
+    collapse_drop: float
+
+    def __call__(self, policy: TensorDictModule, *, episodes: int, seed: int) -> dict[str, float]: ...
+    def close(self) -> None: ...
 
 
 def _rng_state() -> dict:
@@ -188,47 +264,52 @@ def _set_rng_state(state: Mapping[str, Any]) -> None:
 
 
 class OffPolicyTrainer:
-    """Train ``actor``/``critic`` with DDPG + inverting gradients on envs from ``env_fn``.
+    """Train ``actor`` with an injected ``update`` on envs from ``env_fn``; resumable, evaluated, logged.
 
     Args:
-        config: a :class:`TrainerConfig`.
+        config: a :class:`TrainerConfig` (the loop's schedule, not the algorithm).
         env_fn: builds the training env (any TorchRL ``EnvBase``).
-        actor: TensorDictModule writing the action (linear output); the collector uses it
-            followed by ``exploration``.
-        critic: ValueOperator reading the observation keys and the action.
-        eval_env_fn: builds the evaluation env (defaults to ``env_fn``).
-        exploration: TensorDictModule appended to the actor for collection; defaults to
-            :class:`PerDimGaussianNoise` with ``config.noise_sigma``.
+        actor: the TensorDictModule writing the action; it is what ``best_policy.pt`` saves.
+        update: the algorithm (:class:`Update`), e.g. :func:`make_ddpg_update`; it owns the loss,
+            optimizer and target networks, and its ``state_dict`` goes into checkpoints.
+        exploration: TensorDictModule appended to the actor for collection (e.g.
+            :func:`make_exploration`); off under ``ExplorationType.DETERMINISTIC``.
+        replay_buffer: a TorchRL replay buffer (checkpointed through its public ``state_dict``);
+            default :func:`make_replay_buffer` with ``config.buffer_size``.
+        evaluation: an :class:`Evaluation` run every ``eval_every_frames``; it picks the best policy.
+            ``None``: no periodic evaluation.
         on_batch: callables ``f(data)`` run on each collected batch (before it enters the
-            buffer); a returned mapping is logged as metrics.
-        replay_transform: a TorchRL transform applied at ``sample()`` (e.g. reward relabelling).
-        extra_state: named objects with ``state_dict``/``load_state_dict`` saved in checkpoints
-            (e.g. a callback's sample store), restored on resume.
+            buffer); a returned mapping is logged as metrics (``train/`` unless the name has a ``/``).
+            A callable with ``state_dict``/``load_state_dict`` is also checkpointed.
+        extra_state: more named objects with ``state_dict``/``load_state_dict`` saved in checkpoints.
         run_config: the caller's own configuration (env, stage...), checked on resume with the
-            trainer's.
-        loss_kwargs: extra keyword arguments to :class:`InvertingGradientDDPGLoss`.
+            trainer's and the update's.
     """
 
     def __init__(self, config: TrainerConfig, env_fn: Callable[[], EnvBase], actor: TensorDictModule,
-                 critic: TensorDictModule, *, eval_env_fn: Callable[[], EnvBase] | None = None,
-                 exploration: TensorDictModule | None = None,
+                 update: Update, *, exploration: TensorDictModule, replay_buffer: Any = None,
+                 evaluation: Evaluation | None = None,
                  on_batch: Iterable[Callable[[TensorDictBase], Any]] = (),
-                 replay_transform: Any = None, extra_state: Mapping[str, Any] | None = None,
-                 run_config: Mapping[str, Any] | None = None, loss_kwargs: Mapping[str, Any] | None = None) -> None:
+                 extra_state: Mapping[str, Any] | None = None,
+                 run_config: Mapping[str, Any] | None = None) -> None:
         self.config = config
         self.env_fn = env_fn
-        self.eval_env_fn = eval_env_fn or env_fn
         self.actor = actor
-        self.critic = critic
+        self.update = update
+        self.evaluation = evaluation
         self.on_batch = list(on_batch)
         self.extra_state = dict(extra_state or {})
+        for i, cb in enumerate(self.on_batch):
+            if hasattr(cb, "state_dict") and hasattr(cb, "load_state_dict"):
+                self.extra_state.setdefault(f"on_batch.{i}.{type(cb).__name__}", cb)
         self.out_dir = Path(config.out_dir)
         self.checkpoint_path = self.out_dir / "checkpoint.pt"
         self.best_policy_path = self.out_dir / "best_policy.pt"
-        self.full_config = {"trainer": to_dict(config), "run": dict(run_config or {})}
+        hparams = update.hparams() if hasattr(update, "hparams") else {"type": type(update).__name__}
+        self.full_config = {"trainer": to_dict(config), "update": hparams, "run": dict(run_config or {})}
         # flat "trainer.batch_size"-style keys, so a mismatch names the exact field
         self._compare_config = {k: v for k, v in _flat(self.full_config, keep_lists=True).items()
-                                if not (k.startswith("trainer.") and k[len("trainer."):] in COSMETIC_FIELDS)}
+                                if not (k.startswith("trainer.") and k[len("trainer."):] in RESUMABLE_FIELDS)}
 
         if config.num_threads > 0:
             torch.set_num_threads(config.num_threads)
@@ -237,52 +318,35 @@ class OffPolicyTrainer:
         random.seed(config.seed)
 
         self.env = env_fn()
-        self.action_spec = self.env.full_action_spec[self.env.action_key]
-        if exploration is None:
-            sigma = torch.tensor(config.noise_sigma, dtype=torch.float32)
-            dim = self.action_spec.shape[-1]
-            require(sigma.numel() in (1, dim),
-                    f"noise_sigma has {sigma.numel()} values, the action has {dim} dims (give 1 or {dim})")
-            exploration = PerDimGaussianNoise(self.action_spec, sigma.expand(dim).clone(), seed=config.seed + 1)
         self.exploration = exploration
         # collection/eval policy: actor then noise (one fused module when possible, same outputs)
         self.policy = (NoisyActor(actor, exploration) if NoisyActor.supports(actor, exploration)
                        else TensorDictSequential(actor, exploration))
-
-        self.loss = InvertingGradientDDPGLoss(actor, critic, action_spec=self.action_spec,
-                                              loss_function=config.loss_function, fast=config.fast_loss,
-                                              **dict(loss_kwargs or {}))
-        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
-        self.update = DDPGUpdate(self.loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr,
-                                 tau=config.tau, critic_weight_decay=config.critic_weight_decay)
-        self.replay = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size), sampler=RandomSampler(),
-                                             transform=replay_transform)  # batch size given per sample()
-        self.success_key = _key(config.success_key)
+        self.replay = replay_buffer if replay_buffer is not None else make_replay_buffer(config.buffer_size)
 
         self.frames = 0
         self.update_credit = 0.0
         self.episodes = 0
-        self.train_successes = 0
         self.eval_history: list[dict] = []
-        self.best_success = -1.0
+        self.best_score = -math.inf
         self.next_eval = config.eval_every_frames
         self.next_checkpoint = config.checkpoint_every_frames
         self.resumed_from: int | None = None
         self.loggers: list[Any] = []
-        self._window = [0, 0]  # episodes, successes since the last train/ log line
-        self._eval_env: EnvBase | None = None
+
+    @property
+    def score_name(self) -> str:
+        return self.evaluation.score_name if self.evaluation is not None else "score"
 
     # -- checkpoints ----------------------------------------------------------------------
     def _payload(self) -> dict:
-        n = len(self.replay) if self.config.checkpoint_replay else 0
         return {
             "update": self.update.state_dict(),
             "exploration": self.exploration.state_dict(),
             "frames": self.frames, "update_credit": self.update_credit, "episodes": self.episodes,
-            "train_successes": self.train_successes, "eval_history": list(self.eval_history),
-            "best_success": self.best_success, "next_eval": self.next_eval, "next_checkpoint": self.next_checkpoint,
-            "replay": {"data": self.replay.storage[:n].clone() if n else None,
-                       "writer": self.replay._writer.state_dict()},
+            "eval_history": list(self.eval_history),
+            "best_score": self.best_score, "next_eval": self.next_eval, "next_checkpoint": self.next_checkpoint,
+            "replay": self.replay.state_dict() if self.config.checkpoint_replay else None,
             "rng": _rng_state(),
             "extra": {name: obj.state_dict() for name, obj in self.extra_state.items()},
         }
@@ -297,12 +361,10 @@ class OffPolicyTrainer:
         self.update.load_state_dict(p["update"])
         self.exploration.load_state_dict(p["exploration"])
         self.frames, self.update_credit, self.episodes = int(p["frames"]), float(p["update_credit"]), int(p["episodes"])
-        self.train_successes = int(p["train_successes"])
-        self.eval_history, self.best_success = list(p["eval_history"]), float(p["best_success"])
+        self.eval_history, self.best_score = list(p["eval_history"]), float(p["best_score"])
         self.next_eval, self.next_checkpoint = int(p["next_eval"]), int(p["next_checkpoint"])
-        if p["replay"]["data"] is not None:
-            self.replay.extend(p["replay"]["data"])
-            self.replay._writer.load_state_dict(p["replay"]["writer"])
+        if p["replay"] is not None:
+            self.replay.load_state_dict(p["replay"])
         for name, obj in self.extra_state.items():
             if name not in p["extra"]:
                 raise ArtifactError(f"checkpoint {self.checkpoint_path} has no state for {name!r}")
@@ -321,7 +383,8 @@ class OffPolicyTrainer:
 
             self.loggers.append(WandbLogger(cfg.exp_name, offline=cfg.wandb_mode == "offline",
                                             save_dir=str(self.out_dir), project=cfg.wandb_project,
-                                            log_env_packages=False, config=self.full_config))
+                                            group=cfg.wandb_group or None, log_env_packages=False,
+                                            config=self.full_config))
         if self.resumed_from is None:
             for lg in self.loggers:
                 lg.log_hparams(_flat(self.full_config))
@@ -340,49 +403,35 @@ class OffPolicyTrainer:
 
     # -- evaluation -----------------------------------------------------------------------
     def evaluate(self, episodes: int | None = None, seed: int | None = None) -> dict:
-        """Noise-free episodes; success = ``next[success_key]`` true at some step of the episode."""
+        """The injected evaluation of the current (noise-free) policy."""
+        if self.evaluation is None:
+            raise ValueError("this trainer has no evaluation (pass evaluation= to OffPolicyTrainer)")
         episodes = self.config.eval_episodes if episodes is None else episodes
-        if self._eval_env is None:
-            self._eval_env = self.eval_env_fn()
-        env = self._eval_env
-        env.set_seed(self.config.seed + 1_000_003 * (1 + len(self.eval_history)) if seed is None else seed)
-        successes, lengths = [], []
+        seed = self.config.seed + 1_000_003 * (1 + len(self.eval_history)) if seed is None else seed
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-            while len(successes) < episodes:
-                if env.batch_size.numel() <= 1 and len(env.batch_size) == 0:
-                    roll = env.rollout(self.config.eval_max_steps, self.policy, break_when_any_done=True)
-                    successes.append(bool(roll["next", self.success_key].any()))
-                    lengths.append(roll.shape[-1])
-                else:  # batched env: first episode of each sub-env
-                    roll = env.rollout(self.config.eval_max_steps, self.policy, break_when_any_done=False)
-                    roll = roll.reshape(-1, roll.shape[-1])
-                    done = roll["next", "done"].squeeze(-1)
-                    before_end = (done.cumsum(-1) - done.long()) == 0  # steps up to and including the first done
-                    hit = roll["next", self.success_key].reshape(done.shape) & before_end
-                    successes += hit.any(-1).tolist()
-                    lengths += before_end.sum(-1).tolist()
-        successes, lengths = successes[:episodes], lengths[:episodes]
-        return {"success_rate": float(np.mean(successes)) if successes else 0.0,
-                "episode_length": float(np.mean(lengths)) if lengths else 0.0}
+            return dict(self.evaluation(self.policy, episodes=episodes, seed=seed))
 
     def _run_eval(self) -> dict:
         res = self.evaluate()
-        rate = res["success_rate"]
-        improved = rate > self.best_success
-        if improved:
-            self.best_success = rate
-            save_artifact(self.best_policy_path, {"actor": self.actor.state_dict(), "success_rate": rate,
-                                                  "frames": self.frames},
+        name = self.score_name
+        if name not in res:
+            raise KeyError(f"evaluation {type(self.evaluation).__name__} returned no {name!r}; got {sorted(res)}")
+        score = float(res[name])
+        if score > self.best_score:
+            self.best_score = score
+            save_artifact(self.best_policy_path, {"actor": self.actor.state_dict(), name: score,
+                                                  "score_name": name, "frames": self.frames},
                           kind="policy", config=self.full_config)
-        drop = self.best_success - rate
-        self.eval_history.append({"frames": self.frames, "success_rate": rate, "best": self.best_success})
-        if drop >= self.config.collapse_drop and self.best_success > 0:
-            msg = (f"eval success collapsed at frame {self.frames}: {rate:.2f} vs best {self.best_success:.2f} "
+        drop = self.best_score - score
+        self.eval_history.append({"frames": self.frames, **{k: float(v) for k, v in res.items()},
+                                  "best": self.best_score})
+        if drop >= self.evaluation.collapse_drop:
+            msg = (f"eval {name} collapsed at frame {self.frames}: {score:.3g} vs best {self.best_score:.3g} "
                    f"(best policy kept in {self.best_policy_path})")
             log.warning(msg)
             warnings.warn(msg, RuntimeWarning, stacklevel=2)
-        metrics = {"eval/success_rate": rate, "eval/best_success_rate": self.best_success,
-                   "eval/drop_from_best": drop, "eval/episode_length": res["episode_length"]}
+        metrics = {f"eval/{k}": float(v) for k, v in res.items()}
+        metrics.update({f"eval/best_{name}": self.best_score, "eval/drop_from_best": drop})
         self._log(metrics, self.frames)
         return metrics
 
@@ -408,15 +457,12 @@ class OffPolicyTrainer:
                                  f"(frame {self.frames}): keys {keys}; last good checkpoint: {self.checkpoint_path}")
         return list(big.reshape(n, b).unbind(0))
 
-    def _count_episodes(self, data: TensorDictBase) -> None:
-        done = data["next", "done"]
-        n = int(done.sum())
-        self.episodes += n
-        self._window[0] += n
-        if self.success_key in data["next"].keys(True):
-            hits = int((data["next", self.success_key].reshape(done.shape) & done).sum())
-            self.train_successes += hits
-            self._window[1] += hits
+    @staticmethod
+    def _update_metrics(out: Mapping[str, torch.Tensor]) -> dict[str, float]:
+        metrics = {f"train/{k}": float(v.detach()) for k, v in out.items() if torch.is_tensor(v) and v.ndim == 0}
+        if "pred_value" in out.keys():
+            metrics["train/q_mean"] = float(out["pred_value"].mean())
+        return metrics
 
     def train(self) -> dict:
         """Run (or resume) to ``config.total_frames``; returns a summary (also written to summary.json)."""
@@ -454,7 +500,7 @@ class OffPolicyTrainer:
                     extra = cb(data)
                     if isinstance(extra, Mapping):
                         metrics.update({k if "/" in k else f"train/{k}": float(v) for k, v in extra.items()})
-                self._count_episodes(data)
+                self.episodes += int(data["next", "done"].sum())
                 self.replay.extend(data)
                 t1 = time.perf_counter()
                 out = None
@@ -468,24 +514,19 @@ class OffPolicyTrainer:
                 collector.update_policy_weights_()
                 t_update += time.perf_counter() - t1
                 if out is not None:
-                    metrics.update({"train/loss_actor": out["loss_actor"].item(),
-                                    "train/loss_value": out["loss_value"].item(),
-                                    "train/q_mean": out["pred_value"].mean().item()})
+                    metrics.update(self._update_metrics(out))
                 if self.frames - last_log >= cfg.log_every_frames or self.frames >= cfg.total_frames:
                     elapsed = time.perf_counter() - t_start
                     metrics.update({
                         "train/episodes": self.episodes,
-                        "train/success_count": self.train_successes,
-                        "train/episode_success_rate": self._window[1] / max(self._window[0], 1),
                         "train/buffer_size": len(self.replay),
                         "time/frames_per_s": (self.frames - frames_at_start) / max(elapsed, 1e-9),
                         "time/updates_per_s": (self.update.count - updates_at_start) / max(t_update, 1e-9),
                         "time/collect_s": t_collect, "time/update_s": t_update, "time/elapsed_s": elapsed})
                     self._log(metrics, self.frames)
                     metrics = {}
-                    self._window = [0, 0]
                     last_log = self.frames
-                if self.frames >= self.next_eval and cfg.eval_episodes > 0:
+                if self.evaluation is not None and self.frames >= self.next_eval and cfg.eval_episodes > 0:
                     self._run_eval()
                     self.next_eval += cfg.eval_every_frames
                 if self.frames >= self.next_checkpoint or self.frames >= cfg.total_frames:
@@ -494,8 +535,8 @@ class OffPolicyTrainer:
                 if bar is not None:
                     bar.update(data.numel())
                     if self.eval_history:
-                        bar.set_postfix(eval=f"{self.eval_history[-1]['success_rate']:.2f}",
-                                        best=f"{max(self.best_success, 0):.2f}")
+                        bar.set_postfix(eval=f"{self.eval_history[-1][self.score_name]:.3g}",
+                                        best=f"{self.best_score:.3g}")
                 t0 = time.perf_counter()
         finally:
             if bar is not None:
@@ -504,16 +545,19 @@ class OffPolicyTrainer:
                 collector.shutdown()
             self._close_loggers()
         summary = {"frames": self.frames, "updates": self.update.count, "episodes": self.episodes,
-                   "train_successes": self.train_successes, "best_success_rate": self.best_success,
+                   "score_name": self.score_name, "best_score": self.best_score if self.eval_history else None,
                    "eval_history": self.eval_history, "resumed_from": self.resumed_from,
-                   "checkpoint": str(self.checkpoint_path), "best_policy": str(self.best_policy_path)}
+                   "checkpoint": str(self.checkpoint_path),
+                   "best_policy": str(self.best_policy_path) if self.eval_history else None}
+        summary.update({name: obj.summary() for name, obj in self.extra_state.items() if hasattr(obj, "summary")})
         atomic_write_text(self.out_dir / "summary.json", json.dumps(summary, indent=1))
         return summary
 
     def close(self) -> None:
-        for env in (self.env, self._eval_env):
-            if env is not None and not env.is_closed:
-                env.close()
+        if not self.env.is_closed:
+            self.env.close()
+        if self.evaluation is not None:
+            self.evaluation.close()
 
 
 def _flat(d: Mapping[str, Any], prefix: str = "", keep_lists: bool = False) -> dict:
@@ -530,7 +574,7 @@ def _flat(d: Mapping[str, Any], prefix: str = "", keep_lists: bool = False) -> d
 
 
 def load_policy(path: str | Path, actor: TensorDictModule) -> dict:
-    """Load ``best_policy.pt`` into ``actor``; returns the artifact's payload (success_rate, frames)."""
+    """Load ``best_policy.pt`` into ``actor``; returns the artifact's payload (score, score_name, frames)."""
     art = load_artifact(path, kind="policy", required=("actor",))
     actor.load_state_dict(art["payload"]["actor"])
     return art["payload"]

@@ -7,15 +7,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from toy_env import PointReachEnv, make_toy_models  # noqa: E402
+from toy_env import make_toy_trainer  # noqa: E402
 
 from stagewise_trl.config import parse_config  # noqa: E402
-from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig  # noqa: E402
+from stagewise_trl.trainer import TrainerConfig  # noqa: E402
 
 if __name__ == "__main__":
     torch.set_num_threads(1)
     cfg = parse_config(TrainerConfig, sys.argv[1:])
-    actor, critic = make_toy_models()
-    trainer = OffPolicyTrainer(cfg, lambda: PointReachEnv(), actor, critic)
+    trainer = make_toy_trainer(cfg)
     summary = trainer.train()
     print("DONE", summary["frames"], summary["updates"], summary["resumed_from"], flush=True)

@@ -180,6 +180,20 @@ def test_fast_path_follows_loaded_state_and_soft_updates():
     assert torch.allclose(fast, slow, atol=1e-6)
 
 
+def test_fast_path_reads_gamma_at_every_call_not_when_it_was_built():
+    torch.manual_seed(4)
+    loss = InvertingGradientDDPGLoss(make_touch_actor(SPEC), make_touch_critic(SPEC))
+    loss.make_value_estimator(gamma=0.99)
+    td = _batch(8)
+    before = loss(td.clone())["target_value"]  # builds the lean path with gamma 0.99
+    loss.value_estimator.gamma.fill_(0.5)  # a user lowers the discount later, in place
+    fast = loss(td.clone())["target_value"]
+    loss.fast = False
+    slow = loss(td.clone())["target_value"]
+    assert not torch.allclose(before, fast)
+    assert torch.allclose(fast, slow, atol=1e-6)
+
+
 def test_fast_soft_update_equals_lerp():
     torch.manual_seed(4)
     loss = InvertingGradientDDPGLoss(make_touch_actor(SPEC), make_touch_critic(SPEC))

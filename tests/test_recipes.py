@@ -44,3 +44,30 @@ def test_touch_recipe_rejects_bad_config_at_start_up(argv, message, capsys):
     with pytest.raises(SystemExit):
         parse_config(touch.TouchPipelineConfig, argv)
     assert message in capsys.readouterr().err
+
+
+def test_touch_recipe_rejects_an_image_size_stage_0_cannot_use_before_creating_anything(tmp_path, capsys):
+    touch = _load("touch")
+    with pytest.raises(SystemExit):
+        parse_config(touch.TouchPipelineConfig, ["--image_size", "40", "--out_dir", str(tmp_path / "run")])
+    assert "image_size 40 must be a positive multiple of 16" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_touch_recipe_runs_stage_0_through_the_library_function(tmp_path, monkeypatch):
+    from stagewise_trl.stages import autoencoder as stage0
+
+    touch = _load("touch")
+    calls = []
+    real_run = stage0.run
+
+    def recording_run(cfg):
+        calls.append(cfg)
+        return real_run(cfg)
+
+    monkeypatch.setattr(stage0, "run", recording_run)
+    cfg = parse_config(touch.TouchPipelineConfig, ["--out_dir", str(tmp_path), "--ae_num_images", "40",
+                                                   "--ae_epochs", "1", "--check_scenes", "4", "--progress", "false"])
+    touch.main(cfg)
+    assert len(calls) == 1 and isinstance(calls[0], stage0.PretrainAutoencoderConfig)
+    assert calls[0].out == str(tmp_path / "autoencoder_64.pt") and calls[0].num_images == 40

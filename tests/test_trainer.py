@@ -11,11 +11,20 @@ import pytest
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs.transforms import Transform
-from toy_env import PointReachEnv, make_toy_models
+from toy_env import PointReachEnv, make_toy_models, make_toy_trainer
 
 from stagewise_trl.artifacts import ArtifactError, load_artifact
 from stagewise_trl.config import ConfigError
-from stagewise_trl.trainer import DDPGUpdate, NonFiniteError, OffPolicyTrainer, TrainerConfig, load_policy
+from stagewise_trl.evaluation import EpisodeSuccess, TrainSuccessCounter
+from stagewise_trl.trainer import (
+    DDPGConfig,
+    DDPGUpdate,
+    NonFiniteError,
+    TrainerConfig,
+    load_policy,
+    make_exploration,
+    make_replay_buffer,
+)
 
 torch.set_num_threads(1)  # two threads spin-wait when other jobs share the 2 cores
 HERE = Path(__file__).parent
@@ -24,9 +33,8 @@ ROOT = HERE.parent
 
 def _config(tmp_path, **kw):
     base = dict(total_frames=1000, frames_per_batch=100, init_random_frames=200, eval_every_frames=500,
-                eval_episodes=5, eval_max_steps=30, success_key="success", noise_sigma=(0.03,),
-                checkpoint_every_frames=500, log_every_frames=100, out_dir=str(tmp_path / "run"),
-                wandb_mode="disabled", tau=0.005, actor_lr=1e-3, critic_lr=1e-3, progress=False)
+                eval_episodes=5, checkpoint_every_frames=500, log_every_frames=100, out_dir=str(tmp_path / "run"),
+                wandb_mode="disabled", progress=False)
     base.update(kw)
     return TrainerConfig(**base)
 
@@ -45,29 +53,31 @@ def test_training_reaches_success_a_random_policy_does_not(tmp_path):
     torch.manual_seed(0)
     actor, critic = make_toy_models()
     cfg = _config(tmp_path, total_frames=3000, eval_every_frames=500, eval_episodes=20)
-    trainer = OffPolicyTrainer(cfg, lambda: PointReachEnv(), actor, critic)
+    counter = TrainSuccessCounter("success", window=20)
+    trainer = make_toy_trainer(cfg, models=(actor, critic), on_batch=[counter])
     untrained = trainer.evaluate(episodes=20, seed=123)["success_rate"]
     summary = trainer.train()
     random_rate = _random_success()
-    best = summary["best_success_rate"]
+    best = summary["best_score"]
+    assert summary["score_name"] == "success_rate"
+    assert summary["on_batch.0.TrainSuccessCounter"]["episodes"] == summary["episodes"]
     print(f"random={random_rate:.3f} untrained={untrained:.2f} best={best:.2f} history={summary['eval_history']}")
     assert random_rate < 0.15 and untrained < 0.2
     assert best >= 0.8
     assert summary["frames"] == 3000 and summary["updates"] == 3000 - 200 + 100
     # the best policy is its own artifact and reproduces its score
     payload = load_policy(tmp_path / "run" / "best_policy.pt", actor)
-    assert payload["success_rate"] == best
+    assert payload["success_rate"] == best and payload["score_name"] == "success_rate"
     # CSV logs exist for the documented metrics
     scalars = tmp_path / "run" / "logs" / "ddpg" / "scalars"
     for name in ("eval/success_rate", "eval/best_success_rate", "eval/drop_from_best", "train/loss_value",
-                 "time/frames_per_s", "train/episode_success_rate"):
+                 "time/frames_per_s", "train/success_rate_last20", "train/q_mean"):
         assert (scalars / f"{name}.csv").is_file(), name
 
 
 def test_collapse_is_logged_and_warned(tmp_path):
-    actor, critic = make_toy_models()
-    trainer = OffPolicyTrainer(_config(tmp_path), lambda: PointReachEnv(), actor, critic)
-    trainer.best_success = 1.0  # as if an earlier evaluation had been perfect
+    trainer = make_toy_trainer(_config(tmp_path))
+    trainer.best_score = 1.0  # as if an earlier evaluation had been perfect
     with pytest.warns(RuntimeWarning, match="collapsed"):
         metrics = trainer._run_eval()  # the untrained actor barely moves: ~0 success
     assert metrics["eval/drop_from_best"] >= 0.5 and metrics["eval/best_success_rate"] == 1.0
@@ -85,10 +95,8 @@ def test_callbacks_replay_transform_and_wandb_offline(tmp_path):
         seen.append(data.batch_size.numel())
         return {"custom_metric": 1.5}
 
-    actor, critic = make_toy_models()
     cfg = _config(tmp_path, total_frames=400, eval_every_frames=400, wandb_mode="offline")
-    trainer = OffPolicyTrainer(cfg, lambda: PointReachEnv(), actor, critic, on_batch=[on_batch],
-                               replay_transform=ZeroReward())
+    trainer = make_toy_trainer(cfg, on_batch=[on_batch], replay_buffer=make_replay_buffer(1000, transform=ZeroReward()))
     trainer.train()
     assert seen == [100] * 4
     assert torch.all(trainer.replay.sample(32)["next", "reward"] == 0)
@@ -107,7 +115,6 @@ def test_resume_after_sigkill_ends_with_same_total_frames(tmp_path):
     out = tmp_path / "run"
     args = ["--total_frames", "3000", "--frames_per_batch", "100", "--init_random_frames", "200",
             "--checkpoint_every_frames", "500", "--eval_every_frames", "1000", "--eval_episodes", "2",
-            "--eval_max_steps", "30", "--success_key", "success", "--noise_sigma", "0.03",
             "--wandb_mode", "disabled", "--progress", "false", "--out_dir", str(out)]
     cmd = [sys.executable, str(HERE / "resume_run.py"), *args]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
@@ -136,9 +143,8 @@ def test_resume_after_sigkill_ends_with_same_total_frames(tmp_path):
 
 
 def test_nan_in_sampled_batch_stops_with_clear_error_and_keeps_checkpoint(tmp_path):
-    actor, critic = make_toy_models()
     cfg = _config(tmp_path, total_frames=1000, checkpoint_every_frames=100, init_random_frames=200)
-    trainer = OffPolicyTrainer(cfg, lambda: PointReachEnv(nan_reward_after=300), actor, critic)
+    trainer = make_toy_trainer(cfg, lambda: PointReachEnv(nan_reward_after=300))
     with pytest.raises(NonFiniteError, match=r"sampled batch at update \d+ \(frame 400\).*'next', 'reward'"):
         trainer.train()
     saved = load_artifact(tmp_path / "run" / "checkpoint.pt", kind="checkpoint")["payload"]
@@ -148,7 +154,7 @@ def test_nan_in_sampled_batch_stops_with_clear_error_and_keeps_checkpoint(tmp_pa
 
 def test_nan_loss_stops_before_the_optimizer_step(tmp_path):
     actor, critic = make_toy_models()
-    trainer = OffPolicyTrainer(_config(tmp_path), lambda: PointReachEnv(), actor, critic)
+    trainer = make_toy_trainer(_config(tmp_path), models=(actor, critic))
     env = PointReachEnv()
     batch = env.rollout(40, break_when_any_done=False)
     with torch.no_grad():
@@ -161,21 +167,18 @@ def test_nan_loss_stops_before_the_optimizer_step(tmp_path):
 
 
 def test_checkpoint_from_another_configuration_is_refused(tmp_path):
-    actor, critic = make_toy_models()
-    OffPolicyTrainer(_config(tmp_path, total_frames=200, init_random_frames=100, checkpoint_every_frames=100,
-                             eval_every_frames=100, eval_episodes=1),
-                     lambda: PointReachEnv(), actor, critic).train()
-    actor, critic = make_toy_models()
-    other = OffPolicyTrainer(_config(tmp_path, total_frames=200, init_random_frames=100, checkpoint_every_frames=100,
-                                     eval_every_frames=100, eval_episodes=1, batch_size=64),
-                             lambda: PointReachEnv(), actor, critic)
+    small = dict(total_frames=200, init_random_frames=100, checkpoint_every_frames=100, eval_every_frames=100,
+                 eval_episodes=1)
+    make_toy_trainer(_config(tmp_path, **small)).train()
+    other = make_toy_trainer(_config(tmp_path, **small, batch_size=64))
     with pytest.raises(ArtifactError, match=r"another configuration.*trainer.batch_size: saved=32 current=64"):
         other.train()
+    # the update's hyperparameters are part of the configuration too
+    other_lr = make_toy_trainer(_config(tmp_path, **small), ddpg=DDPGConfig(tau=0.005, actor_lr=2e-3, critic_lr=1e-3))
+    with pytest.raises(ArtifactError, match=r"update.actor_lr: saved=0.001 current=0.002"):
+        other_lr.train()
     # cosmetic fields (progress bar, wandb mode) may change on resume
-    actor, critic = make_toy_models()
-    same = OffPolicyTrainer(_config(tmp_path, total_frames=200, init_random_frames=100, checkpoint_every_frames=100,
-                                    eval_every_frames=100, eval_episodes=1, progress=True),
-                            lambda: PointReachEnv(), actor, critic)
+    same = make_toy_trainer(_config(tmp_path, **small, progress=True))
     assert same.train()["resumed_from"] == 200
 
 
@@ -184,6 +187,9 @@ def test_config_errors_fail_at_start(tmp_path):
         _config(tmp_path, total_frames=1050)
     with pytest.raises(ConfigError, match="wandb_mode"):
         _config(tmp_path, wandb_mode="cloud")
-    actor, critic = make_toy_models()
-    with pytest.raises(ConfigError, match="noise_sigma has 3 values"):
-        OffPolicyTrainer(_config(tmp_path, noise_sigma=(0.1, 0.1, 0.1)), lambda: PointReachEnv(), actor, critic)
+    with pytest.raises(ConfigError, match="unknown loss_function 'huber'"):
+        DDPGConfig(loss_function="huber")
+    with pytest.raises(ConfigError, match="noise sigma has 3 values, the action has 2 dims"):
+        make_exploration(PointReachEnv().action_spec, (0.1, 0.1, 0.1))
+    with pytest.raises(ValueError, match="collapse_drop"):
+        EpisodeSuccess(lambda: PointReachEnv(), collapse_drop=0.0)

@@ -11,8 +11,16 @@ from tensordict import TensorDictBase
 from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Transform
 
+from stagewise_trl.evaluation import EpisodeSuccess
+from stagewise_trl.exploration import touch_sigma
 from stagewise_trl.models import make_touch_actor, make_touch_critic
-from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig
+from stagewise_trl.trainer import (
+    DDPGConfig,
+    OffPolicyTrainer,
+    TrainerConfig,
+    make_ddpg_update,
+    make_exploration,
+)
 
 torch.set_num_threads(1)
 
@@ -41,11 +49,12 @@ def test_touch_p1_learns_beyond_random(tmp_path):
     spec = eval_env.action_spec
     actor, critic = make_touch_actor(spec), make_touch_critic(spec)
     cfg = TrainerConfig(total_frames=6000, frames_per_batch=100, init_random_frames=1000, eval_every_frames=1000,
-                        eval_episodes=5, success_key="palm_touch", checkpoint_every_frames=3000,
-                        tau=0.005, actor_lr=1e-4, critic_lr=1e-3, out_dir=str(tmp_path / "run"),
+                        eval_episodes=5, checkpoint_every_frames=3000, out_dir=str(tmp_path / "run"),
                         wandb_mode="disabled", progress=False)
-    trainer = OffPolicyTrainer(cfg, _touch_env, actor, critic, eval_env_fn=lambda: _touch_env(3.0, seed=1))
+    update = make_ddpg_update(actor, critic, spec, DDPGConfig(tau=0.005, actor_lr=1e-4, critic_lr=1e-3))
+    trainer = OffPolicyTrainer(cfg, _touch_env, actor, update, exploration=make_exploration(spec, touch_sigma()),
+                               evaluation=EpisodeSuccess(lambda: _touch_env(3.0, seed=1), max_steps=100))
     summary = trainer.train()
     print(f"touch P1: random={random_hits:.2f} history={summary['eval_history']} "
-          f"train_successes={summary['train_successes']}/{summary['episodes']}")
-    assert summary["best_success_rate"] >= 0.6 and random_hits <= 0.2
+          f"episodes={summary['episodes']}")
+    assert summary["best_score"] >= 0.6 and random_hits <= 0.2

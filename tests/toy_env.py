@@ -73,3 +73,17 @@ def make_toy_models(hidden=(64, 64)):
     actor = make_touch_actor(spec, obs_keys=("goal", "pos"), obs_dims=(2, 2), hidden=hidden)
     critic = make_touch_critic(spec, obs_keys=("goal", "pos"), obs_dims=(2, 2), hidden=hidden)
     return actor, critic
+
+
+def make_toy_trainer(config, env_fn=None, *, sigma=0.03, models=None, ddpg=None, **kwargs):
+    """The trainer on the toy env as every stage builds it: DDPG update, Gaussian noise, success eval."""
+    from stagewise_trl.evaluation import EpisodeSuccess
+    from stagewise_trl.trainer import DDPGConfig, OffPolicyTrainer, make_ddpg_update, make_exploration
+
+    env_fn = env_fn or (lambda: PointReachEnv())
+    actor, critic = models or make_toy_models()
+    spec = PointReachEnv().action_spec
+    ddpg = ddpg or DDPGConfig(tau=0.005, actor_lr=1e-3, critic_lr=1e-3)
+    kwargs.setdefault("evaluation", EpisodeSuccess(lambda: PointReachEnv(), success_key="success", max_steps=30))
+    return OffPolicyTrainer(config, env_fn, actor, make_ddpg_update(actor, critic, spec, ddpg),
+                            exploration=make_exploration(spec, sigma, seed=config.seed + 1), **kwargs)

@@ -183,7 +183,6 @@ class InvertingGradientDDPGLoss(DDPGLoss):
     def _build_lean(self) -> dict:
         if self._value_estimator is None:
             self.make_value_estimator(ValueEstimators.TD0)
-        gamma = self._value_estimator.gamma
         actor, critic = self.actor_network.module, self.value_network.module
         target_actor, target_critic = _shadows(
             (actor, critic), (self.target_actor_network_params["module"], self.target_value_network_params["module"]))
@@ -194,7 +193,6 @@ class InvertingGradientDDPGLoss(DDPGLoss):
             "target_actor": target_actor,
             "target_critic": target_critic,
             "detached_critic": detached_critic,
-            "gamma": float(gamma) if not torch.is_tensor(gamma) else float(gamma.item()),
             "actor_in": list(self.actor_network.in_keys),
             "critic_obs": [k for k in self.value_network.in_keys if k != self.action_key],
             "action_pos": list(self.value_network.in_keys).index(self.action_key),
@@ -252,7 +250,9 @@ class InvertingGradientDDPGLoss(DDPGLoss):
             next_action = lean["target_actor"](*[nxt.get(k) for k in lean["actor_in"]])
             next_q = lean["target_critic"](*critic_args(nxt, next_action))
             not_term = (~nxt.get(keys.terminated)).to(next_q.dtype)
-            target = (nxt.get(keys.reward) + lean["gamma"] * not_term * next_q).squeeze(-1)
+            # gamma read per call, not frozen when the lean path was built: a user may change it later
+            gamma = self._value_estimator.gamma
+            target = (nxt.get(keys.reward) + gamma * not_term * next_q).squeeze(-1)
         loss_value = self._distance(pred, target).mean()
         # Actor: -Q(s, pi(s)) with the critic's tensors detached, gradient inverted at the bounds.
         action = lean["actor"](*[tensordict.get(k) for k in lean["actor_in"]])

@@ -1,0 +1,218 @@
+"""Stage 0: the convolutional autoencoder of the object-free scene (paper §III-C).
+
+Collects renders of the stage-1 scene *without* object from random camera poses (each reset
+draws a random gaze, then random camera actions widen it), trains a :class:`ConvAutoencoder`
+on them, calibrates the anomaly detector's confidence reference on held-out renders, logs the
+loss to CSV (torchrl ``CSVLogger``) and writes an atomic artifact holding the weights,
+architecture, image size, config and metrics. The artifact is what ``AnomalyDetector`` /
+``load_autoencoder`` read.
+
+:func:`run` is the stage, cached by its configuration: an artifact of the same training config is
+reused, one that differs only in calibration settings is recalibrated without retraining, and
+anything else (another config, a corrupt file) is retrained.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from stagewise_trl.artifacts import ArtifactError, load_artifact
+from stagewise_trl.config import param, require, to_dict
+from stagewise_trl.models import ConvAutoencoder, load_autoencoder, save_autoencoder, to_float_image
+from stagewise_trl.tasks import make_env
+from stagewise_trl.transforms import AnomalyDetector
+
+__all__ = ["PretrainAutoencoderConfig", "run", "collect_object_free_images", "train", "calibrate", "recalibrate"]
+
+log = logging.getLogger("stagewise_trl.stages.autoencoder")
+
+
+@dataclasses.dataclass
+class PretrainAutoencoderConfig:
+    """Stage 0: object-free autoencoder for the anomaly-based object detector."""
+
+    image_size: int = param(64, "camera image size in pixels (our choice; must match the fixation envs)")
+    num_images: int = param(12000, "object-free renders to collect, both cameras counted (our choice)")
+    steps_per_episode: int = param(10, "random camera actions after each reset while collecting (our choice): "
+                                       "covers gazes the fixation policy reaches, not only the reset's")
+    num_envs: int = param(4, "envs stepped as one batch while collecting (our choice)")
+    val_fraction: float = param(0.1, "held-out share of the renders for the validation loss (our choice)")
+    channels: tuple[int, ...] = param((16, 32, 64, 128),
+                                      "conv channels per stride-2 layer (our choice; paper gives none)")
+    latent_dim: int = param(128, "dense bottleneck size (our choice): small enough not to reconstruct new objects")
+    loss: str = param("l1", "reconstruction loss 'l1' or 'mse' (our choice: l1 matches the |I - AE(I)| error used)")
+    epochs: int = param(50, "passes over the training renders (our choice)")
+    batch_size: int = param(64, "minibatch size (our choice)")
+    lr: float = param(1e-3, "Adam learning rate (our choice)")
+    bandwidth: float = param(2.5, "KDE bandwidth (px) of the detector calibrated here (our choice, "
+                                  "= AnomalyDetector's default)")
+    opening_radius: int = param(1, "error-map opening of that detector (= AnomalyDetector's default)")
+    calibration_quantile: float = param(0.95, "object-free peak-mass quantile stored as the detector's "
+                                              "confidence-0.5 reference (our choice: measured at 64x64, 5 % of "
+                                              "empty views 'sure' against 6 % of visible objects 'unsure'; "
+                                              "0.99 gives 1.3 % / 18 %)")
+    seed: int = param(1, "seed of the envs and of the training")
+    threads: int = param(1, "torch threads (1 is fastest on a shared CPU)")
+    out: str = param("artifacts/autoencoder_64.pt", "artifact path")
+    log_dir: str = param("runs", "CSVLogger folder")
+    exp_name: str = param("pretrain_autoencoder", "CSVLogger experiment name")
+    overwrite: bool = param(False, "retrain even if --out already holds an artifact of this config")
+    progress: bool = param(True, "tqdm progress bars (our choice)")
+
+    def __post_init__(self):
+        down = 2 ** len(self.channels)
+        require(self.image_size > 0 and self.image_size % down == 0,
+                f"image_size {self.image_size} must be a positive multiple of {down} (2 ** len(channels))")
+        require(self.num_images >= 20, f"num_images {self.num_images} must be >= 20")
+        require(self.steps_per_episode >= 0, "steps_per_episode must be >= 0")
+        require(self.num_envs >= 1, "num_envs must be >= 1")
+        require(0.0 < self.val_fraction < 0.5, f"val_fraction {self.val_fraction} must lie in (0, 0.5)")
+        require(self.latent_dim > 0 and all(c > 0 for c in self.channels), "latent_dim and channels must be > 0")
+        require(self.loss in ("l1", "mse"), f"unknown loss {self.loss!r}; valid: 'l1', 'mse'")
+        require(self.epochs >= 1 and self.batch_size >= 1 and self.lr > 0, "epochs, batch_size, lr must be > 0")
+        require(self.bandwidth > 0 and self.threads >= 1, "bandwidth and threads must be > 0")
+        require(0.5 <= self.calibration_quantile < 1.0,
+                f"calibration_quantile {self.calibration_quantile} must lie in [0.5, 1)")
+        require(self.opening_radius >= 0, "opening_radius must be >= 0")
+
+
+# fields that do not change the trained model
+_IGNORED = ("out", "log_dir", "exp_name", "overwrite", "threads", "progress")
+# fields that change only the post-training calibration: a change recalibrates, no retraining
+_CALIBRATION_ONLY = ("calibration_quantile", "bandwidth", "opening_radius")
+
+
+def recalibrate(cfg: PretrainAutoencoderConfig, out: Path, metrics: dict) -> dict:
+    """Redo the calibration of a trained artifact on the same validation renders (same seed)."""
+    log.info("%s: same training config, new calibration settings: recalibrating (no retraining)", out)
+    model = load_autoencoder(out, image_size=cfg.image_size)
+    _, val, _ = split(cfg, collect_object_free_images(cfg))
+    metrics = {**metrics, **calibrate(model, val, cfg)}
+    save_autoencoder(out, model, config=to_dict(cfg), metrics=metrics)
+    log.info("saved %s: reference_mass=%.4g", out, metrics["reference_mass"])
+    return metrics
+
+
+def collect_object_free_images(cfg: PretrainAutoencoderConfig) -> torch.Tensor:
+    """(N, H, W, 3) uint8 renders of the scene without object, both cameras, random gazes."""
+    env = make_env("object_fixation", num_envs=cfg.num_envs, image_size=cfg.image_size, seed=cfg.seed,
+                   with_object=False)
+    frames: list[torch.Tensor] = []
+    n = 0
+    with tqdm(total=cfg.num_images, desc="stage 0 collect", unit="img", disable=not cfg.progress) as bar:
+        while n < cfg.num_images:
+            # rollout resets first (a new random gaze), then takes random camera actions
+            td = env.rollout(cfg.steps_per_episode + 1, break_when_any_done=False)
+            imgs = torch.stack([td["pixels_left"], td["pixels_right"]], 0).reshape(
+                -1, cfg.image_size, cfg.image_size, 3)
+            frames.append(imgs)
+            n += imgs.shape[0]
+            bar.update(imgs.shape[0])
+    env.close()
+    return torch.cat(frames)[: cfg.num_images]
+
+
+def _loss(cfg, recon, x):
+    return (recon - x).abs().mean() if cfg.loss == "l1" else (recon - x).pow(2).mean()
+
+
+@torch.no_grad()
+def validation_loss(model: ConvAutoencoder, images: torch.Tensor, cfg: PretrainAutoencoderConfig) -> float:
+    model.eval()
+    total = 0.0
+    for chunk in images.split(256):
+        x = to_float_image(chunk)
+        total += float(_loss(cfg, model(x), x)) * chunk.shape[0]
+    return total / images.shape[0]
+
+
+def calibrate(model: ConvAutoencoder, images: torch.Tensor, cfg: PretrainAutoencoderConfig) -> dict[str, float]:
+    """Store the detector's confidence reference in the model; report the object-free noise floor."""
+    masses = AnomalyDetector.calibrate(model, images, cfg.calibration_quantile, bandwidth=cfg.bandwidth,
+                                       opening_radius=cfg.opening_radius)
+    return {"object_free_peak_mass_p50": float(masses.quantile(0.5)),
+            "object_free_peak_mass_p90": float(masses.quantile(0.9)),
+            "object_free_peak_mass_p99": float(masses.quantile(0.99)),
+            "object_free_peak_mass_max": float(masses.max()),
+            "reference_mass": float(model.object_free_peak_mass)}
+
+
+def split(cfg: PretrainAutoencoderConfig, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Generator]:
+    """(train, validation) renders, the same for the same seed; and the generator for shuffling."""
+    gen = torch.Generator().manual_seed(cfg.seed)
+    perm = torch.randperm(images.shape[0], generator=gen)
+    n_val = max(1, int(round(cfg.val_fraction * images.shape[0])))
+    return images[perm[n_val:]], images[perm[:n_val]], gen
+
+
+def train(cfg: PretrainAutoencoderConfig, images: torch.Tensor, logger=None) -> tuple[ConvAutoencoder, dict]:
+    tr, val, gen = split(cfg, images)
+    torch.manual_seed(cfg.seed)
+    model = ConvAutoencoder(cfg.image_size, cfg.channels, cfg.latent_dim)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    steps_per_epoch = (tr.shape[0] + cfg.batch_size - 1) // cfg.batch_size
+    step, t0 = 0, time.perf_counter()
+    bar = tqdm(total=cfg.epochs * steps_per_epoch, desc="stage 0 train", unit="batch", disable=not cfg.progress)
+    for epoch in range(cfg.epochs):
+        model.train()
+        order = torch.randperm(tr.shape[0], generator=gen)
+        for idx in order.split(cfg.batch_size):
+            x = to_float_image(tr[idx])
+            loss = _loss(cfg, model(x), x)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            step += 1
+            bar.update(1)
+            if logger is not None and step % 10 == 0:
+                logger.log_scalar("train/loss", loss.item(), step=step)
+        val_loss = validation_loss(model, val[:512], cfg)
+        bar.set_postfix(epoch=epoch, loss=f"{loss.item():.4f}", val=f"{val_loss:.4f}")
+        if logger is not None:
+            logger.log_scalar("val/loss", val_loss, step=step)
+    bar.close()
+    train_time = time.perf_counter() - t0
+    metrics = {"val_loss": validation_loss(model, val, cfg), **calibrate(model, val, cfg)}
+    metrics.update(train_time_s=train_time, train_loss=float(loss.item()), num_train_images=int(tr.shape[0]),
+                   num_val_images=int(val.shape[0]), updates=step,
+                   num_params=sum(p.numel() for p in model.parameters()))
+    return model.eval().requires_grad_(False), metrics
+
+
+def run(cfg: PretrainAutoencoderConfig) -> dict:
+    """Stage 0, cached: returns the artifact's metrics (with ``"artifact"``: its path, ``"reused"``)."""
+    torch.set_num_threads(cfg.threads)
+    config = to_dict(cfg)
+    out = Path(cfg.out)
+    if out.exists() and not cfg.overwrite:
+        try:
+            blob = load_artifact(out, kind="autoencoder", expected_config=config,
+                                 ignore_config_keys=_IGNORED + _CALIBRATION_ONLY)
+        except ArtifactError as err:
+            log.warning("retraining stage 0: %s", err)
+        else:
+            if all(blob["config"].get(k) == config[k] for k in _CALIBRATION_ONLY):
+                log.info("%s already holds an autoencoder of this config (overwrite=true retrains)", out)
+                return {**blob["payload"]["metrics"], "artifact": str(out), "reused": True}
+            return {**recalibrate(cfg, out, blob["payload"]["metrics"]), "artifact": str(out), "reused": False}
+
+    from torchrl.record.loggers import CSVLogger
+
+    logger = CSVLogger(cfg.exp_name, log_dir=cfg.log_dir)
+    logger.log_hparams(config)
+    t0 = time.perf_counter()
+    images = collect_object_free_images(cfg)
+    collect_time = time.perf_counter() - t0
+    model, metrics = train(cfg, images, logger)
+    metrics["collect_time_s"] = collect_time
+    for k, v in metrics.items():
+        logger.log_scalar(f"final/{k}", float(v), step=0)
+    save_autoencoder(out, model, config=config, metrics=metrics)
+    metrics["artifact_bytes"] = out.stat().st_size
+    return {**metrics, "artifact": str(out), "reused": False}

@@ -1,0 +1,161 @@
+"""One trainer for every stage and algorithm: a 3-D camera stage, the 7-D touch stage, an injected TD3."""
+
+import pytest
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.transforms import Transform
+from torchrl.objectives import SoftUpdate, TD3Loss
+from toy_env import PointReachEnv, make_toy_models
+
+from stagewise_trl.evaluation import EpisodeSuccess, FixationError, TrainSuccessCounter
+from stagewise_trl.models import make_fixation_actor_critic, make_touch_actor, make_touch_critic
+from stagewise_trl.tasks import make_env
+from stagewise_trl.trainer import (
+    OffPolicyTrainer,
+    TrainerConfig,
+    make_ddpg_update,
+    make_exploration,
+    make_replay_buffer,
+)
+from stagewise_trl.transforms import DifferenceDetector, FixationReward
+
+torch.set_num_threads(1)
+
+
+def _cfg(tmp_path, **kw):
+    base = dict(total_frames=200, frames_per_batch=50, init_random_frames=50, eval_every_frames=100,
+                eval_episodes=2, checkpoint_every_frames=100, log_every_frames=50, out_dir=str(tmp_path / "run"),
+                wandb_mode="disabled", progress=False)
+    base.update(kw)
+    return TrainerConfig(**base)
+
+
+def test_a_camera_action_stage_trains_through_the_trainer(tmp_path):
+    size = 32
+
+    def env_fn():
+        return TransformedEnv(make_env("hand_fixation", image_size=size, episode_length=10, seed=3),
+                              Compose(DifferenceDetector(), FixationReward(size, target="hand")))
+
+    spec = env_fn().action_spec
+    assert spec.shape[-1] == 3
+    actor, critic = make_fixation_actor_critic(spec, image_size=(size, size))
+    evaluation = FixationError(lambda: make_env("hand_fixation", image_size=size, episode_length=10, seed=99),
+                               target="hand", max_steps=10)
+    trainer = OffPolicyTrainer(_cfg(tmp_path), env_fn, actor, make_ddpg_update(actor, critic, spec),
+                               exploration=make_exploration(spec, 0.05), replay_buffer=make_replay_buffer(500),
+                               evaluation=evaluation)
+    summary = trainer.train()
+    trainer.close()
+    assert summary["frames"] == 200 and summary["updates"] == 200  # updates from the first batch on
+    assert summary["score_name"] == "neg_fixation_error_px" and summary["best_score"] <= 0
+    last = summary["eval_history"][-1]
+    assert 0 <= last["final_median_px_left"] and 0 <= last["within_2px_both"] <= 1
+    assert (tmp_path / "run" / "best_policy.pt").is_file()
+
+
+class _PalmDistance(Transform):
+    # a test-local reward; the method's touch rewards are transforms of their own
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        priv = next_tensordict["privileged"]
+        dist = torch.linalg.norm(priv["palm_pos"] - priv["object_pos"], dim=-1, keepdim=True)
+        next_tensordict.set("reward", -dist + next_tensordict["palm_touch"].float())
+        return next_tensordict
+
+
+def test_the_touch_stage_trains_through_the_same_trainer(tmp_path):
+    def env_fn():
+        return TransformedEnv(make_env("touch", num_envs=2, seed=0), _PalmDistance())
+
+    spec = make_env("touch").action_spec
+    actor, critic = make_touch_actor(spec), make_touch_critic(spec)
+    counter = TrainSuccessCounter("palm_touch")
+    trainer = OffPolicyTrainer(_cfg(tmp_path), env_fn, actor, make_ddpg_update(actor, critic, spec),
+                               exploration=make_exploration(spec, (0.01,) * 4 + (0.04,) * 3),
+                               evaluation=EpisodeSuccess(lambda: make_env("touch", seed=5), max_steps=20),
+                               on_batch=[counter])
+    summary = trainer.train()
+    trainer.close()
+    assert summary["frames"] == 200 and summary["score_name"] == "success_rate"
+    assert 0.0 <= summary["best_score"] <= 1.0 and counter.episodes == summary["episodes"]
+
+
+class MinimalTD3Update:
+    """TD3 (Fujimoto et al. 2018) on TorchRL's TD3Loss: twin critics, target smoothing, delayed actor."""
+
+    def __init__(self, actor, critic, spec, *, policy_delay=2, lr=1e-3, tau=0.005):
+        self.loss = TD3Loss(actor, critic, action_spec=spec, num_qvalue_nets=2, policy_noise=0.02, noise_clip=0.05)
+        self.loss.make_value_estimator(gamma=0.99)
+        self.actor_opt = torch.optim.Adam(list(self.loss.actor_network_params.values(True, True)), lr=lr)
+        self.critic_opt = torch.optim.Adam(list(self.loss.qvalue_network_params.values(True, True)), lr=lr)
+        self.targets = SoftUpdate(self.loss, tau=tau)
+        self.policy_delay, self.count, self.actor_steps = policy_delay, 0, 0
+        self._hp = {"algorithm": "td3", "policy_delay": policy_delay, "lr": lr, "tau": tau}
+
+    def __call__(self, batch, *, frame=None):
+        out = self.loss(batch)
+        actor_turn = self.count % self.policy_delay == 0
+        total = out["loss_qvalue"] + (out["loss_actor"] if actor_turn else 0.0)
+        self.actor_opt.zero_grad(set_to_none=True)
+        self.critic_opt.zero_grad(set_to_none=True)
+        total.backward()  # both backwards before any step: the actor graph reads the critic's weights
+        self.critic_opt.step()
+        if actor_turn:
+            self.actor_opt.step()
+            self.targets.step()
+            self.actor_steps += 1
+        self.count += 1
+        return out
+
+    def hparams(self):
+        return dict(self._hp)
+
+    def state_dict(self):
+        return {"loss": self.loss.state_dict(), "actor_opt": self.actor_opt.state_dict(),
+                "critic_opt": self.critic_opt.state_dict(), "count": self.count, "actor_steps": self.actor_steps}
+
+    def load_state_dict(self, state):
+        self.loss.load_state_dict(state["loss"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.count, self.actor_steps = state["count"], state["actor_steps"]
+
+
+def test_an_injected_td3_update_trains_and_resumes_without_editing_the_trainer(tmp_path):
+    torch.manual_seed(0)
+    actor, critic = make_toy_models()
+    spec = PointReachEnv().action_spec
+    actor.module.net[-1] = nn.Sequential(actor.module.net[-1], nn.Tanh(), _Scale(0.1))  # TD3's bounded actor
+    update = MinimalTD3Update(actor, critic, spec)
+    cfg = _cfg(tmp_path, total_frames=2500, frames_per_batch=100, init_random_frames=200, eval_every_frames=500,
+               eval_episodes=20, checkpoint_every_frames=500, log_every_frames=500)
+    evaluation = EpisodeSuccess(lambda: PointReachEnv(), success_key="success", max_steps=30)
+    trainer = OffPolicyTrainer(cfg, lambda: PointReachEnv(), actor, update,
+                               exploration=make_exploration(spec, 0.03), evaluation=evaluation)
+    summary = trainer.train()
+    assert summary["updates"] == 2500 - 200 + 100 and update.actor_steps == (summary["updates"] + 1) // 2
+    assert summary["best_score"] >= 0.6, summary["eval_history"]
+    # the TD3 state is checkpointed: a longer run resumes from it
+    longer = OffPolicyTrainer(_cfg(tmp_path, **{**cfg.__dict__, "total_frames": 2600}), lambda: PointReachEnv(),
+                              actor, MinimalTD3Update(actor, critic, spec), exploration=make_exploration(spec, 0.03),
+                              evaluation=evaluation)
+    resumed = longer.train()
+    assert resumed["resumed_from"] == 2500 and longer.update.count == summary["updates"] + 100
+
+
+class _Scale(nn.Module):
+    def __init__(self, scale):
+        super().__init__()
+        self.scale = scale
+
+    def forward(self, x):
+        return x * self.scale
+
+
+@pytest.mark.parametrize("bad", [(0.1, 0.2, 0.3, 0.4), (-0.1,)])
+def test_exploration_for_a_camera_action_names_the_action_size(bad):
+    spec = make_env("object_fixation", image_size=16).action_spec
+    with pytest.raises(ValueError, match="noise sigma"):
+        make_exploration(spec, bad)
