@@ -138,18 +138,23 @@ class FixationError:
         target: ``"object"`` (stage 1) or ``"hand"`` (stage 2).
         max_steps: steps per episode (our choice: the task's episode length).
         collapse_drop: warn when the score falls this many pixels below the best (our choice: 5).
+        image_size: the rendered camera size the privileged projections refer to (default: the
+            size of the ``pixels_left`` the policy sees).
     """
 
     score_name = "neg_fixation_error_px"
 
     def __init__(self, env_fn: Callable[[], EnvBase], target: str = "object", max_steps: int = 30,
-                 within_px: float = 2.0, collapse_drop: float = 5.0) -> None:
+                 within_px: float = 2.0, collapse_drop: float = 5.0, image_size: int | None = None) -> None:
         if target not in ("object", "hand"):
             raise ValueError(f"unknown target {target!r}; valid: 'object', 'hand'")
         if max_steps < 1 or within_px <= 0 or collapse_drop <= 0:
             raise ValueError("max_steps must be >= 1, within_px and collapse_drop > 0")
         self.env_fn, self.target = env_fn, target
         self.max_steps, self.within_px, self.collapse_drop = int(max_steps), float(within_px), float(collapse_drop)
+        # the rendered camera size, which the privileged projections refer to (the policy may see
+        # downsampled images): None reads it from the env's pixels
+        self.image_size = image_size
         self._env: EnvBase | None = None
 
     def final_errors(self, policy, *, episodes: int, seed: int) -> dict[str, torch.Tensor]:
@@ -165,7 +170,8 @@ class FixationError:
             while len(last[CAMERAS[0]]) < episodes:
                 roll = env.rollout(self.max_steps, policy, break_when_any_done=False)
                 roll = roll.reshape(-1, roll.shape[-1])
-                size = roll["pixels_left"].shape[-3:-1]
+                size = ((self.image_size, self.image_size) if self.image_size is not None
+                        else roll["pixels_left"].shape[-3:-1])
                 for c in CAMERAS:
                     start = _error_px(roll[:, 0]["privileged"], self.target, c, size)
                     end = _error_px(roll[:, -1]["next", "privileged"], self.target, c, size)

@@ -29,7 +29,8 @@ from stagewise_trl.models.cache import cached
 from stagewise_trl.models.mlp import MLP, _small_last_layer
 
 __all__ = ["StereoEncoder", "FixationCriticNet", "FixationActorNet", "make_fixation_critic",
-           "make_fixation_actor", "make_fixation_actor_critic"]
+           "make_fixation_actor", "make_fixation_actor_critic", "TargetEncoder", "TargetActorNet",
+           "TargetCriticNet", "make_target_fixation_actor_critic"]
 
 
 class StereoEncoder(nn.Module):
@@ -118,3 +119,106 @@ def make_fixation_actor_critic(action_spec: Any, **kwargs: Any) -> tuple[Actor, 
     actor = make_fixation_actor(action_spec, critic, in_keys, action_key,
                                 hidden=actor_kw.get("actor_hidden", (200,)))
     return actor, critic
+
+
+# -- the perception-bottleneck fixation networks (what stages 1-2 train) ----------------------------
+
+class TargetEncoder(nn.Module):
+    """Per camera, where the target is: uint8 images -> (x, y, visibility logit) per camera, (..., 6).
+
+    Our choice (the paper gives no architecture; DESIGN §4 measured that a plain strided conv
+    encoder trained by the critic alone learns nothing in 15 CPU minutes): a spatial soft-argmax
+    (keypoint) encoder, which outputs image coordinates directly, shared by both cameras (they see
+    the same kind of scene). Two convolutions (the first stride 2), ``keypoints`` softmax maps
+    whose expected (x, y) go through one linear layer to the target's position in normalised image
+    coordinates ((px - centre) / (size / 2), so about [-1, 1]) and a visibility logit.
+
+    It is trained by regression on the reward's own detector outputs (weak supervision, see
+    :class:`~stagewise_trl.objectives.auxiliary.DetectorRegression`), never on privileged truths.
+    """
+
+    def __init__(self, image_size: int = 32, channels: int = 16, keypoints: int = 8) -> None:
+        super().__init__()
+        if image_size % 2:
+            raise ValueError(f"image_size must be even, got {image_size}")
+        self.image_size, self.keypoints = int(image_size), int(keypoints)
+        self.convs = nn.Sequential(
+            nn.Conv2d(3, channels, 5, stride=2, padding=2), nn.ReLU(),
+            nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(channels, keypoints, 1))
+        side = image_size // 2
+        grid = (torch.arange(side, dtype=torch.float32) + 0.5) / side * 2 - 1  # feature-cell centres in [-1, 1]
+        self.register_buffer("grid", grid)
+        self.head = nn.Linear(2 * keypoints, 3)
+        self.out_dim = 6
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        return cached(self, (left, right), lambda: self._encode(left, right))
+
+    def keypoints_xy(self, images: torch.Tensor) -> torch.Tensor:
+        """(N, H, W, 3) uint8 -> (N, K, 2) expected keypoint coordinates in [-1, 1]."""
+        maps = self.convs(to_float_image(images))  # (N, K, h, w)
+        n, k, h, w = maps.shape
+        prob = torch.softmax(maps.reshape(n, k, h * w), -1).reshape(n, k, h, w)
+        x = (prob.sum(-2) * self.grid[:w]).sum(-1)
+        y = (prob.sum(-1) * self.grid[:h]).sum(-1)
+        return torch.stack([x, y], -1)
+
+    def _encode(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        if left.shape[-3:-1] != (self.image_size, self.image_size):
+            raise ValueError(f"TargetEncoder expects {self.image_size}x{self.image_size} images, "
+                             f"got {tuple(left.shape[-3:-1])}")
+        lead = left.shape[:-3]
+        both = torch.cat([left.reshape(-1, *left.shape[-3:]), right.reshape(-1, *right.shape[-3:])])
+        out = self.head(self.keypoints_xy(both).flatten(1))  # (2N, 3)
+        n = out.shape[0] // 2
+        return torch.cat([out[:n], out[n:]], -1).reshape(*lead, 6)
+
+
+def _target_features(encoder: TargetEncoder, left, right) -> torch.Tensor:
+    """Detached (x, y, visibility probability) per camera: the policy's view of the target."""
+    with torch.no_grad():
+        out = encoder(left, right)
+    return torch.cat([out[..., 0:2], torch.sigmoid(out[..., 2:3]), out[..., 3:5], torch.sigmoid(out[..., 5:6])], -1)
+
+
+class TargetActorNet(nn.Module):
+    """pi(I_left, I_right, q_camera) -> Δq_camera: MLP on [target features, q_camera], linear output."""
+
+    def __init__(self, encoder: TargetEncoder, camera_dim: int = 3, action_dim: int = 3,
+                 hidden: Sequence[int] = (200, 150)) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.pi = MLP(encoder.out_dim + camera_dim, hidden, action_dim)
+        _small_last_layer(self.pi, 3e-3)
+
+    def forward(self, left, right, q_camera):
+        return self.pi(torch.cat([_target_features(self.encoder, left, right), q_camera], -1))
+
+
+class TargetCriticNet(nn.Module):
+    """Q(I_left, I_right, q_camera, a): MLP on [target features, q_camera, a] (features detached)."""
+
+    def __init__(self, encoder: TargetEncoder, camera_dim: int = 3, action_dim: int = 3,
+                 hidden: Sequence[int] = (250, 200)) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.q = MLP(encoder.out_dim + camera_dim + action_dim, hidden, 1)
+        _small_last_layer(self.q, 3e-3)
+
+    def forward(self, left, right, q_camera, action):
+        return self.q(torch.cat([_target_features(self.encoder, left, right), q_camera, action], -1))
+
+
+def make_target_fixation_actor_critic(action_spec: Any, *, image_size: int = 32, channels: int = 16,
+                                      keypoints: int = 8, in_keys: Sequence[Any] = _IN,
+                                      action_key: Any = "action", actor_hidden: Sequence[int] = (200, 150),
+                                      critic_hidden: Sequence[int] = (250, 200)
+                                      ) -> tuple[Actor, ValueOperator, TargetEncoder]:
+    """Actor and critic of stages 1-2 sharing one :class:`TargetEncoder` (returned third)."""
+    encoder = TargetEncoder(image_size, channels, keypoints)
+    dim = int(action_spec.shape[-1])
+    actor = Actor(TargetActorNet(encoder, 3, dim, actor_hidden), in_keys=list(in_keys), out_keys=[action_key],
+                  spec=action_spec)
+    critic = ValueOperator(TargetCriticNet(encoder, 3, dim, critic_hidden), in_keys=[*in_keys, action_key])
+    return actor, critic, encoder

@@ -1,0 +1,333 @@
+"""Stages 1 and 2: fixating the object and the hand from raw pixels (paper §III-C, §III-D).
+
+Both stages share one MDP (state: both camera images and q_camera; action: Δq_camera) and one
+recipe: DDPG with inverting gradients through the project's trainer, the reward computed by
+transforms from a weakly supervised detector — the autoencoder's anomaly for the object (eq. 6),
+the image difference around a finger move for the hand (eq. 7). Stage 2 also grows the data set D
+of (q_robot, q_camera) pairs with a high fixation reward and fits the hand-eye map f_η on it
+(:class:`~stagewise_trl.hand_eye.HandEyeLearner`).
+
+The policy (our choice, see :class:`~stagewise_trl.models.TargetEncoder`): a keypoint encoder on
+half-resolution images (32x32; the detector keeps 64x64) that outputs where the target is in each
+camera, trained by regression on the detector outputs stored with each transition
+(:class:`~stagewise_trl.objectives.auxiliary.DetectorRegression`), and actor/critic MLPs on top,
+trained by DDPG. The detector is the reward's and the encoder's teacher only: the policy never
+receives its output. Nothing privileged enters the training env (``privileged`` is excluded
+before the replay buffer); the evaluation envs keep it to score the policy.
+
+Each stage is cached by its configuration (:func:`~stagewise_trl.stages.cache.cached_stage`) and
+resumes from its trainer checkpoint after a crash.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
+
+from stagewise_trl.artifacts import ArtifactError, load_artifact
+from stagewise_trl.config import choice, param, require, to_dict
+from stagewise_trl.evaluation import FixationError, fixation_summary
+from stagewise_trl.hand_eye import HandEyeLearner, hand_eye_error_deg
+from stagewise_trl.models import load_autoencoder
+from stagewise_trl.models.fixation import make_target_fixation_actor_critic
+from stagewise_trl.objectives.auxiliary import AuxiliaryUpdate, DetectorRegression
+from stagewise_trl.stages.cache import StageArtifactError, cached_stage
+from stagewise_trl.tasks import make_env
+from stagewise_trl.trainer import (
+    DDPGConfig,
+    OffPolicyTrainer,
+    TrainerConfig,
+    load_policy,
+    make_ddpg_update,
+    make_exploration,
+    make_replay_buffer,
+)
+from stagewise_trl.transforms import AnomalyDetector, DifferenceDetector, FixationReward
+from stagewise_trl.transforms.images import DownsampleImages
+
+__all__ = ["ObjectFixationConfig", "HandFixationConfig", "run_object_fixation", "run_hand_fixation",
+           "load_fixation_policy", "make_policy_env", "evaluate_fixation"]
+
+log = logging.getLogger("stagewise_trl.stages.fixation")
+
+TASK = {"object": "object_fixation", "hand": "hand_fixation"}
+ARTIFACT_KIND = {"object": "object_fixation_policy", "hand": "hand_fixation_policy"}
+RECIPE = {"object": "python recipes/fixate_object.py", "hand": "python recipes/fixate_hand.py"}
+
+
+@dataclasses.dataclass
+class ObjectFixationConfig:
+    """Stage 1: object fixation from pixels (DDPG + inverting gradients, eq.-6 reward from the anomaly)."""
+
+    out_dir: str = param("runs/fixate_object", "folder of the stage's artifact, checkpoint and logs")
+    image_size: int = param(64, "rendered camera size, the detector's input (our choice; = stage 0's)")
+    policy_image_size: int = param(32, "images the policy sees, area-downsampled (our choice: 4x cheaper convs)")
+    num_envs: int = param(4, "robots stepped per env call (our choice)")
+    episode_length: int = param(30, "steps per fixation episode (our choice; the paper gives none)")
+    action_bound: float = param(0.1, "max |Δq_camera| per joint and step, rad (our choice, ≈5.7°)")
+    total_frames: int = param(48_000, "env steps in all (our choice: ≈15 min here; the paper: 200 000 "
+                                      "iterations on a GPU)")
+    frames_per_batch: int = param(120, "frames between update phases (our choice: one episode of 4 robots)")
+    init_random_frames: int = param(2_400, "uniformly random warm-up frames (our choice)")
+    updates_per_frame: float = param(0.5, "gradient updates per frame (our choice)")
+    batch_size: int = param(64, "minibatch (our choice; the paper's N_b = 32 is for touching)")
+    buffer_size: int = param(50_000, "replay capacity, transitions of ≈12 KB (our choice)")
+    noise_sigma: float = param(0.02, "Gaussian exploration std on Δq_camera, rad (our choice)")
+    gamma: float = param(0.9, "discount (our choice: a fixation takes ≤ 15 steps)")
+    tau: float = param(0.005, "soft target update rate (our choice)")
+    actor_lr: float = param(3e-4, "actor Adam learning rate (our choice)")
+    critic_lr: float = param(1e-3, "critic Adam learning rate (our choice)")
+    aux_lr: float = param(1e-3, "encoder Adam learning rate of the detector regression (our choice)")
+    keypoints: int = param(8, "soft-argmax keypoints of the encoder (our choice)")
+    channels: int = param(16, "conv channels of the encoder (our choice)")
+    eval_every_frames: int = param(6_000, "frames between noise-free evaluations (our choice)")
+    eval_episodes: int = param(20, "episodes per periodic evaluation (our choice)")
+    test_scenes: int = param(200, "held-out scenes of the final evaluation (issue: 200)")
+    checkpoint_every_frames: int = param(6_000, "frames between checkpoints (our choice)")
+    seed: int = param(0, "seed of the envs, networks and noise")
+    threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)")
+    wandb_mode: str = param("offline", "wandb: offline | online | disabled")
+    wandb_group: str = param("", "wandb group (our choice: none)")
+    progress: bool = param(True, "tqdm progress bar")
+    overwrite: bool = param(False, "retrain even if out_dir holds an artifact of this config")
+
+    target = "object"
+
+    def __post_init__(self) -> None:
+        require(isinstance(self.image_size, int) and self.image_size > 0, "image_size must be a positive int")
+        require(self.policy_image_size > 0 and self.image_size % self.policy_image_size == 0
+                and self.policy_image_size % 2 == 0,
+                f"policy_image_size {self.policy_image_size} must be even and divide image_size {self.image_size}")
+        for name in ("num_envs", "episode_length", "batch_size", "buffer_size", "keypoints", "channels",
+                     "eval_episodes", "test_scenes", "threads"):
+            require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        require(self.action_bound > 0 and self.noise_sigma >= 0 and self.aux_lr > 0,
+                "action_bound and aux_lr must be > 0, noise_sigma >= 0")
+        choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
+        self.trainer_config()  # validates the schedule (multiples of frames_per_batch, ...)
+        self.ddpg_config()
+
+    @property
+    def task(self) -> str:
+        return TASK[self.target]
+
+    def trainer_config(self) -> TrainerConfig:
+        return TrainerConfig(
+            total_frames=self.total_frames, frames_per_batch=self.frames_per_batch,
+            init_random_frames=self.init_random_frames, updates_per_frame=self.updates_per_frame,
+            batch_size=self.batch_size, buffer_size=self.buffer_size, eval_every_frames=self.eval_every_frames,
+            eval_episodes=self.eval_episodes, checkpoint_every_frames=self.checkpoint_every_frames,
+            log_every_frames=self.frames_per_batch * 10, out_dir=str(Path(self.out_dir) / "train"),
+            exp_name=f"fixate_{self.target}", wandb_mode=self.wandb_mode, wandb_group=self.wandb_group,
+            seed=self.seed, num_threads=self.threads, progress=self.progress)
+
+    def ddpg_config(self) -> DDPGConfig:
+        return DDPGConfig(gamma=self.gamma, tau=self.tau, actor_lr=self.actor_lr, critic_lr=self.critic_lr)
+
+    def env_options(self) -> dict[str, Any]:
+        return dict(image_size=self.image_size, episode_length=self.episode_length, action_bound=self.action_bound)
+
+    @property
+    def artifact_path(self) -> Path:
+        return Path(self.out_dir) / f"{self.task}.pt"
+
+
+@dataclasses.dataclass
+class HandFixationConfig(ObjectFixationConfig):
+    """Stage 2: hand fixation from pixels (eq.-7 reward from the finger-move difference) and f_η."""
+
+    out_dir: str = param("runs/fixate_hand", "folder of the stage's artifact, checkpoint and logs")
+    sample_threshold: float = param(1.8, "a (q_robot, q_camera) pair joins D when the fixation reward is above "
+                                         "this, in [-2, 2) (our choice: both cameras within ≈2 px at 64x64)")
+    hand_eye_batch: int = param(32, "f_η minibatch N_bf (paper)")
+    hand_eye_lr: float = param(1e-3, "f_η Adam learning rate (our choice)")
+    hand_eye_final_steps: int = param(5_000, "extra f_η steps on the final D (our choice; D no longer grows)")
+    hand_eye_test_poses: int = param(500, "held-out arm poses scoring f_η against the analytic angles (issue)")
+
+    target = "hand"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        require(-2.0 <= self.sample_threshold < 2.0,
+                f"sample_threshold {self.sample_threshold} must lie in [-2, 2), the eq.-7 reward's range")
+        require(self.hand_eye_batch >= 1 and self.hand_eye_lr > 0 and self.hand_eye_final_steps >= 0
+                and self.hand_eye_test_poses >= 1, "hand-eye batch, lr, steps and test poses must be positive")
+
+
+# -- envs ----------------------------------------------------------------------------------------------
+def _after_keys(target: str) -> list[str]:
+    return ["pixels_left_after", "pixels_right_after"] if target == "hand" else []
+
+
+def make_policy_env(cfg: ObjectFixationConfig, *, seed: int, num_envs: int | None = None, detector=None,
+                    task: str | None = None, keep_privileged: bool = False, **options: Any) -> TransformedEnv:
+    """The fixation env as the policy sees it: images downsampled to ``policy_image_size``.
+
+    With ``detector``, the detector (on the full-size images) and the fixation reward run first, so the
+    transitions carry the reward and the detector outputs (the encoder's regression labels). Without
+    ``keep_privileged`` the ``privileged`` truths are removed: that is the training env.
+    """
+    env = make_env(task or cfg.task, num_envs=num_envs or cfg.num_envs, seed=seed, **{**cfg.env_options(), **options})
+    transforms = []
+    if detector is not None:
+        transforms += [detector, FixationReward(cfg.image_size, target=cfg.target)]
+    transforms.append(DownsampleImages(factor=cfg.image_size // cfg.policy_image_size))
+    dropped: list = _after_keys(cfg.target)
+    if not keep_privileged:  # TorchRL's ExcludeTransform takes leaves, not a whole sub-TensorDict
+        dropped += [("privileged", *((k,) if isinstance(k, str) else k))
+                    for k in env.observation_spec["privileged"].keys(True, True)]
+    if dropped:
+        transforms.append(ExcludeTransform(*dropped))
+    return TransformedEnv(env, Compose(*transforms))
+
+
+def make_detector(cfg: ObjectFixationConfig, autoencoder_path: str | Path | None):
+    if cfg.target == "hand":
+        return DifferenceDetector()
+    try:
+        model = load_autoencoder(autoencoder_path, image_size=cfg.image_size)
+    except ArtifactError as err:
+        raise StageArtifactError(f"stage 0 (the object-free autoencoder) is needed by stage 1: {err}. Make it with: "
+                                 f"python recipes/pretrain_autoencoder.py --image_size {cfg.image_size} "
+                                 f"--out {autoencoder_path}") from err
+    return AnomalyDetector(model)
+
+
+def build_networks(cfg: ObjectFixationConfig, action_spec):
+    return make_target_fixation_actor_critic(action_spec, image_size=cfg.policy_image_size, channels=cfg.channels,
+                                             keypoints=cfg.keypoints)
+
+
+# -- evaluation ------------------------------------------------------------------------------------------
+@torch.no_grad()
+def evaluate_fixation(cfg: ObjectFixationConfig, actor, *, scenes: int, seed: int) -> dict[str, Any]:
+    """Final fixation error (px) on ``scenes`` held-out scenes: the policy, the initial gaze, a random policy."""
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    evaluation = FixationError(lambda: make_policy_env(cfg, seed=seed, num_envs=min(scenes, 10), keep_privileged=True),
+                               target=cfg.target, max_steps=cfg.episode_length, image_size=cfg.image_size)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        learned = evaluation.final_errors(actor, episodes=scenes, seed=seed)
+    random = evaluation.final_errors(None, episodes=scenes, seed=seed)  # uniform actions over the bounds
+    evaluation.close()
+    policy = fixation_summary(learned)
+    initial = {k.replace("initial_", ""): v for k, v in policy.items() if k.startswith("initial_")}
+    initial["within_2px_both"] = float(torch.stack([learned[f"initial_{c}"] for c in ("left", "right")]
+                                                   ).le(2.0).all(0).float().mean())
+    rand = fixation_summary(random)
+    return {"scenes": scenes,
+            "policy": {k: v for k, v in policy.items() if not k.startswith("initial_")},
+            "initial_gaze": initial,
+            "random_policy": {k: v for k, v in rand.items() if not k.startswith("initial_")}}
+
+
+# -- the stages ------------------------------------------------------------------------------------------
+def _train(cfg: ObjectFixationConfig, detector, on_batch=(), run_config=None):
+    torch.manual_seed(cfg.seed)
+    spec = make_env(cfg.task, image_size=8, action_bound=cfg.action_bound).action_spec  # (3,) Δq_camera
+    actor, critic, encoder = build_networks(cfg, spec)
+    fixes = detector.position_keys, detector.confidence_keys
+    update = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, cfg.ddpg_config()),
+                             DetectorRegression(encoder, position_keys=fixes[0], confidence_keys=fixes[1],
+                                                detector_image_size=cfg.image_size), lr=cfg.aux_lr)
+    evaluation = FixationError(lambda: make_policy_env(cfg, seed=cfg.seed + 777, keep_privileged=True),
+                               target=cfg.target, max_steps=cfg.episode_length, image_size=cfg.image_size)
+    trainer = OffPolicyTrainer(
+        cfg.trainer_config(), lambda: make_policy_env(cfg, seed=cfg.seed, detector=detector), actor, update,
+        exploration=make_exploration(spec, cfg.noise_sigma, seed=cfg.seed + 1),
+        replay_buffer=make_replay_buffer(cfg.buffer_size), evaluation=evaluation, on_batch=on_batch,
+        run_config=run_config or {})
+    t0 = time.perf_counter()
+    summary = trainer.train()
+    summary["wall_s"] = time.perf_counter() - t0
+    trainer.close()
+    if Path(summary.get("best_policy") or "").is_file():
+        load_policy(summary["best_policy"], actor)  # the best evaluated policy, not the last
+    return actor, summary
+
+
+def _stage_config(cfg: ObjectFixationConfig, **extra: Any) -> dict[str, Any]:
+    keep = {k: v for k, v in to_dict(cfg).items() if k not in ("out_dir", "threads", "progress", "overwrite",
+                                                                "wandb_mode", "wandb_group")}
+    return {"stage": cfg.task, **keep, **extra}
+
+
+def _payload(cfg, actor, summary, test) -> dict[str, Any]:
+    return {"actor": actor.state_dict(), "networks": {"policy_image_size": cfg.policy_image_size,
+                                                      "channels": cfg.channels, "keypoints": cfg.keypoints},
+            "env": {"task": cfg.task, **cfg.env_options()}, "config": to_dict(cfg),
+            "train": {k: summary[k] for k in ("frames", "updates", "episodes", "best_score", "eval_history", "wall_s")
+                      if k in summary},
+            "test": test}
+
+
+def run_object_fixation(cfg: ObjectFixationConfig, autoencoder_path: str | Path) -> dict[str, Any]:
+    """Stage 1, cached by its config and stage 0's artifact; returns the artifact payload (+ ``artifact``)."""
+    torch.set_num_threads(cfg.threads)
+    detector = make_detector(cfg, autoencoder_path)  # fails at once, naming stage 0, if it is missing
+    ae_config = load_artifact(autoencoder_path, kind="autoencoder")["config"]
+    config = _stage_config(cfg, autoencoder={k: ae_config.get(k) for k in ae_config
+                                             if k not in ("out", "log_dir", "exp_name", "overwrite", "threads",
+                                                          "progress")})
+
+    def build() -> dict[str, Any]:
+        actor, summary = _train(cfg, detector, run_config=config)
+        test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + 50_000)
+        return _payload(cfg, actor, summary, test)
+
+    out = cached_stage(cfg.artifact_path, kind=ARTIFACT_KIND["object"], config=config, build=build,
+                       overwrite=cfg.overwrite)
+    return {**out, "artifact": str(cfg.artifact_path)}
+
+
+def run_hand_fixation(cfg: HandFixationConfig) -> dict[str, Any]:
+    """Stage 2 and f_η, cached by config; the artifact holds the policy, D and f_η."""
+    torch.set_num_threads(cfg.threads)
+    config = _stage_config(cfg)
+
+    def build() -> dict[str, Any]:
+        learner = HandEyeLearner(cfg.sample_threshold, batch_size=cfg.hand_eye_batch, lr=cfg.hand_eye_lr,
+                                 seed=cfg.seed + 3)
+        actor, summary = _train(cfg, DifferenceDetector(), on_batch=[learner], run_config=config)
+        online = hand_eye_error_deg(learner.model, poses=cfg.hand_eye_test_poses, seed=cfg.seed + 60_000)
+        final_loss = learner.fit(cfg.hand_eye_final_steps) if cfg.hand_eye_final_steps else learner.last_loss
+        fitted = hand_eye_error_deg(learner.model, poses=cfg.hand_eye_test_poses, seed=cfg.seed + 60_000)
+        test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + 50_000)
+        payload = _payload(cfg, actor, summary, test)
+        payload.update(hand_eye={"model": learner.model.state_dict(), "dataset": {"q_robot": learner.q_robot,
+                                                                                   "q_camera": learner.q_camera},
+                                 **learner.summary(), "final_loss": final_loss,
+                                 "error_online": online, "error": fitted})
+        return payload
+
+    out = cached_stage(cfg.artifact_path, kind=ARTIFACT_KIND["hand"], config=config, build=build,
+                       overwrite=cfg.overwrite)
+    return {**out, "artifact": str(cfg.artifact_path)}
+
+
+def load_fixation_policy(path: str | Path, target: str = "object", *, image_size: int | None = None):
+    """(actor, payload) from a stage-1/2 artifact; a missing or incompatible one names the stage and command."""
+    from stagewise_trl.stages.cache import load_stage_artifact
+
+    stage = {"object": "stage 1 (object fixation)", "hand": "stage 2 (hand fixation)"}[target]
+    art = load_stage_artifact(path, kind=ARTIFACT_KIND[target], stage=stage, command=RECIPE[target],
+                              required=("actor", "networks", "env"))
+    payload = art["payload"]
+    env = payload["env"]
+    if image_size is not None and env["image_size"] != image_size:
+        raise StageArtifactError(f"{stage} artifact {path} was trained on {env['image_size']}x{env['image_size']} "
+                                 f"images, this run uses {image_size}x{image_size}. Make a matching one with: "
+                                 f"{RECIPE[target]} --image_size {image_size}")
+    cfg = ObjectFixationConfig(image_size=env["image_size"], policy_image_size=payload["networks"]["policy_image_size"],
+                               channels=payload["networks"]["channels"], keypoints=payload["networks"]["keypoints"],
+                               action_bound=env["action_bound"], episode_length=env["episode_length"])
+    spec = make_env(env["task"], image_size=8, action_bound=env["action_bound"]).action_spec
+    actor, _, _ = build_networks(cfg, spec)
+    actor.load_state_dict(payload["actor"])
+    return actor.eval(), payload

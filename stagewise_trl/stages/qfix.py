@@ -1,0 +1,58 @@
+"""q_fix: where the stage-1 policy looks when it fixates the ball on the touch scene (paper §III-E).
+
+"After the execution of an object fixation step (using the object fixation policy π_ψ), we get the
+fixation camera angles q_fix which localize the object." The stage-1 policy runs noise-free on the
+``ball_fixation`` task (the touch scene's ball on the table, the arm at its home pose: the stage-0
+autoencoder has only seen the arm there, at the P1/P2 poses the arm itself would be an anomaly)
+for ``steps`` steps from ``starts`` random initial gazes; q_fix is the per-joint median of the final
+``q_camera`` (our choice: robust to a start that loses the ball). Its spread over the starts is
+reported, and its distance to the analytic ball-fixation angles (privileged, for evaluation only).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.envs import ExplorationType, set_exploration_type
+
+from stagewise_trl.evaluation import fixation_summary
+from stagewise_trl.stages.fixation import ObjectFixationConfig, load_fixation_policy, make_policy_env
+from stagewise_trl.tasks.scene import CAMERAS
+
+__all__ = ["compute_q_fix"]
+
+
+@torch.no_grad()
+def compute_q_fix(policy_path: str | Path, *, ball_xy: tuple[float, float] = (0.6, 0.1), starts: int = 10,
+                  steps: int = 30, seed: int = 0) -> dict[str, Any]:
+    """q_fix (rad, tilt / pan_left / pan_right) from the stage-1 artifact, with its spread and its error."""
+    if starts < 1 or steps < 1:
+        raise ValueError(f"starts and steps must be >= 1, got {starts}, {steps}")
+    actor, payload = load_fixation_policy(policy_path, "object")
+    env_cfg = payload["env"]
+    cfg = ObjectFixationConfig(image_size=env_cfg["image_size"], action_bound=env_cfg["action_bound"],
+                               episode_length=steps, policy_image_size=payload["networks"]["policy_image_size"])
+    env = make_policy_env(cfg, seed=seed, num_envs=starts, task="ball_fixation", keep_privileged=True,
+                          ball_xy=tuple(float(v) for v in ball_xy))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        roll = env.rollout(steps, actor, break_when_any_done=False)
+    env.close()
+    roll = roll.reshape(-1, roll.shape[-1])
+    final = roll[:, -1]["next"]
+    finals = final["q_camera"]  # (starts, 3)
+    q_fix = finals.median(0).values
+    analytic = final["privileged", "object_fixation_q_camera"][0]
+    size = cfg.image_size
+    centre = torch.tensor([(size - 1) / 2.0, (size - 1) / 2.0])
+    errors = {f"{when}_{c}": (src["privileged", f"object_px_{c}"] - centre).norm(dim=-1)
+              for when, src in (("final", final), ("initial", roll[:, 0])) for c in CAMERAS}
+    return {"q_fix": q_fix.tolist(), "q_fix_deg": torch.rad2deg(q_fix).tolist(), "starts": starts, "steps": steps,
+            "ball_xy": list(ball_xy),
+            "spread_deg_per_joint": torch.rad2deg(finals.std(0) if starts > 1 else torch.zeros(3)).tolist(),
+            "max_deviation_deg": float(torch.rad2deg((finals - q_fix).norm(dim=-1)).max()),
+            "analytic_deg": torch.rad2deg(analytic).tolist(),
+            "error_deg": float(torch.rad2deg((q_fix - analytic).norm())),
+            "error_deg_per_joint": torch.rad2deg((q_fix - analytic).abs()).tolist(),
+            "pixel_error": fixation_summary(errors)}

@@ -1,0 +1,66 @@
+"""Smaller policy images: area-average downsampling of uint8 HWC camera images, in place.
+
+The detectors need full-resolution images (a 4-9 px object at 64x64); the fixation policy does
+not, and its convolutions cost 4x less at half the size (our choice: 64 -> 32 for the policy).
+TorchRL's ``Resize`` works on float channels-first images; the envs and replay buffers here keep
+uint8 HWC (4x less memory than float), so this transform keeps that layout and dtype.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torchrl.data import Bounded, Composite
+from torchrl.envs.transforms import Transform
+
+from stagewise_trl.transforms._offline import write_root_and_next
+
+__all__ = ["DownsampleImages"]
+
+
+class DownsampleImages(Transform):
+    """uint8 (..., H, W, 3) -> uint8 (..., H/f, W/f, 3): the mean of each f x f block, rounded.
+
+    Args:
+        in_keys: image keys, replaced in place (default both head cameras).
+        factor: integer downsampling factor; H and W must be multiples of it.
+    """
+
+    def __init__(self, in_keys: Sequence[str] = ("pixels_left", "pixels_right"), factor: int = 2) -> None:
+        if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
+            raise ValueError(f"factor must be an int >= 1, got {factor!r}")
+        super().__init__(in_keys=list(in_keys), out_keys=list(in_keys))
+        self.factor = factor
+
+    def _apply_transform(self, image: torch.Tensor) -> torch.Tensor:
+        if self.factor == 1:
+            return image
+        h, w = image.shape[-3:-1]
+        if h % self.factor or w % self.factor:
+            raise ValueError(f"image of {h}x{w} px is not a multiple of factor {self.factor}")
+        lead = image.shape[:-3]
+        x = image.reshape(-1, h, w, image.shape[-1]).movedim(-1, 1).float()
+        x = F.avg_pool2d(x, self.factor)
+        return x.round_().clamp_(0, 255).to(torch.uint8).movedim(1, -1).reshape(
+            *lead, h // self.factor, w // self.factor, image.shape[-1])
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._call(tensordict_reset)
+
+    def forward(self, tensordict):
+        return write_root_and_next(tensordict, self.in_keys, self._call, root=True, what="DownsampleImages")
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for key in self.in_keys:
+            if key not in observation_spec.keys(True):
+                raise KeyError(f"DownsampleImages: no {key!r} in the observation spec; keys: "
+                               f"{sorted(map(str, observation_spec.keys(True, True)))}")
+            src = observation_spec[key]
+            h, w, c = src.shape[-3:]
+            if h % self.factor or w % self.factor:
+                raise ValueError(f"{key}: {h}x{w} px is not a multiple of factor {self.factor}")
+            shape = (*src.shape[:-3], h // self.factor, w // self.factor, c)
+            observation_spec[key] = Bounded(low=0, high=255, shape=shape, dtype=torch.uint8, device=src.device)
+        return observation_spec

@@ -1,0 +1,132 @@
+"""Stages 1 and 2 end to end on tiny budgets (artifacts, metrics, caching), q_fix, and their bad input.
+
+The learning goals are shown by the full runs (README); here every piece must run and be finite.
+"""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from stagewise_trl.config import ConfigError
+from stagewise_trl.hand_eye import HandEyeLearner
+from stagewise_trl.stages import autoencoder as stage0
+from stagewise_trl.stages.cache import StageArtifactError
+from stagewise_trl.stages.fixation import (
+    HandFixationConfig,
+    ObjectFixationConfig,
+    load_fixation_policy,
+    run_hand_fixation,
+    run_object_fixation,
+)
+from stagewise_trl.stages.qfix import compute_q_fix
+
+torch.set_num_threads(1)
+
+TINY = dict(image_size=32, policy_image_size=16, num_envs=2, episode_length=8, total_frames=64,
+            frames_per_batch=16, init_random_frames=32, eval_every_frames=32, eval_episodes=2, test_scenes=4,
+            checkpoint_every_frames=32, buffer_size=500, batch_size=8, channels=4, keypoints=2,
+            wandb_mode="disabled", progress=False)
+
+
+def _finite(tree):
+    if isinstance(tree, dict):
+        return all(_finite(v) for v in tree.values())
+    if isinstance(tree, (list, tuple)):
+        return all(_finite(v) for v in tree)
+    return not isinstance(tree, float) or math.isfinite(tree)
+
+
+@pytest.fixture(scope="module")
+def autoencoder(tmp_path_factory):
+    out = tmp_path_factory.mktemp("stage0") / "ae_32.pt"
+    stage0.run(stage0.PretrainAutoencoderConfig(image_size=32, num_images=40, epochs=1, steps_per_episode=2,
+                                                num_envs=2, out=str(out), log_dir=str(out.parent), progress=False))
+    return out
+
+
+def test_stage_1_runs_end_to_end_and_is_cached(tmp_path, autoencoder):
+    cfg = ObjectFixationConfig(out_dir=str(tmp_path / "s1"), **TINY)
+    out = run_object_fixation(cfg, autoencoder)
+    assert not out["reused"] and (tmp_path / "s1" / "object_fixation.pt").is_file()
+    test = out["test"]
+    assert test["scenes"] == 4 and set(test) >= {"policy", "initial_gaze", "random_policy"}
+    assert _finite(test) and 0 <= test["policy"]["final_median_px_left"] <= 23
+    assert out["train"]["frames"] == 64 and out["train"]["eval_history"]
+    assert (tmp_path / "s1" / "train" / "logs").is_dir()
+    again = run_object_fixation(cfg, autoencoder)
+    assert again["reused"] and again["test"] == test
+    # q_fix from the stage-1 artifact on the touch scene's ball
+    q = compute_q_fix(out["artifact"], starts=3, steps=5)
+    assert len(q["q_fix"]) == 3 and _finite(q) and q["starts"] == 3
+    actor, payload = load_fixation_policy(out["artifact"], "object")
+    assert payload["env"]["image_size"] == 32
+    with pytest.raises(StageArtifactError, match=r"trained on 32x32 images.*recipes/fixate_object.py --image_size 64"):
+        load_fixation_policy(out["artifact"], "object", image_size=64)
+
+
+def test_stage_2_grows_D_and_fits_f_eta(tmp_path):
+    cfg = HandFixationConfig(out_dir=str(tmp_path / "s2"), sample_threshold=-2.0, hand_eye_batch=4,
+                             hand_eye_final_steps=5, hand_eye_test_poses=10, **TINY)
+    out = run_hand_fixation(cfg)
+    hand_eye = out["hand_eye"]
+    d = hand_eye["dataset"]
+    assert d["q_robot"].shape[1] == 7 and d["q_camera"].shape[0] == d["q_robot"].shape[0] > 0
+    # threshold -2 is the reward's minimum: every step is a candidate, only exactly -2 is rejected
+    assert hand_eye["candidates"] == 64 and hand_eye["dataset_size"] + hand_eye["rejected"] == 64
+    assert _finite({k: v for k, v in hand_eye.items() if k not in ("model", "dataset")})
+    assert hand_eye["error"]["poses"] == 10 and len(hand_eye["error"]["median_deg_per_joint"]) == 3
+
+
+def test_missing_stage_0_names_the_stage_the_file_and_the_command(tmp_path):
+    cfg = ObjectFixationConfig(out_dir=str(tmp_path / "s1"), **TINY)
+    with pytest.raises(StageArtifactError, match=r"stage 0.*not found.*recipes/pretrain_autoencoder.py"):
+        run_object_fixation(cfg, tmp_path / "missing.pt")
+    assert not (tmp_path / "s1").exists()
+
+
+def test_a_missing_stage_1_artifact_names_the_command(tmp_path):
+    with pytest.raises(StageArtifactError, match=r"stage 1 \(object fixation\).*recipes/fixate_object.py"):
+        compute_q_fix(tmp_path / "nope.pt")
+
+
+@pytest.mark.parametrize("threshold", [2.0, 2.5, -3.0])
+def test_a_threshold_outside_the_reward_range_fails_at_start_up(threshold):
+    with pytest.raises(ConfigError, match=r"sample_threshold .* must lie in \[-2, 2\)"):
+        HandFixationConfig(sample_threshold=threshold)
+    with pytest.raises(ValueError, match=r"must lie in \[-2, 2\)"):
+        HandEyeLearner(threshold)
+
+
+def test_policy_image_size_must_divide_the_detector_image_size():
+    with pytest.raises(ConfigError, match="policy_image_size 24 must be even and divide image_size 64"):
+        ObjectFixationConfig(policy_image_size=24)
+
+
+def test_hand_eye_learner_keeps_only_pairs_above_the_threshold_and_fits_online():
+    gen = torch.Generator().manual_seed(0)
+    learner = HandEyeLearner(1.0, batch_size=8, lr=1e-2, seed=0)
+    w = torch.randn(7, 3, generator=gen) * 0.3
+
+    def batch(n):
+        q_robot = torch.rand(n, 7, generator=gen) * 2 - 1
+        reward = torch.rand(n, 1, generator=gen) * 4 - 2
+        return TensorDict({"next": {"q_robot": q_robot, "q_camera": q_robot @ w, "reward": reward}}, [n])
+
+    first = batch(200)
+    learner(first)
+    kept = int((first["next", "reward"] > 1.0).sum())
+    assert len(learner) == kept and learner.rejected == 200 - kept and learner.updates == kept - 8 + 1
+    assert torch.equal(learner.q_robot, first["next", "q_robot"][first["next", "reward"].squeeze(-1) > 1.0])
+    for _ in range(30):
+        learner(batch(200))
+    test = torch.rand(100, 7, generator=gen) * 2 - 1
+    err = (learner.model(test) - test @ w).abs().mean()
+    assert err < 0.1, err
+    # checkpointed: a restored learner continues with the same D and generator
+    clone = HandEyeLearner(1.0, batch_size=8, lr=1e-2, seed=5)
+    clone.load_state_dict(learner.state_dict())
+    assert torch.equal(clone.q_camera, learner.q_camera) and clone.updates == learner.updates
+    with pytest.raises(KeyError, match="no \\('next', 'q_robot'\\)"):
+        learner(TensorDict({"next": {"reward": torch.zeros(2, 1)}}, [2]))
