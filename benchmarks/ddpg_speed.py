@@ -9,12 +9,12 @@
     ours / (fastest plain variant of that round), so load changes on a shared machine cancel.
 (b) Steps/s of the whole training loop on the touch env (``OffPolicyTrainer``: Collector +
     replay buffer + one update per frame) against Stable-Baselines3 DDPG (same network sizes,
-    batch, warm-up, buffer, one gradient step per env step) on the same env through a gymnasium
-    adapter over the TorchRL touch env (headline). Also printed: SB3 with an adapter that steps
-    the dm_control environment directly (SB3 then pays no TorchRL env cost: the stricter
-    comparison) and, with ``--vec_envs N``, both with N robots per step (TorchRL batched env /
-    SB3 DummyVecEnv of direct adapters), one update per transition. ``nan`` when
-    stable-baselines3 is not installed.
+    batch, warm-up, buffer, one gradient step per env step) on the same env through the public
+    gymnasium adapter over the TorchRL touch env (``stagewise_trl.gym_env.GymAdapter``, headline).
+    Also printed: SB3 with a subclass of it that steps the dm_control environment directly (SB3
+    then pays no TorchRL env cost: the stricter comparison) and, with ``--vec_envs N``, both with
+    N robots per step (TorchRL batched env / SB3 DummyVecEnv of direct adapters), one update per
+    transition. ``nan`` when stable-baselines3 is not installed.
 
 Usage: ``python benchmarks/ddpg_speed.py [--quick]``. The last line is
 ``ddpg_speed: update_ratio_vs_plain=<f> loop_steps_per_s=<f> loop_ratio_vs_sb3=<f or nan>``.
@@ -38,9 +38,17 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
+from stagewise_trl.exploration import touch_sigma  # noqa: E402
 from stagewise_trl.models import make_touch_actor, make_touch_critic  # noqa: E402
 from stagewise_trl.objectives import InvertingGradientDDPGLoss, invert_gradients  # noqa: E402
-from stagewise_trl.trainer import DDPGUpdate, OffPolicyTrainer, TrainerConfig  # noqa: E402
+from stagewise_trl.trainer import (  # noqa: E402
+    DDPGUpdate,
+    OffPolicyTrainer,
+    TrainerConfig,
+    make_ddpg_update,
+    make_exploration,
+    make_replay_buffer,
+)
 
 B = 32
 
@@ -167,7 +175,9 @@ def bench_loop_ours(frames: int, warmup: int, buffer: int, num_envs: int = 1) ->
                             updates_per_frame=1.0, buffer_size=buffer, eval_episodes=0,
                             eval_every_frames=frames, checkpoint_every_frames=frames, log_every_frames=frames,
                             out_dir=out, wandb_mode="disabled", progress=False)
-        trainer = OffPolicyTrainer(cfg, env_fn, actor, critic)
+        trainer = OffPolicyTrainer(cfg, env_fn, actor, make_ddpg_update(actor, critic, spec),
+                                   exploration=make_exploration(spec, touch_sigma()),
+                                   replay_buffer=make_replay_buffer(buffer))
         t = time.perf_counter()
         summary = trainer.train()
         wall = time.perf_counter() - t
@@ -185,48 +195,35 @@ def bench_loop_sb3(frames: int, warmup: int, buffer: int, num_envs: int = 1, dir
     except ImportError:
         return float("nan")
 
-    class TouchGym(gym.Env):
-        """Gymnasium adapter of the touch env: steps the TorchRL env (``direct=False``, the very env
-        our loop uses) or its dm_control environment (``direct=True``: no TorchRL cost for SB3)."""
+    from stagewise_trl.gym_env import GymAdapter
 
-        def __init__(self, seed=0):
-            self.torchrl_env = _touch_env_fn(seed)()
-            self._td = None
-            self.dm = self.torchrl_env.dm_envs[0]
-            spec = self.dm.action_spec()
-            low = np.broadcast_to(spec.minimum, spec.shape).astype(np.float32)
-            high = np.broadcast_to(spec.maximum, spec.shape).astype(np.float32)
-            self.action_space = gym.spaces.Box(low, high)
-            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (10,), np.float32)
+    class DirectTouchGym(GymAdapter):
+        """The public adapter's spaces and seeding, but stepping the dm_control environment itself
+        (SB3 then pays no TorchRL env cost: the stricter comparison)."""
+
+        def reset(self, *, seed=None, options=None):
+            gym.Env.reset(self, seed=seed)
+            if seed is not None:
+                self.env.set_seed(seed)  # seeds the task that the dm_control environment runs
+            return self._obs(self.env.dm_envs[0].reset()), {}
 
         @staticmethod
         def _obs(ts):
             return np.concatenate([ts.observation["q_camera"], ts.observation["q_robot"]]).astype(np.float32)
 
-        @staticmethod
-        def _obs_td(td):
-            return torch.cat([td["q_camera"], td["q_robot"]], -1).numpy()
-
-        def reset(self, *, seed=None, options=None):
-            super().reset(seed=seed)
-            if not direct:
-                self._td = self.torchrl_env.reset()
-                return self._obs_td(self._td), {}
-            return self._obs(self.dm.reset()), {}
-
         def step(self, action):
-            if not direct:
-                self._td.set("action", torch.as_tensor(action, dtype=torch.float32))
-                nxt = self.torchrl_env.step(self._td)["next"]
-                self._td = nxt.exclude("reward", "done", "terminated", "truncated")
-                return (self._obs_td(nxt), float(nxt["reward"]), bool(nxt["terminated"]),
-                        bool(nxt["truncated"]), {})
-            ts = self.dm.step(np.asarray(action, dtype=np.float32))
+            dm = self.env.dm_envs[0]
+            ts = dm.step(np.asarray(action, dtype=np.float32))
             last = ts.last()
-            term = bool(last and (ts.discount == 0.0 or getattr(self.dm.task, "touched", False)))
+            term = bool(last and (ts.discount == 0.0 or getattr(dm.task, "touched", False)))
             return self._obs(ts), float(ts.reward or 0.0), term, bool(last and not term), {}
 
-    env = TouchGym() if num_envs == 1 else DummyVecEnv([lambda i=i: TouchGym(i) for i in range(num_envs)])
+    def make(seed=0):
+        # the same env as our loop's (_touch_env_fn), seen through the public gymnasium adapter
+        adapter = DirectTouchGym if direct else GymAdapter
+        return adapter(_touch_env_fn(seed)(), obs_keys=("q_camera", "q_robot"), flatten=True, info_keys=())
+
+    env = make() if num_envs == 1 else DummyVecEnv([lambda i=i: make(i) for i in range(num_envs)])
     bound = float(np.max(env.action_space.high))
     sigma = np.array([0.01] * 4 + [0.04] * 3) / bound  # SB3 adds noise in its [-1, 1] action scale
     noise = NormalActionNoise(np.zeros(7), sigma)

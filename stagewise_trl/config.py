@@ -75,8 +75,10 @@ def build_parser(cls: type, description: str | None = None) -> argparse.Argument
     for f in dataclasses.fields(cls):
         conv, nargs = _converter(hints[f.name])
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        parser.add_argument(f"--{f.name}", f"--{f.name.replace('_', '-')}", dest=f.name, type=conv,
-                            nargs=nargs, default=default, help=f.metadata.get("help", ""))
+        # argparse %-formats help strings (for "%(default)s"): a literal "%" must reach it as "%%"
+        text = f.metadata.get("help", "").replace("%", "%%")
+        flags = dict.fromkeys([f"--{f.name}", f"--{f.name.replace('_', '-')}"])  # one flag when no "_"
+        parser.add_argument(*flags, dest=f.name, type=conv, nargs=nargs, default=default, help=text)
     return parser
 
 

@@ -12,13 +12,41 @@ def has_keys(tensordict: TensorDictBase, keys: Sequence) -> bool:
     return all(k in present for k in keys)
 
 
+def present_keys(tensordict: TensorDictBase) -> list:
+    """The leaf keys of ``tensordict`` (nested ones as tuples), for error messages."""
+    return sorted(tensordict.keys(include_nested=True, leaves_only=True), key=str)
+
+
+def require_keys(tensordict: TensorDictBase, keys: Sequence, what: str) -> None:
+    """Raise a ``KeyError`` naming the missing ``keys`` and those present.
+
+    Needed because ``TensorDict.get`` returns ``None`` for a missing key in tensordict 0.14: without
+    this check a missing input shows up later as an ``AttributeError`` on ``None``.
+    """
+    present = tensordict.keys(include_nested=True)
+    missing = [k for k in keys if k not in present]
+    if missing:
+        raise KeyError(f"{what}: missing input key(s) {missing}; the tensordict holds {present_keys(tensordict)}")
+
+
+def require_spec_keys(spec, keys: Sequence, what: str) -> None:
+    """The same check on a ``Composite`` spec, so that a wrong key or a missing upstream transform
+    fails when the env is built, not at the first step."""
+    present = spec.keys(include_nested=True)
+    missing = [k for k in keys if k not in present]
+    if missing:
+        leaves = sorted(spec.keys(include_nested=True, leaves_only=True), key=str)
+        raise KeyError(f"{what}: missing input key(s) {missing} in the observation spec; it holds {leaves}")
+
+
 def write_root_and_next(tensordict: TensorDictBase, in_keys: Sequence,
                         write: Callable[[TensorDictBase], TensorDictBase], *, root: bool, what: str
                         ) -> TensorDictBase:
     """Run ``write`` on the ``"next"`` entry and, if ``root``, on the root, wherever ``in_keys`` are.
 
     A transition batch holds the observation at t at its root and at t+1 under ``"next"``; a
-    batch holding the inputs in neither place raises a ``KeyError`` naming them and ``what``.
+    batch holding the inputs in neither place raises a ``KeyError`` naming them, ``what`` and the
+    keys the batch holds.
     """
     done_any = False
     nxt = tensordict.get("next", None)
@@ -29,5 +57,10 @@ def write_root_and_next(tensordict: TensorDictBase, in_keys: Sequence,
         write(tensordict)
         done_any = True
     if not done_any:
-        raise KeyError(f"{what}: the tensordict holds {list(in_keys)} neither at its root nor under 'next'")
+        places = [tensordict.keys(include_nested=True)]
+        if isinstance(nxt, TensorDictBase):
+            places.append(nxt.keys(include_nested=True))
+        missing = [k for k in in_keys if not any(k in p for p in places)] or list(in_keys)
+        raise KeyError(f"{what}: missing input key(s) {missing}: it needs {list(in_keys)} together at the "
+                       f"root or under 'next'; the tensordict holds {present_keys(tensordict)}")
     return tensordict

@@ -31,7 +31,7 @@ from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
 from stagewise_trl.models.autoencoder import ConvAutoencoder, load_autoencoder, to_float_image
-from stagewise_trl.transforms._offline import write_root_and_next
+from stagewise_trl.transforms._offline import require_keys, require_spec_keys, write_root_and_next
 
 __all__ = ["Peak", "opening", "kde_density", "locate_peak", "AnomalyDetector", "DifferenceDetector"]
 
@@ -181,7 +181,23 @@ class _PeakDetector(Transform):
         return locate_peak(self.filtered_error_maps(tensordict), self.bandwidth, self.iterations,
                            self.reference_mass)
 
+    def set_container(self, container) -> None:
+        super().set_container(container)
+        # TorchRL builds a TransformedEnv's specs lazily, so an env without our inputs (or with
+        # images of the wrong size) would fail only at its first reset, deep in the model: run the
+        # spec checks as soon as the env is known.
+        try:
+            parent = self.parent  # None while we sit in a Compose that is in no env yet
+            spec = None if parent is None else parent.observation_spec.clone()
+        except Exception:  # e.g. a lazy transform before us: transform_observation_spec checks later
+            spec = None
+        finally:
+            self.empty_cache()  # TorchRL refuses a new container while a parent is cached
+        if spec is not None:
+            self.transform_observation_spec(spec)
+
     def _write(self, tensordict: TensorDictBase) -> TensorDictBase:
+        require_keys(tensordict, self.in_keys, self._what)
         peak = self.detect(tensordict)
         for cam, (pk, ck) in enumerate(zip(self.position_keys, self.confidence_keys, strict=True)):
             tensordict.set(pk, peak.position[..., cam, :].float())
@@ -195,11 +211,19 @@ class _PeakDetector(Transform):
         # the base _reset does not call _call: without this the keys are missing after reset
         return self._write(tensordict_reset)
 
+    #: appended to the missing-key error: which envs provide the inputs (subclasses set it)
+    input_hint: str = ""
+
+    @property
+    def _what(self) -> str:
+        return f"{type(self).__name__}{f' ({self.input_hint})' if self.input_hint else ''}"
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return write_root_and_next(tensordict, self.in_keys, self._write, root=True, what=type(self).__name__)
+        return write_root_and_next(tensordict, self.in_keys, self._write, root=True, what=self._what)
 
     # -- specs --------------------------------------------------------------------------------
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        require_spec_keys(observation_spec, self.in_keys, self._what)
         batch = tuple(observation_spec.shape)
         for cam, (pk, ck) in enumerate(zip(self.position_keys, self.confidence_keys, strict=True)):
             src = observation_spec[self.camera_inputs[cam][0]]
@@ -245,6 +269,8 @@ class AnomalyDetector(_PeakDetector):
             1 = 3x3 square; 0 = the paper's plain |I - AE(I)|): a blurry autoencoder leaves 1-2 px
             wide error lines along every edge of the scene, an object is a blob of >= 4 px.
     """
+
+    input_hint = "camera images: the fixation envs render them, touch with render=True"
 
     def __init__(self, autoencoder: ConvAutoencoder | str | Path,
                  in_keys: Sequence[str] = ("pixels_left", "pixels_right"),
@@ -313,6 +339,8 @@ class DifferenceDetector(_PeakDetector):
             and a visible finger move measures >= 3.5 at 64x64).
         opening_radius: as for :class:`AnomalyDetector`, default 0: fingers are only 1-2 px wide.
     """
+
+    input_hint = "images before and after the finger move: the hand_fixation env renders them"
 
     def __init__(self, before_keys: Sequence[str] = ("pixels_left", "pixels_right"),
                  after_keys: Sequence[str] = ("pixels_left_after", "pixels_right_after"),
