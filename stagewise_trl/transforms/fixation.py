@@ -17,10 +17,8 @@ from typing import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Bounded, Composite
-from torchrl.envs.transforms import Transform
 
-from stagewise_trl.transforms._offline import write_root_and_next
+from stagewise_trl.transforms._reward import RewardTransform
 
 __all__ = ["fixation_reward", "FixationReward"]
 
@@ -46,7 +44,7 @@ def fixation_reward(position: torch.Tensor, image_size: int | Sequence[int]) -> 
     return 2.0 * (d_max / 2.0 - dist) / d_max
 
 
-class FixationReward(Transform):
+class FixationReward(RewardTransform):
     """Sum over cameras of eq. 6/7, computed from the detector outputs.
 
     Args:
@@ -58,7 +56,12 @@ class FixationReward(Transform):
             observation (a second reward key would make ``env.reward_key`` ambiguous).
         min_confidence: below it a camera counts as "target not seen" (our choice, 0.5).
         fallback: that camera's reward then, in [-1, 1] (our choice: -1, the minimum).
+
+    The reward spec is ``Bounded`` [-n, n] for n cameras, [-2, 2] for the two (paper: each camera's
+    term lies in [-1, 1]).
     """
+
+    input_hint = "run the detector first"
 
     def __init__(self, image_size: int | Sequence[int], position_keys: Sequence[str] | None = None,
                  confidence_keys: Sequence[str] | None | str = "auto", *, target: str = "object",
@@ -75,18 +78,12 @@ class FixationReward(Transform):
             raise ValueError(f"fallback {fallback} must lie in [-1, 1] (the range of one camera's reward)")
         if not 0.0 <= min_confidence <= 1.0:
             raise ValueError(f"min_confidence {min_confidence} must lie in [0, 1]")
-        in_keys = list(position_keys) + list(confidence_keys or ())
-        super().__init__(in_keys=in_keys, out_keys=[out_key])
+        super().__init__(list(position_keys) + list(confidence_keys or ()), out_key)
         self.image_size = _hw(image_size)
         self.position_keys = list(position_keys)
         self.confidence_keys = None if confidence_keys is None else list(confidence_keys)
-        self.out_key = out_key
         self.min_confidence = float(min_confidence)
         self.fallback = float(fallback)
-
-    @property
-    def _is_reward(self) -> bool:
-        return self.out_key == "reward"
 
     def reward(self, tensordict: TensorDictBase) -> torch.Tensor:
         """(*batch, 1) float32 reward from the detector outputs at ``tensordict``'s root."""
@@ -99,33 +96,7 @@ class FixationReward(Transform):
             total = total + r
         return total.float()
 
-    def _write(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(self.out_key, self.reward(tensordict))
-        return tensordict
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return self._write(next_tensordict)
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        # a reward is not part of a reset; an observation key must be, like every observation
-        return tensordict_reset if self._is_reward else self._write(tensordict_reset)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Relabel a batch: rewards go to ("next", out_key); an observation key also to the root."""
-        root = not self._is_reward or tensordict.get("next", None) is None
-        return write_root_and_next(tensordict, self.in_keys, self._write, root=root,
-                                   what="FixationReward (run the detector first)")
-
-    def _spec(self, like: Composite) -> Bounded:
+    def reward_range(self) -> tuple[float, float]:
         # fallback lies in [-1, 1], so each camera stays in [-1, 1] and the sum in [-2, 2]
-        return Bounded(low=-2.0, high=2.0, shape=(*like.shape, 1), dtype=torch.float32, device=like.device)
-
-    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
-        if self._is_reward:
-            reward_spec["reward"] = self._spec(reward_spec)
-        return reward_spec
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        if not self._is_reward:
-            observation_spec[self.out_key] = self._spec(observation_spec)
-        return observation_spec
+        n = len(self.position_keys)
+        return -float(n), float(n)

@@ -1,0 +1,90 @@
+"""q_robot -> q_virt through the learned hand-eye map f_eta (paper §III-D, eq. 5; used by eq. 9)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from stagewise_trl.transforms._offline import require_keys, require_spec_keys, write_root_and_next
+
+__all__ = ["HandEyeLookup"]
+
+
+class HandEyeLookup(Transform):
+    """Writes q_virt = f_eta(q_robot): the camera angles that would fixate the hand.
+
+    f_eta is frozen: it is put in eval mode, its parameters stop requiring gradients (in place:
+    pass a copy if you keep training the original) and it runs under ``torch.no_grad``. It is a
+    submodule, so it follows ``env.to(device)`` and is saved in the transform's ``state_dict``.
+
+    ``q_virt`` is an observation, ``Unbounded`` float32 (*batch, 3) (the size is f_eta's, read by one
+    probe through the network when the specs are built): written at reset and at every step inside
+    a ``TransformedEnv`` (also within a ``Compose``), and by ``forward`` at the root and under
+    ``"next"`` of a replay batch, so a batch stored without it can be relabelled (then
+    :class:`CameraSpaceShaping` after it).
+
+    Args:
+        hand_eye: an ``nn.Module`` mapping (..., 7) joint angles to (..., 3) camera angles, e.g.
+            ``stagewise_trl.models.HandEyeMLP``.
+        in_key: arm joints (default ``"q_robot"``).
+        out_key: the virtual camera angles (default ``"q_virt"``).
+    """
+
+    def __init__(self, hand_eye: nn.Module, in_key: NestedKey = "q_robot", out_key: NestedKey = "q_virt"):
+        if not isinstance(hand_eye, nn.Module):
+            raise TypeError(f"hand_eye must be an nn.Module mapping (..., 7) -> (..., 3), got {type(hand_eye).__name__}")
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        self.in_key, self.out_key = self.in_keys[0], self.out_keys[0]
+        self.hand_eye = hand_eye.eval().requires_grad_(False)
+
+    def train(self, mode: bool = True) -> HandEyeLookup:
+        # frozen means frozen: TransformedEnv.train() must not switch f_eta's dropout or
+        # batch-norm statistics back on
+        super().train(mode)
+        self.hand_eye.eval()
+        return self
+
+    @torch.no_grad()
+    def lookup(self, q_robot: torch.Tensor) -> torch.Tensor:
+        """f_eta on (..., 7) joint angles -> (..., D) float32 on ``q_robot``'s device."""
+        param = next(self.hand_eye.parameters(), None)
+        x = q_robot if param is None else q_robot.to(device=param.device, dtype=param.dtype)
+        return self.hand_eye(x).to(device=q_robot.device, dtype=torch.float32)
+
+    def _write(self, tensordict: TensorDictBase) -> TensorDictBase:
+        require_keys(tensordict, self.in_keys, type(self).__name__)
+        tensordict.set(self.out_key, self.lookup(tensordict.get(self.in_key)))
+        return tensordict
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._write(next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        # the base _reset does not call _call: without this q_virt would be missing after reset
+        return self._write(tensordict_reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return write_root_and_next(tensordict, self.in_keys, self._write, root=True, what=type(self).__name__)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        require_spec_keys(observation_spec, self.in_keys, "HandEyeLookup")
+        src = observation_spec[self.in_key]
+        # One probe through f_eta gives the output size and catches a network of the wrong
+        # shape when the env is built, rather than at the first step.
+        try:
+            probe = self.lookup(src.zero())
+        except RuntimeError as err:
+            raise ValueError(f"HandEyeLookup: f_eta does not accept {self.in_key!r} of shape "
+                             f"{tuple(src.shape)}: {err}") from err
+        if probe.shape[:-1] != src.shape[:-1]:
+            raise ValueError(f"HandEyeLookup: f_eta maps {self.in_key!r} of shape {tuple(src.shape)} to "
+                             f"{tuple(probe.shape)}; it must keep the leading dims and map the last one")
+        observation_spec[self.out_key] = Unbounded(shape=probe.shape, dtype=torch.float32, device=src.device)
+        return observation_spec
+
+    def __repr__(self) -> str:
+        return f"HandEyeLookup({self.in_key!r} -> {self.out_key!r}, hand_eye={type(self.hand_eye).__name__})"

@@ -1,0 +1,217 @@
+"""Stage-3 touch rewards (paper §III-E eqs. 8-10, §IV-B) as transforms.
+
+* :class:`SparsePenalty` — r_sparsePen: 1 on a palm touch, -0.0125 otherwise (§IV-B).
+* :class:`CameraSpaceShaping` — r_cam = c_cam * ||q_fix - q_virt||_2 + r_sparse (eqs. 9-10), the
+  method's weakly supervised reward: q_virt = f_eta(q_robot) comes from :class:`HandEyeLookup`,
+  q_fix from the stage-1 object fixation. It reads no privileged key.
+* :class:`CartesianShaping` — r_cart = c_cart * ||X_palm - X_target||_2 + r_sparse (§IV-B), the
+  baseline that needs 3-D positions: the one reward that reads ``privileged``.
+
+r_sparse (eq. 8) is 1 on a palm touch, 0 otherwise. ``||.||_2`` is the Euclidean norm, not its
+square (as in eqs. 6-7). Each reward is computed from the observation after the step (the palm
+touch and the arm pose that the action led to), so a replay batch relabelled with ``forward`` gets
+the reward at ``("next", "reward")`` exactly as the env gave it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite
+
+from stagewise_trl.transforms._reward import RewardTransform
+
+__all__ = ["SPARSE_SUCCESS", "SPARSE_PENALTY", "C_CAM", "C_CART", "sparse_reward",
+           "SparsePenalty", "CameraSpaceShaping", "CartesianShaping"]
+
+SPARSE_SUCCESS = 1.0      # paper eq. 8 and §IV-B: the reward of a palm touch
+SPARSE_PENALTY = -0.0125  # paper §IV-B (r_sparsePen): every step without a palm touch
+C_CAM = -1.0 / 30.0       # paper Table I: slope of the camera-space shaping term (eq. 9)
+C_CART = -1.0 / 40.0      # paper Table I: slope of the Cartesian shaping term (r_cart)
+
+
+def sparse_reward(touch: torch.Tensor) -> torch.Tensor:
+    """Eq. 8: (..., 1) bool palm touch -> (..., 1) float32, 1 on a touch and 0 otherwise."""
+    return touch.to(torch.float32) * SPARSE_SUCCESS
+
+
+def _check_slope(value: float, name: str, paper: float) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value < 0):
+        raise ValueError(f"{name} must be finite and < 0 (paper: {name} < 0, Table I: {paper:.6g}), got {value}")
+    return value
+
+
+class SparsePenalty(RewardTransform):
+    """r_sparsePen (paper §IV-B): 1 on a palm touch, ``penalty`` otherwise.
+
+    Args:
+        touch_key: bool (1,) palm-touch flag (the touch env's ``palm_touch``).
+        penalty: the reward of a step without a palm touch (paper: -0.0125, which "penalizes each
+            unsuccessful movement"); 0 gives the pure sparse reward r_sparse (eq. 8), an ablation.
+        out_key: ``"reward"`` or an observation key (see :class:`RewardTransform`).
+
+    Spec: ``Bounded`` [penalty, 1], float32 (1,).
+    """
+
+    input_hint = "the touch env emits 'palm_touch'"
+
+    def __init__(self, touch_key: NestedKey = "palm_touch", *, penalty: float = SPARSE_PENALTY,
+                 out_key: NestedKey = "reward"):
+        penalty = float(penalty)
+        if not (math.isfinite(penalty) and penalty <= 0):
+            raise ValueError(f"penalty must be finite and <= 0 (paper: {SPARSE_PENALTY}), got {penalty}")
+        super().__init__([touch_key], out_key)
+        self.touch_key = self.in_keys[0]
+        self.penalty = penalty
+
+    def reward(self, tensordict: TensorDictBase) -> torch.Tensor:
+        touch = tensordict.get(self.touch_key)
+        return torch.where(touch.bool(), SPARSE_SUCCESS, self.penalty).to(torch.float32)
+
+    def reward_range(self) -> tuple[float, float]:
+        return self.penalty, SPARSE_SUCCESS
+
+
+class _DistanceShaping(RewardTransform):
+    """slope * ||target - point||_2 + r_sparse, the form r_cam and r_cart share.
+
+    ``point`` is read from ``point_key``; the target from ``target_key``, or from :meth:`target`
+    where a subclass holds it as a constant. The value is at most 1 (slope < 0, r_sparse <= 1) and
+    unbounded below, so its spec is ``Unbounded``.
+    """
+
+    slope_name = "slope"
+    paper_slope = float("nan")
+
+    def __init__(self, point_key: NestedKey, target_key: NestedKey | None, *, slope: float,
+                 touch_key: NestedKey, out_key: NestedKey):
+        keys = [point_key] + ([] if target_key is None else [target_key]) + [touch_key]
+        super().__init__(keys, out_key)
+        self.point_key = self.in_keys[0]
+        self.target_key = None if target_key is None else self.in_keys[1]
+        self.touch_key = self.in_keys[-1]
+        self.slope = _check_slope(slope, self.slope_name, self.paper_slope)
+
+    def target(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """(..., D) target the point is drawn to."""
+        return tensordict.get(self.target_key)
+
+    def _target_dim(self, observation_spec: Composite) -> int:
+        return int(observation_spec[self.target_key].shape[-1])
+
+    def distance(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """(*batch, 1) Euclidean distance between the point and the target (not squared)."""
+        point = tensordict.get(self.point_key).to(torch.float32)
+        target = self.target(tensordict).to(device=point.device, dtype=torch.float32)
+        return torch.linalg.vector_norm(target - point, dim=-1, keepdim=True)
+
+    def reward(self, tensordict: TensorDictBase) -> torch.Tensor:
+        return self.slope * self.distance(tensordict) + sparse_reward(tensordict.get(self.touch_key))
+
+    def reward_range(self) -> tuple[None, float]:
+        return None, SPARSE_SUCCESS
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec = super().transform_observation_spec(observation_spec)  # checks the keys
+        point_dim, target_dim = int(observation_spec[self.point_key].shape[-1]), self._target_dim(observation_spec)
+        if point_dim != target_dim:
+            raise ValueError(f"{type(self).__name__}: {self.point_key!r} has {point_dim} values per robot, "
+                             f"the target has {target_dim}; they must match")
+        return observation_spec
+
+
+class CameraSpaceShaping(_DistanceShaping):
+    """r_cam (paper eqs. 9-10): c_cam * ||q_fix - q_virt||_2 + r_sparse.
+
+    q_virt = f_eta(q_robot) is where the cameras would have to look to see the hand
+    (:class:`HandEyeLookup` writes it); q_fix is the camera pose that fixates the ball (stage 1).
+    The shaping term is 0 when the hand is where the cameras fixate the ball and grows linearly
+    with the angular distance; r_sparse (eq. 8) adds 1 on a palm touch.
+
+    Args:
+        q_fix: (3,) camera angles (rad: tilt, pan_left, pan_right) fixating the object, held as a
+            registered buffer (it follows ``.to(device)`` and the transform's ``state_dict``). One
+            target for all robots (paper: the object position is kept fixed). Our choice: a
+            per-robot (N, 3) buffer is refused, because a replay batch does not say which robot a
+            transition came from; give per-robot or per-episode targets with ``q_fix_key``.
+        q_fix_key: read q_fix from this observation key instead (it is then stored with every
+            transition). Exactly one of ``q_fix`` and ``q_fix_key``.
+        c_cam: slope, < 0 (paper Table I: -1/30).
+        q_virt_key: the hand's virtual camera angles (default ``"q_virt"``). The ``r_cam_oracle``
+            ablation uses ``("privileged", "hand_fixation_q_camera")`` with q_fix the analytic ball
+            fixation (e.g. ``q_fix_key=("privileged", "object_fixation_q_camera")``).
+        touch_key: bool (1,) palm-touch flag.
+        out_key: ``"reward"`` or an observation key.
+
+    Spec: ``Unbounded`` float32 (1,) (at most 1; no lower bound since q_virt is unbounded).
+    """
+
+    slope_name = "c_cam"
+    paper_slope = C_CAM
+    input_hint = "put HandEyeLookup before it for 'q_virt'"
+
+    def __init__(self, q_fix: torch.Tensor | Sequence[float] | None = None, *, q_fix_key: NestedKey | None = None,
+                 c_cam: float = C_CAM, q_virt_key: NestedKey = "q_virt", touch_key: NestedKey = "palm_touch",
+                 out_key: NestedKey = "reward"):
+        if (q_fix is None) == (q_fix_key is None):
+            raise ValueError("give exactly one of q_fix (a (3,) constant) and q_fix_key (an observation key); "
+                             f"got q_fix={q_fix!r}, q_fix_key={q_fix_key!r}")
+        super().__init__(q_virt_key, q_fix_key, slope=c_cam, touch_key=touch_key, out_key=out_key)
+        if q_fix is not None:
+            q = torch.as_tensor(q_fix, dtype=torch.float32).detach().clone()
+            if q.shape != (3,):
+                raise ValueError(f"q_fix must have shape (3,) (tilt, pan_left, pan_right), got {tuple(q.shape)}; "
+                                 "for a per-robot or per-episode target give q_fix_key instead")
+            if not torch.isfinite(q).all():
+                raise ValueError(f"q_fix must be finite, got {q.tolist()}")
+        else:
+            q = None
+        self.register_buffer("q_fix", q)
+
+    # the paper's names for the shared attributes (read-only, so they cannot drift apart)
+    q_virt_key = property(lambda self: self.point_key)
+    q_fix_key = property(lambda self: self.target_key)
+    c_cam = property(lambda self: self.slope)
+
+    def target(self, tensordict: TensorDictBase) -> torch.Tensor:
+        return self.q_fix if self.q_fix_key is None else super().target(tensordict)
+
+    def _target_dim(self, observation_spec: Composite) -> int:
+        return 3 if self.q_fix_key is None else super()._target_dim(observation_spec)
+
+
+class CartesianShaping(_DistanceShaping):
+    """r_cart (paper §IV-B): c_cart * ||X_palm - X_target||_2 + r_sparse.
+
+    The baseline "closest to r_cam" whose shaping term "requires forward kinematics and 3D object
+    pose information": it reads the simulator's privileged positions — the only reward allowed to.
+
+    Args:
+        palm_key: palm pad centre (m, world frame), default ``("privileged", "palm_pos")``.
+        target_key: X_target, default ``("privileged", "object_pos")``, the ball centre (our
+            choice: the paper gives no target pose; the pad touches the ball's surface, so the
+            distance stays at least a ball radius, 0.045 m, and the term below c_cart * 0.045).
+        c_cart: slope, < 0 (paper Table I: -1/40, chosen so the term takes about the values of
+            r_cam's).
+        touch_key: bool (1,) palm-touch flag.
+        out_key: ``"reward"`` or an observation key.
+
+    Spec: ``Unbounded`` float32 (1,) (at most 1).
+    """
+
+    slope_name = "c_cart"
+    paper_slope = C_CART
+    input_hint = "the touch env emits them under 'privileged'"
+
+    def __init__(self, palm_key: NestedKey = ("privileged", "palm_pos"),
+                 target_key: NestedKey = ("privileged", "object_pos"), *, c_cart: float = C_CART,
+                 touch_key: NestedKey = "palm_touch", out_key: NestedKey = "reward"):
+        super().__init__(palm_key, target_key, slope=c_cart, touch_key=touch_key, out_key=out_key)
+
+    palm_key = property(lambda self: self.point_key)
+    c_cart = property(lambda self: self.slope)
