@@ -48,11 +48,12 @@ from torchrl.objectives.utils import ValueEstimators
 from stagewise_trl.artifacts import ArtifactError, atomic_write_text, load_artifact, save_artifact
 from stagewise_trl.config import choice, param, require, to_dict
 from stagewise_trl.exploration import NoisyActor, PerDimGaussianNoise
-from stagewise_trl.objectives import FastSoftUpdate, InvertingGradientDDPGLoss
+from stagewise_trl.objectives import FastSoftUpdate, InvertingGradientDDPGLoss, InvertingGradientTD3Loss
 from stagewise_trl.objectives.inverting_ddpg import action_bounds
 
 __all__ = ["TrainerConfig", "DDPGConfig", "OffPolicyTrainer", "Update", "DDPGUpdate", "Evaluation", "NonFiniteError",
-           "find_nonfinite", "load_policy", "make_ddpg_update", "make_exploration", "make_replay_buffer"]
+           "find_nonfinite", "load_policy", "make_ddpg_update", "make_td3_update", "make_exploration",
+           "make_replay_buffer"]
 
 log = logging.getLogger("stagewise_trl.trainer")
 
@@ -155,21 +156,30 @@ class Update(Protocol):
 
 
 class DDPGUpdate:
-    """One DDPG update: loss forward, one backward of (actor + critic), one fused Adam step, soft targets.
+    """One actor-critic update: loss forward, one backward of (actor + critic), one fused Adam step, soft targets.
 
     One optimizer with two parameter groups (actor lr, critic lr) and ``fused=True`` where the
     platform has it: measured faster than two default Adams for these small networks. Parameters
     shared by actor and critic (the fixation actor reads the critic's encoder) belong to the
-    critic group only. Any loss returning ``loss_actor`` and ``loss_value`` with ``actor_network``
-    and ``value_network`` attributes fits (e.g. a TD3-style loss).
+    critic group only. Serves DDPG (``loss_value``) and TD3 (``loss_qvalue``, twin critics held
+    stacked in the loss): with ``policy_delay`` k the actor and the targets step every k-th update
+    only (TD3's delayed policy updates; an actor gradient left unset is skipped by Adam).
     """
 
     def __init__(self, loss: Any, *, actor_lr: float, critic_lr: float, tau: float,
-                 critic_weight_decay: float = 0.0, hparams: Mapping[str, Any] | None = None) -> None:
+                 critic_weight_decay: float = 0.0, policy_delay: int = 1,
+                 hparams: Mapping[str, Any] | None = None) -> None:
+        if policy_delay < 1:
+            raise ValueError(f"policy_delay must be >= 1, got {policy_delay}")
         self.loss = loss
-        critic_params = list(loss.value_network.parameters())
+        if hasattr(loss, "qvalue_network_params"):  # TD3: the trained (stacked) critics live in the loss
+            critic_params = list(loss.qvalue_network_params.values(True, True))
+            actor_candidates = list(loss.actor_network_params.values(True, True))
+        else:
+            critic_params = list(loss.value_network.parameters())
+            actor_candidates = list(loss.actor_network.parameters())
         critic_ids = {id(p) for p in critic_params}
-        actor_params = [p for p in loss.actor_network.parameters() if id(p) not in critic_ids]
+        actor_params = [p for p in actor_candidates if id(p) not in critic_ids]
         groups = [{"params": actor_params, "lr": actor_lr},
                   {"params": critic_params, "lr": critic_lr, "weight_decay": critic_weight_decay}]
         try:
@@ -177,21 +187,25 @@ class DDPGUpdate:
         except (RuntimeError, TypeError):  # fused Adam unsupported for this device/dtype
             self.optimizer = torch.optim.Adam(groups, foreach=True)
         self.target_updater = FastSoftUpdate(loss, tau=tau)
+        self.policy_delay = int(policy_delay)
         self.count = 0
         self._hparams = dict(hparams or {"actor_lr": actor_lr, "critic_lr": critic_lr, "tau": tau,
-                                         "critic_weight_decay": critic_weight_decay})
+                                         "critic_weight_decay": critic_weight_decay, "policy_delay": policy_delay})
 
     def __call__(self, batch: TensorDictBase, *, frame: int | None = None) -> TensorDictBase:
         out = self.loss(batch)
-        total = out["loss_actor"] + out["loss_value"]
-        if not bool(torch.isfinite(total)):
-            which = [k for k in ("loss_actor", "loss_value") if not bool(torch.isfinite(out[k]))]
+        value_key = "loss_qvalue" if "loss_qvalue" in out.keys() else "loss_value"
+        actor_turn = self.count % self.policy_delay == 0
+        total = out[value_key] + out["loss_actor"] if actor_turn else out[value_key]
+        if not bool(torch.isfinite(out[value_key] + out["loss_actor"])):
+            which = [k for k in ("loss_actor", value_key) if not bool(torch.isfinite(out[k]))]
             raise NonFiniteError(f"non-finite loss {which} at update {self.count} (frame {frame}); "
                                  "stopped before the optimizer step")
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         self.optimizer.step()
-        self.target_updater.step()
+        if actor_turn:
+            self.target_updater.step()
         self.count += 1
         return out
 
@@ -217,6 +231,19 @@ def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_s
     return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
                       critic_weight_decay=config.critic_weight_decay,
                       hparams={"algorithm": "ddpg", **to_dict(config)})
+
+
+def make_td3_update(actor: TensorDictModule, critic: TensorDictModule, action_spec: Any,
+                    config: DDPGConfig | None = None, *, policy_delay: int = 2, **loss_kwargs: Any) -> DDPGUpdate:
+    """TD3 (Fujimoto et al. 2018) with inverting gradients: twin critics, target-policy smoothing,
+    the actor and targets updated every ``policy_delay`` steps (TD3's 2); same optimizer settings as DDPG."""
+    config = config or DDPGConfig()
+    loss = InvertingGradientTD3Loss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
+                                    **loss_kwargs)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
+    return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
+                      critic_weight_decay=config.critic_weight_decay, policy_delay=policy_delay,
+                      hparams={"algorithm": "td3", "policy_delay": policy_delay, **to_dict(config)})
 
 
 def make_exploration(action_spec: Any, sigma: float | Sequence[float], *, seed: int = 0) -> PerDimGaussianNoise:

@@ -225,3 +225,36 @@ def test_bounds_come_from_the_spec_and_must_exist():
     plain = TensorDictModule(OffsetNet(torch.zeros(7)), in_keys=["q_camera", "q_robot"], out_keys=["action"])
     via_spec = InvertingGradientDDPGLoss(plain, make_touch_critic(SPEC), action_spec=SPEC)
     assert torch.equal(via_spec.action_low, LOW)
+
+
+def test_td3_actor_gradient_is_inverted_like_ddpg():
+    from stagewise_trl.objectives import InvertingGradientTD3Loss
+
+    torch.manual_seed(1)
+    actor = Actor(OffsetNet(torch.tensor([2.6, 0.0, 0.0, -0.7, 0.0, 0.0, 0.0])),
+                  in_keys=["q_camera", "q_robot"], spec=SPEC)
+    w = torch.tensor([1.0, -1.0, 0.5, -0.5, 1.0, 1.0, -1.0])
+    critic = ValueOperator(LinearQ(w), in_keys=["q_camera", "q_robot", "action"])
+    loss = InvertingGradientTD3Loss(actor, critic, action_spec=SPEC)
+    loss.make_value_estimator(gamma=0.99)
+    td = _batch(3)
+    captured = {}
+
+    def hook(_module, _inp, out):
+        if out.requires_grad:
+            out.register_hook(lambda g: captured.setdefault("grad", g.clone()))
+
+    handle = actor.module.lin.register_forward_hook(hook)
+    loss_actor, _ = loss.actor_loss(td)
+    handle.remove()
+    loss_actor.backward()
+    with torch.no_grad():
+        a = actor.module(td["q_camera"], td["q_robot"])
+    width = HIGH - LOW
+    factor = torch.where(w > 0, (HIGH - a) / width, (a - LOW) / width)  # dQ/da = w
+    expected = -(w * factor) / B
+    assert torch.allclose(captured["grad"], expected, atol=1e-9, rtol=1e-5)
+    assert (captured["grad"][:, 0] > 0).all()  # above its high bound with w > 0: pushed back down
+    # target smoothing in action units: 0.2 / 0.5 of the mean half-range
+    half = float(((HIGH - LOW) / 2).mean())
+    assert loss.policy_noise == pytest.approx(0.2 * half) and loss.noise_clip == pytest.approx(0.5 * half)

@@ -159,3 +159,26 @@ def test_exploration_for_a_camera_action_names_the_action_size(bad):
     spec = make_env("object_fixation", image_size=16).action_spec
     with pytest.raises(ValueError, match="noise sigma"):
         make_exploration(spec, bad)
+
+
+def test_make_td3_update_delays_the_actor_and_learns_the_toy_task(tmp_path):
+    from stagewise_trl.trainer import DDPGConfig, make_td3_update
+
+    torch.manual_seed(0)
+    actor, critic = make_toy_models()
+    spec = PointReachEnv().action_spec
+    update = make_td3_update(actor, critic, spec, DDPGConfig(tau=0.005, actor_lr=1e-3, critic_lr=1e-3))
+    cfg = _cfg(tmp_path, total_frames=2500, frames_per_batch=100, init_random_frames=200, eval_every_frames=500,
+               eval_episodes=20, checkpoint_every_frames=2500, log_every_frames=500)
+    trainer = OffPolicyTrainer(cfg, lambda: PointReachEnv(), actor, update, exploration=make_exploration(spec, 0.03),
+                               evaluation=EpisodeSuccess(lambda: PointReachEnv(), success_key="success", max_steps=30))
+    before = [p.detach().clone() for p in actor.parameters()]
+    batch = PointReachEnv().rollout(40, break_when_any_done=False)
+    update(batch)  # update 0: actor turn
+    moved = [not torch.equal(a, p) for a, p in zip(before, actor.parameters())]
+    held = [p.detach().clone() for p in actor.parameters()]
+    update(batch)  # update 1: critics only
+    assert any(moved) and all(torch.equal(a, p) for a, p in zip(held, actor.parameters()))
+    summary = trainer.train()
+    assert summary["best_score"] >= 0.6, summary["eval_history"]
+    assert trainer.full_config["update"]["algorithm"] == "td3"

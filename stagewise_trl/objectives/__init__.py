@@ -1,11 +1,13 @@
-"""Losses: DDPG with inverting gradients."""
+"""Losses: DDPG and TD3 with inverting gradients, and the fixation stages' auxiliary regression."""
 
 from stagewise_trl.objectives.inverting_ddpg import (
     FastSoftUpdate,
     InvertGradientFn,
     InvertingGradientDDPGLoss,
+    InvertingGradientTD3Loss,
     action_bounds,
     invert_gradients,
 )
 
-__all__ = ["FastSoftUpdate", "InvertGradientFn", "InvertingGradientDDPGLoss", "action_bounds", "invert_gradients"]
+__all__ = ["FastSoftUpdate", "InvertGradientFn", "InvertingGradientDDPGLoss", "InvertingGradientTD3Loss",
+           "action_bounds", "invert_gradients"]

@@ -31,14 +31,14 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.objectives import DDPGLoss, SoftUpdate
+from torchrl.objectives import DDPGLoss, SoftUpdate, TD3Loss
 from torchrl.objectives.utils import ValueEstimators
 from torchrl.objectives.value import TD0Estimator
 
 from stagewise_trl.models.cache import feature_scope
 
-__all__ = ["InvertGradientFn", "invert_gradients", "InvertingGradientDDPGLoss", "FastSoftUpdate",
-           "action_bounds"]
+__all__ = ["InvertGradientFn", "invert_gradients", "invert_action_in", "InvertingGradientDDPGLoss",
+           "InvertingGradientTD3Loss", "FastSoftUpdate", "action_bounds"]
 
 
 class InvertGradientFn(torch.autograd.Function):
@@ -59,7 +59,32 @@ class InvertGradientFn(torch.autograd.Function):
 
 
 def invert_gradients(action: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
-    return InvertGradientFn.apply(action, low, high)
+    return InvertGradientFn.apply(action, low.to(action), high.to(action))
+
+
+def invert_action_in(tensordict: TensorDictBase, key: Any, low: torch.Tensor, high: torch.Tensor) -> TensorDictBase:
+    """Pass ``tensordict[key]`` (the actor's action, before the critic reads it) through :class:`InvertGradientFn`.
+
+    The one place where both actor losses (DDPG and TD3) insert the inversion.
+    """
+    tensordict.set(key, invert_gradients(tensordict.get(key), low, high))
+    return tensordict
+
+
+def register_bounds(loss: nn.Module, actor_network: Any, action_spec: Any, low: Any, high: Any,
+                    action_key: Any) -> None:
+    """``action_low`` / ``action_high`` buffers from explicit bounds or the (actor's) Bounded spec."""
+    if low is None or high is None:
+        spec = action_spec if action_spec is not None else getattr(actor_network, "spec", None)
+        spec_low, spec_high = action_bounds(spec, action_key)
+        low = spec_low if low is None else low
+        high = spec_high if high is None else high
+    low = torch.as_tensor(low, dtype=torch.float32)
+    high = torch.as_tensor(high, dtype=torch.float32)
+    if not torch.all(high > low):
+        raise ValueError("inverting gradients needs high > low for every action dimension")
+    loss.register_buffer("action_low", low)
+    loss.register_buffer("action_high", high)
 
 
 def action_bounds(spec: Any, action_key: Any = "action") -> tuple[torch.Tensor, torch.Tensor]:
@@ -126,17 +151,7 @@ class InvertingGradientDDPGLoss(DDPGLoss):
                  fast: bool = True, **kwargs: Any) -> None:
         super().__init__(actor_network, value_network, delay_actor=delay_actor, delay_value=delay_value, **kwargs)
         self.action_key = action_key
-        if low is None or high is None:
-            spec = action_spec if action_spec is not None else getattr(actor_network, "spec", None)
-            spec_low, spec_high = action_bounds(spec, action_key)
-            low = spec_low if low is None else low
-            high = spec_high if high is None else high
-        low = torch.as_tensor(low, dtype=torch.float32)
-        high = torch.as_tensor(high, dtype=torch.float32)
-        if not torch.all(high > low):
-            raise ValueError("inverting gradients needs high > low for every action dimension")
-        self.register_buffer("action_low", low)
-        self.register_buffer("action_high", high)
+        register_bounds(self, actor_network, action_spec, low, high, action_key)
         self.__dict__["_lean"] = None  # built lazily (value estimator / keys may change after __init__)
         self.fast = fast
 
@@ -156,9 +171,7 @@ class InvertingGradientDDPGLoss(DDPGLoss):
         td_copy = tensordict.select(*self.actor_in_keys, *self.value_exclusive_keys, strict=False).detach()
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             td_copy = self.actor_network(td_copy)
-        key = self.action_key
-        action = td_copy.get(key)
-        td_copy.set(key, invert_gradients(action, self.action_low.to(action), self.action_high.to(action)))
+        invert_action_in(td_copy, self.action_key, self.action_low, self.action_high)
         with self._cached_detached_value_params.to_module(self.value_network, preserve_module_state=False):
             td_copy = self.value_network(td_copy)
         loss_actor = -td_copy.get(self.tensor_keys.state_action_value).squeeze(-1)
@@ -266,6 +279,45 @@ class InvertingGradientDDPGLoss(DDPGLoss):
                            "pred_value": pred, "target_value": target,
                            "pred_value_max": pred.max(), "target_value_max": target.max()},
                           batch_size=[])
+
+
+class InvertingGradientTD3Loss(TD3Loss):
+    """TorchRL's ``TD3Loss`` (twin critics, target-policy smoothing) with the actor gradient inverted.
+
+    The actor output is linear, as for :class:`InvertingGradientDDPGLoss`; the inversion is the same
+    (:func:`invert_action_in`), inserted between the actor and the (detached) first critic. Delayed
+    actor updates are the update object's job (``policy_delay`` in
+    :func:`stagewise_trl.trainer.make_td3_update`). Target-policy noise is in action units:
+    ``policy_noise`` and ``noise_clip`` default to 0.2 / 0.5 of the action half-range (Fujimoto et
+    al. use 0.2 / 0.5 for actions in [-1, 1]; our choice to scale them to the bounds).
+    """
+
+    def __init__(self, actor_network: TensorDictModule, qvalue_network: TensorDictModule, *,
+                 action_spec: Any = None, low: torch.Tensor | None = None, high: torch.Tensor | None = None,
+                 action_key: Any = "action", policy_noise: float | None = None, noise_clip: float | None = None,
+                 **kwargs: Any) -> None:
+        holder = nn.Module()
+        register_bounds(holder, actor_network, action_spec, low, high, action_key)
+        half = float(((holder.action_high - holder.action_low) / 2).mean())
+        super().__init__(actor_network, qvalue_network, bounds=(holder.action_low, holder.action_high),
+                         policy_noise=0.2 * half if policy_noise is None else policy_noise,
+                         noise_clip=0.5 * half if noise_clip is None else noise_clip, **kwargs)
+        self.action_key = action_key
+        self.register_buffer("action_low", holder.action_low)
+        self.register_buffer("action_high", holder.action_high)
+
+    def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """As ``TD3Loss.actor_loss``: -Q_1(s, pi(s)), with the action passed through :class:`InvertGradientFn`."""
+        weights = self._maybe_get_priority_weight(tensordict)
+        td = tensordict.select(*self.actor_network.in_keys, strict=False)
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            td = self.actor_network(td)
+        invert_action_in(td, self.action_key, self.action_low, self.action_high)
+        td = td.select(*self.qvalue_network.in_keys, strict=False).expand(self.num_qvalue_nets, *td.batch_size)
+        q = self._vmap_qvalue_network00(td, self._cached_detach_qvalue_network_params)
+        q = q.get(self.tensor_keys.state_action_value).squeeze(-1)
+        loss_actor = self._reduce_loss(-q[0], tensordict=tensordict, weights=weights)
+        return loss_actor, {"state_action_value_actor": q.detach()}
 
 
 class FastSoftUpdate(SoftUpdate):
