@@ -25,9 +25,9 @@ import mujoco
 import numpy as np
 import torch
 
-from stagewise_trl.tasks import TASKS, make_env, make_task, scene
+from stagewise_trl.tasks import make_env, make_task, scene
 
-NUM_ENVS = {"touch": 32, "object_fixation": 4, "hand_fixation": 4}  # robots per env call
+NUM_ENVS = {"object_fixation": 4, "hand_fixation": 4, "touch": 32}  # robots per env call (the measured tasks)
 
 
 def raw_steps_per_s(name: str, steps: int) -> float:
@@ -104,7 +104,7 @@ def main() -> None:
     steps = {"touch": 1600 if args.quick else 6400, "object_fixation": 200 if args.quick else 800,
              "hand_fixation": 100 if args.quick else 400}
     env_rate, ratios = {}, {}
-    for name in TASKS:
+    for name in NUM_ENVS:  # ball_fixation renders like object_fixation: not measured twice
         raw, wrapped = [], []
         for _ in range(repeats):
             raw.append(raw_steps_per_s(name, steps[name]))

@@ -1,17 +1,28 @@
-"""The scene and its three TorchRL envs: specs, determinism, bounds, contacts, projections, poses."""
+"""The scene and its TorchRL envs: specs, determinism, bounds, contacts, projections, poses."""
 
 from __future__ import annotations
 
+import inspect
 import warnings
 
 import mujoco
 import numpy as np
 import pytest
 import torch
+from dm_control import suite
 from torchrl.envs import SerialEnv
 from torchrl.envs.utils import check_env_specs
 
-from stagewise_trl.tasks import TASKS, SimulationWarning, make_env, make_task, scene
+from stagewise_trl.tasks import (
+    TASKS,
+    DMControlBatchEnv,
+    SimulationWarning,
+    common,
+    make_env,
+    make_task,
+    scene,
+)
+from stagewise_trl.tasks import env as batch_env_module
 
 torch.set_num_threads(1)
 
@@ -112,11 +123,14 @@ def _jacobian_step(physics, target_velocity, bound):
     return np.clip(dq, -bound, bound)
 
 
-def test_scripted_palm_touch_is_flagged_and_terminates():
-    # Put the ball under the palm of the P1 pose (privileged data), then lower the palm onto it.
+def _lower_palm_onto_ball(episode_length: int = 100):
+    """Put the ball under the palm of the P1 pose (privileged data), then lower the palm onto it.
+
+    Returns the last observation and the index of the last step taken.
+    """
     probe = make_env("touch", seed=0)
     palm = probe.reset()["privileged", "palm_pos"].numpy()
-    env = make_env("touch", seed=0, ball_xy=(float(palm[0]), float(palm[1])))
+    env = make_env("touch", seed=0, ball_xy=(float(palm[0]), float(palm[1])), episode_length=episode_length)
     td = env.reset()
     physics = env.dm_envs[0].physics
     bound = float(env.action_spec.space.high[0])
@@ -126,10 +140,54 @@ def test_scripted_palm_touch_is_flagged_and_terminates():
         td = env.step(td)["next"]
         if td["done"].item():
             break
+    return td, step
+
+
+def test_scripted_palm_touch_is_flagged_and_terminates():
+    td, step = _lower_palm_onto_ball()
     assert td["palm_touch"].item(), "palm never touched the ball"
     assert td["terminated"].item() and not td["truncated"].item()
     assert td["privileged", "palm_facing_object"].item()
     assert step < 60
+
+
+def test_touch_on_the_time_limit_step_is_terminated_not_truncated():
+    # dm_control reports the time-limit step with discount 1 even when the task terminates on it.
+    _, touch_step = _lower_palm_onto_ball()
+    td, step = _lower_palm_onto_ball(episode_length=touch_step + 1)
+    assert step == touch_step and td["palm_touch"].item()
+    assert td["terminated"].item() and not td["truncated"].item()
+    td, step = _lower_palm_onto_ball(episode_length=touch_step)  # one step short: time runs out first
+    assert step == touch_step - 1 and not td["palm_touch"].item()
+    assert td["truncated"].item() and not td["terminated"].item()
+
+
+def _corners_of_the_ball_region(margin: float = 1e-3) -> list[tuple[float, float]]:
+    """The corners of check_ball_xy's region (x ≥ x_min, |y| ≤ y_max, r_min ≤ √(x² + y²) ≤ r_max), just inside."""
+    x_min, y_max, (r_min, r_max) = common.BALL_X_MIN, common.BALL_Y_MAX, common.BALL_DISTANCE
+    corners = [(x_min + margin, y_max - margin), (np.sqrt(r_max**2 - y_max**2) - margin, y_max - margin),
+               (r_max - margin, 0.0), (x_min + margin, np.sqrt(r_min**2 - x_min**2) + margin), (r_min + margin, 0.0)]
+    return [(float(x), float(y)) for x, y in corners] + [(float(x), -float(y)) for x, y in corners if y]
+
+
+@pytest.mark.parametrize("ball_xy", _corners_of_the_ball_region())
+def test_the_palm_touches_the_ball_from_above_at_every_corner_of_the_valid_region(ball_xy):
+    # A scripted palm (privileged positions): over the ball from P1, facing down, then down onto it.
+    env = make_env("touch", seed=0, ball_xy=ball_xy, episode_length=250)
+    td = env.reset()
+    physics = env.dm_envs[0].physics
+    bound = float(env.action_spec.space.high[0])
+    ball = td["privileged", "object_pos"].numpy().astype(np.float64)
+    for _ in range(250):
+        offset = ball[:2] - td["privileged", "palm_pos"].numpy()[:2]
+        distance = float(np.linalg.norm(offset))
+        velocity = np.array([*offset, 0.0]) * min(1.0, 0.01 / distance) if distance > 0.01 else np.array([*offset, -0.01])
+        td["action"] = torch.as_tensor(_jacobian_step(physics, velocity, bound), dtype=torch.float32)
+        td = env.step(td)["next"]
+        if td["done"].item():
+            break
+    assert td["palm_touch"].item() and td["terminated"].item(), td["privileged", "palm_pos"]
+    assert td["privileged", "palm_facing_object"].item()
 
 
 def test_forearm_contact_is_blocked_not_touch():
@@ -266,12 +324,12 @@ def test_env_resets_use_the_sampled_arm_pose():
 
 # -- bad input ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(name="grasp"), "unknown task 'grasp'; valid: object_fixation, hand_fixation, touch"),
+    (dict(name="grasp"), "unknown task 'grasp'; valid: object_fixation, hand_fixation, touch, ball_fixation$"),
     (dict(name="touch", protocol="P3"), "unknown protocol 'P3'; valid: P1, P2"),
     (dict(name="touch", colour="red"), r"unknown option\(s\) \['colour'\]"),
     (dict(name="object_fixation", image_size=0), "image_size must be an int in 1..1024"),
     (dict(name="object_fixation", image_size=5000), "image_size must be an int in 1..1024"),
-    (dict(name="touch", num_envs=0), "num_envs must be ≥ 1"),
+    (dict(name="touch", num_envs=0), "num_envs must be an int ≥ 1, got 0"),
 ])
 def test_bad_options_fail_at_construction(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -312,3 +370,127 @@ def test_simulator_instability_truncates_with_warning():
     assert torch.isfinite(fresh["q_robot"]).all()
     out = env.step(fresh.set("action", torch.zeros(2, 7)))["next"]
     assert not out["done"].any()
+
+
+def test_a_robot_stepped_after_an_instability_without_reset_starts_a_new_episode():
+    env = make_env("touch", num_envs=2, seed=0)
+    td = env.reset()
+    env.dm_envs[1].physics.data.ptr.qvel[:] = 1e9
+    td["action"] = torch.zeros(2, 7)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SimulationWarning)
+        out = env.step(td)["next"]
+    assert out["truncated"].squeeze(-1).tolist() == [False, True]
+    out["action"] = torch.full((2, 7), 0.01)
+    again = env.step(out)["next"]  # no reset in between: robot 1 restarts, as dm_control does after LAST
+    assert not again["done"].any()
+    np.testing.assert_allclose(np.rad2deg(again["q_robot"][1].numpy()), scene.P1_DEG, atol=1e-4)
+    assert not np.allclose(np.rad2deg(again["q_robot"][0].numpy()), scene.P1_DEG, atol=1e-2)  # robot 0 moved on
+
+
+@pytest.mark.parametrize("name, options", [("object_fixation", {}), ("touch", {"protocol": "P2"})])
+def test_set_seed_gives_the_episodes_of_a_fresh_env_with_that_seed(name, options):
+    env = make_env(name, num_envs=2, seed=1, image_size=16, **options)
+    env.reset()
+    env.set_seed(7)
+    reseeded = env.reset()
+    fresh = make_env(name, num_envs=2, seed=7, image_size=16, **options).reset()
+    assert (reseeded == fresh).all()
+    assert not (make_env(name, num_envs=2, seed=8, image_size=16, **options).reset() == fresh).all()
+
+
+def test_the_batch_env_knows_no_task_and_wraps_any_dm_control_environment():
+    source = inspect.getsource(batch_env_module)
+    assert not [name for name in TASKS if name in source]
+    env = DMControlBatchEnv(lambda i: suite.load("cartpole", "balance", task_kwargs={"random": i}), num_envs=2)
+    check_env_specs(env)
+    assert set(env.observation_spec.keys()) == {"position", "velocity"}
+    env.set_seed(3)
+    first = env.reset()
+    env.set_seed(3)
+    assert (env.reset() == first).all()
+    env.close()
+
+
+# -- ball_fixation ------------------------------------------------------------------------------
+def _look(env, q: np.ndarray):
+    """The observation after setting the head to ``q`` (a zero action keeps it there)."""
+    dm_env = env.dm_envs[0]
+    td = env.reset()
+    dm_env.task.set_head(dm_env.physics, q)
+    dm_env.task.update_kinematics(dm_env.physics)
+    td["action"] = torch.zeros(env.action_spec.shape)
+    return env.step(td)["next"]
+
+
+def _segmentation(env, geom: int) -> dict[str, np.ndarray]:
+    physics = env.dm_envs[0].physics
+    size = env.dm_envs[0].task.image_size
+    renderer = mujoco.Renderer(physics.model.ptr, size, size)
+    renderer.enable_segmentation_rendering()
+    masks = {}
+    for camera, cam_id in zip(scene.CAMERAS, physics.index.cameras):
+        renderer.update_scene(physics.data.ptr, camera=cam_id)
+        ids = renderer.render()
+        masks[camera] = (ids[..., 0] == geom) & (ids[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
+    renderer.close()
+    return masks
+
+
+BALL_CENTRE = np.array([*scene.DEFAULT_BALL_XY, scene.TABLE_HEIGHT + scene.BALL_RADIUS])
+GAZE_OFFSETS_DEG = ([0, 0, 0], [6, -9, 4], [-12, 18, 20], [20, 24, -26])  # the last ones put the ball near the image edges
+
+
+def test_ball_fixation_images_equal_the_object_free_scene_but_on_the_ball():
+    # Stage 0's autoencoder learnt object_fixation with_object=False: only the ball may be new to it.
+    ball_env = make_env("ball_fixation", seed=0)
+    empty_env = make_env("object_fixation", seed=0, with_object=False)
+    sphere = ball_env.dm_envs[0].physics.index.object_geom["sphere"]
+    ball_pixels = 0
+    for offset in GAZE_OFFSETS_DEG:
+        q = scene.fixation_angles(BALL_CENTRE) + np.deg2rad(offset)
+        with_ball, without = _look(ball_env, q), _look(empty_env, q)
+        assert torch.equal(with_ball["q_camera"], without["q_camera"])
+        masks = _segmentation(ball_env, sphere)
+        for camera in scene.CAMERAS:
+            differs = (with_ball[f"pixels_{camera}"] != without[f"pixels_{camera}"]).any(-1).numpy()
+            assert not (differs & ~masks[camera]).any(), (offset, camera, np.argwhere(differs & ~masks[camera]))
+            assert differs.sum() >= 0.9 * masks[camera].sum()  # the ball does show where it is
+            ball_pixels += int(masks[camera].sum())
+    assert ball_pixels > 100
+
+
+def test_ball_fixation_ball_looks_as_in_the_touch_scene():
+    q = scene.fixation_angles(BALL_CENTRE) + np.deg2rad([4, -6, 5])
+    ball_env = make_env("ball_fixation", seed=0)
+    touch_env = make_env("touch", seed=0, render=True, camera_pose=tuple(q))
+    fixation = _look(ball_env, q)
+    touch = touch_env.reset()
+    ball_masks = _segmentation(ball_env, ball_env.dm_envs[0].physics.index.object_geom["sphere"])
+    touch_masks = _segmentation(touch_env, touch_env.dm_envs[0].physics.index.ball_geom)
+    for camera in scene.CAMERAS:
+        both = ball_masks[camera] & touch_masks[camera]
+        assert both.sum() >= 0.9 * max(ball_masks[camera].sum(), touch_masks[camera].sum()) > 10
+        np.testing.assert_array_equal(fixation[f"pixels_{camera}"].numpy()[both], touch[f"pixels_{camera}"].numpy()[both])
+        np.testing.assert_allclose(fixation["privileged", f"object_px_{camera}"], touch["privileged", f"object_px_{camera}"],
+                                   atol=1e-4)
+    np.testing.assert_allclose(fixation["privileged", "object_fixation_q_camera"],
+                               touch["privileged", "object_fixation_q_camera"], atol=1e-6)
+
+
+def test_ball_fixation_privileged_truths_and_still_scene():
+    xy = (0.5, -0.2)
+    env = make_env("ball_fixation", seed=2, ball_xy=xy)
+    td = env.reset()
+    centre = np.array([*xy, scene.TABLE_HEIGHT + scene.BALL_RADIUS], dtype=np.float32)
+    np.testing.assert_array_equal(td["privileged", "object_pos"].numpy(), centre)
+    td = _look(env, td["privileged", "object_fixation_q_camera"].double().numpy())
+    for camera in scene.CAMERAS:
+        assert torch.allclose(td["privileged", f"object_px_{camera}"], torch.tensor([31.5, 31.5]), atol=0.05)
+        assert td["privileged", f"object_visible_{camera}"].item()
+    physics = env.dm_envs[0].physics
+    for _ in range(5):  # the head moves, the arm (at home) and the ball do not
+        td["action"] = torch.full((3,), 0.05)
+        td = env.step(td)["next"]
+    np.testing.assert_allclose(physics.data.qpos[physics.index.arm_qpos], np.deg2rad(scene.HOME_DEG), atol=1e-9)
+    np.testing.assert_array_equal(td["privileged", "object_pos"].numpy(), centre)

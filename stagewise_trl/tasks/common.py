@@ -1,15 +1,23 @@
-"""What the three tasks share: head kinematics, stereo rendering, privileged projections, specs.
+"""What the tasks share: options, head kinematics, stereo rendering, privileged projections, specs.
 
 Tasks are dm_control suite-style: a ``base.Task`` drives a ``mujoco.Physics``; all randomness
-comes from the task's ``random`` (``np.random.RandomState``), so ``env.set_seed`` reproduces
+comes from the task's ``random`` (``np.random.RandomState``), so reseeding it reproduces
 episodes. Observations are declared once per task in ``observations()`` (name → spec), from
-which both ``observation_spec`` and the TorchRL specs are built.
+which both ``observation_spec`` and the TorchRL specs are built. Observation names are flat, as
+dm_control expects; a name ``"privileged/<key>"`` is a privileged simulator truth, which the
+TorchRL env nests as ``td["privileged", "<key>"]``.
+
+Each task class declares its options beside its code: a frozen ``TaskOptions`` dataclass holding
+the defaults, whose ``__post_init__`` validates every value (``ValueError`` naming the option, the
+bad value and what is valid). ``SceneTask.validate_options`` is the one entry point.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -21,6 +29,7 @@ from dm_env import specs
 from stagewise_trl.tasks import scene
 
 MAX_IMAGE_SIZE = 1024  # offscreen buffers above this fail on common GL drivers
+PRIVILEGED = "privileged/"  # prefix of the observation names that are privileged simulator truths
 
 
 def vector(n: int, low=None, high=None, dtype=np.float32) -> specs.Array:
@@ -38,6 +47,123 @@ def image(size: int) -> specs.BoundedArray:
     return specs.BoundedArray((size, size, 3), np.uint8, 0, 255)
 
 
+def privileged(**entries) -> collections.OrderedDict:
+    """``entries`` with their names under the ``privileged/`` prefix."""
+    return collections.OrderedDict((PRIVILEGED + k, v) for k, v in entries.items())
+
+
+# -- option checks (each returns the normalised value or raises a ValueError naming what is valid) --
+def _is_bool(value) -> bool:
+    return isinstance(value, (bool, np.bool_))
+
+
+def check_int(name: str, value, low: int, high: int | None = None) -> int:
+    # bool is an int subclass in Python; True as a size or a count is a mistake, not 1.
+    if isinstance(value, (int, np.integer)) and not _is_bool(value) and low <= value and (high is None or value <= high):
+        return int(value)
+    valid = f"an int in {low}..{high}" if high is not None else f"an int ≥ {low}"
+    raise ValueError(f"{name} must be {valid}, got {value!r}")
+
+
+def check_real(name: str, value, unit: str, low: float = 0.0, inclusive: bool = False) -> float:
+    ok = (isinstance(value, (int, float, np.integer, np.floating)) and not _is_bool(value)
+          and math.isfinite(value) and (value >= low if inclusive else value > low))
+    if not ok:
+        raise ValueError(f"{name} must be a finite number {'≥' if inclusive else '>'} {low:g} ({unit}), got {value!r}")
+    return float(value)
+
+
+def check_choice(name: str, value, choices: tuple[str, ...]) -> str:
+    if isinstance(value, str) and value in choices:
+        return value
+    raise ValueError(f"unknown {name} {value!r}; valid: {', '.join(choices)}")
+
+
+def check_bool(name: str, value) -> bool:
+    if not _is_bool(value):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
+def check_vector(name: str, value, n: int, unit: str) -> tuple[float, ...]:
+    """``n`` finite numbers (a sequence, a numpy array or a tensor) as a tuple of floats."""
+    try:
+        raw = np.asarray(value)
+    except (TypeError, ValueError, RuntimeError):
+        raw = None
+    if raw is None or raw.shape != (n,) or raw.dtype.kind not in "iuf" or not np.all(np.isfinite(raw)):
+        raise ValueError(f"{name} must be {n} finite numbers ({unit}), got {value!r}")
+    return tuple(float(v) for v in raw)
+
+
+# Where the palm reaches the ball from above (DESIGN §4; tests/test_tasks.py touches each corner).
+BALL_X_MIN = 0.35  # m
+BALL_Y_MAX = 0.35  # m, |y|
+BALL_DISTANCE = (0.45, 0.80)  # m, horizontal distance from the arm base
+
+
+def check_ball_xy(value) -> tuple[float, float]:
+    """Ball centre (x, y) in metres, where the palm can touch it from above.
+
+    Valid: x ≥ 0.35, |y| ≤ 0.35 and 0.45 ≤ √(x² + y²) ≤ 0.8 from the arm base (the region of DESIGN
+    §4, inside the table top, which spans x 0.15–0.95, y ±0.5). A scripted palm coming from above
+    touches the ball at every corner of this region (tests/test_tasks.py) and misses it at 0.40 m and
+    0.90 m straight ahead. Our choice: refuse a ball elsewhere (off the table or out of reach) rather
+    than train on a task that may have no solution; ``ball_fixation`` uses the same region, since its
+    q_fix serves the touch task.
+    """
+    x, y = xy = check_vector("ball_xy", value, 2, "m")
+    distance = math.hypot(x, y)
+    if not (x >= BALL_X_MIN and abs(y) <= BALL_Y_MAX and BALL_DISTANCE[0] <= distance <= BALL_DISTANCE[1]):
+        on_table = scene.TABLE_X[0] <= x <= scene.TABLE_X[1] and scene.TABLE_Y[0] <= y <= scene.TABLE_Y[1]
+        where = "is out of the palm's reach" if on_table else (
+            f"puts the ball off the table (x {scene.TABLE_X[0]:g}–{scene.TABLE_X[1]:g}, y ±{scene.TABLE_Y[1]:g} m)")
+        raise ValueError(f"ball_xy={xy} {where}: valid x ≥ {BALL_X_MIN:g} m, |y| ≤ {BALL_Y_MAX:g} m and "
+                         f"{BALL_DISTANCE[0]:g} ≤ √(x² + y²) ≤ {BALL_DISTANCE[1]:g} m from the arm base "
+                         f"(got {distance:.3g} m), where the palm reaches the ball from above")
+    return xy
+
+
+# A pose read back from a float32 observation at a joint limit can exceed the float64 limit by ~1e-7.
+HEAD_POSE_TOLERANCE = 1e-6  # rad
+
+
+def check_head_pose(name: str, value) -> tuple[float, float, float]:
+    """Head joints (tilt, pan_left, pan_right) in radians, inside the head's joint range."""
+    q = np.array(check_vector(name, value, 3, "rad: tilt, pan_left, pan_right"))
+    if np.any(q < scene.HEAD_LOW - HEAD_POSE_TOLERANCE) or np.any(q > scene.HEAD_HIGH + HEAD_POSE_TOLERANCE):
+        ranges = ", ".join(f"{joint} in [{lo:.4f}, {hi:.4f}] rad ([{np.rad2deg(lo):g}, {np.rad2deg(hi):g}]°)"
+                           for joint, lo, hi in zip(scene.HEAD_JOINTS, scene.HEAD_LOW, scene.HEAD_HIGH))
+        raise ValueError(f"{name}={tuple(float(v) for v in q)} is outside the head's joint range: {ranges}")
+    return tuple(float(v) for v in np.clip(q, scene.HEAD_LOW, scene.HEAD_HIGH))
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskOptions:
+    """Options every task has. Subclasses add theirs; ``__post_init__`` validates and normalises."""
+
+    image_size: int = 64  # our choice: camera images are image_size² (the paper does not say)
+    episode_length: int = 30  # steps per episode (fixation: our choice; touch overrides it with the paper's 100)
+
+    def __post_init__(self):
+        self._set("image_size", check_int("image_size", self.image_size, 1, MAX_IMAGE_SIZE))
+        self._set("episode_length", check_int("episode_length", self.episode_length, 1))
+
+    def _set(self, name: str, value: Any) -> None:
+        object.__setattr__(self, name, value)  # frozen dataclass: normalise values once, at construction
+
+    @classmethod
+    def from_dict(cls, options: dict[str, Any], task: str) -> TaskOptions:
+        valid = sorted(f.name for f in dataclasses.fields(cls))
+        unknown = sorted(set(options) - set(valid))
+        if unknown:
+            raise ValueError(f"unknown option(s) {unknown} for task {task!r}; valid: {valid}")
+        return cls(**options)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
 class ScenePhysics(Physics):
     """Physics with the scene's ids resolved once (dm_control's named indexing is slow in hot loops)."""
 
@@ -50,17 +176,33 @@ class ScenePhysics(Physics):
 
 
 class SceneTask(base.Task):
-    """Base of the three tasks: a binocular head looking at the arm's workspace."""
+    """Base of the tasks: a binocular head looking at the arm's workspace.
 
+    Subclasses set ``name`` (the registry name) and ``Options`` (their option dataclass), and build
+    ``scene_options`` from ``self.options``.
+    """
+
+    name: ClassVar[str] = "scene"
+    Options: ClassVar[type[TaskOptions]] = TaskOptions
     scene_options: scene.SceneOptions
-    episode_length: int
     n_sub_steps: int = 1
 
-    def __init__(self, image_size: int = 64, random=None):
+    def __init__(self, random=None, **options):
         super().__init__(random=random)
-        self.image_size = image_size
+        self.options = self.validate_options(options)
+        self.image_size = self.options.image_size
+        self.episode_length = self.options.episode_length
         self._renderer: scene.StereoRenderer | None = None
         self._head_q = np.zeros(3)
+
+    @classmethod
+    def validate_options(cls, options: dict[str, Any]) -> TaskOptions:
+        """The task's options with defaults filled in; raises ValueError on unknown or bad values."""
+        return cls.Options.from_dict(options, task=cls.name)
+
+    @classmethod
+    def default_options(cls) -> dict[str, Any]:
+        return cls.Options().as_dict()
 
     # -- physics helpers (kinematic joints) ---------------------------------------------------
     def set_head(self, physics: ScenePhysics, q: np.ndarray) -> None:
@@ -117,6 +259,12 @@ class SceneTask(base.Task):
         left, right = self.renderer(physics).render(physics.data.ptr, physics.index.cameras)
         return left, right
 
+    def close(self) -> None:
+        """Release the GL renderer (the task stays usable: the next render makes a new one)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
     def project(self, physics: ScenePhysics, point: np.ndarray, target_geoms: np.ndarray | set
                 ) -> dict[str, tuple[np.ndarray, bool]]:
         """Per camera: pixel position of ``point`` and whether it is in view and unoccluded.
@@ -139,18 +287,23 @@ class SceneTask(base.Task):
 
     # -- spec -----------------------------------------------------------------------------------
     def observations(self) -> collections.OrderedDict:
-        """The task's observation specs (also the TorchRL env's observation spec)."""
+        """The specs of what ``get_observation`` returns, by (flat) name."""
         raise NotImplementedError
 
     def observation_spec(self, physics):
         return self.observations()
 
+    def derived_observations(self) -> collections.OrderedDict:
+        """Specs of the observations ``derive_batch`` adds over a batch of robots (default: none)."""
+        return collections.OrderedDict()
+
     @classmethod
     def derive_batch(cls, tasks: list, observation: dict) -> None:
-        """Add observations computed over all robots of a batch at once (numpy arrays, in place).
+        """Add ``derived_observations()`` computed over all robots of a batch at once (in place).
 
-        The batched env calls this after stacking the per-robot observations; keys it adds must be
-        declared in ``observations()``. Default: nothing to add.
+        ``observation`` maps each name of ``observations()`` to the robots' values stacked along a
+        first axis (numpy arrays). The batched env calls this after stacking; a dm_control user of a
+        single robot can call it with ``[task]`` and each value wrapped in a batch of one.
         """
 
     def get_reward(self, physics) -> float:
@@ -158,13 +311,58 @@ class SceneTask(base.Task):
         return 0.0
 
 
-def make_environment(task: SceneTask) -> control.Environment:
-    """A suite-style ``control.Environment`` of ``task`` with ``task.episode_length`` steps."""
+class SceneEnvironment(control.Environment):
+    """``control.Environment`` with three generic additions.
+
+    - A task termination on the time-limit step ends the episode as terminated (discount 0):
+      dm_control checks the time limit first and would report such a step as a truncation
+      (discount 1), e.g. a touch on the touch task's 100th step.
+    - ``flat_observation=True`` also flattens the declared observation spec (dm_control only
+      flattens specs it infers from observations, and our tasks declare theirs).
+    - ``close()`` releases the task's renderer.
+    """
+
+    def __init__(self, physics, task, *, flat_observation: bool = False, **kwargs):
+        super().__init__(physics, task, flat_observation=flat_observation, **kwargs)
+        self.flat_observation = flat_observation
+
+    def step(self, action):
+        time_step = super().step(action)
+        if time_step.last() and time_step.discount == 1.0:
+            discount = self.task.get_termination(self.physics)
+            if discount is not None:
+                time_step = time_step._replace(discount=float(discount))
+        return time_step
+
+    def observation_spec(self):
+        spec = super().observation_spec()
+        if not self.flat_observation:
+            return spec
+        size = sum(int(np.prod(s.shape)) for s in spec.values())
+        # np.concatenate promotes the arrays' dtypes the same way (uint8 + bool + float32 → float32).
+        dtype = np.result_type(*(s.dtype for s in spec.values()))
+        return collections.OrderedDict(
+            {control.FLAT_OBSERVATION_KEY: specs.Array((size,), dtype, name=control.FLAT_OBSERVATION_KEY)})
+
+    def close(self) -> None:
+        close = getattr(self.task, "close", None)
+        if close is not None:
+            close()
+        super().close()
+
+
+def make_environment(task: SceneTask, **environment_kwargs) -> SceneEnvironment:
+    """A suite-style environment of ``task`` with ``task.episode_length`` steps.
+
+    ``environment_kwargs`` go to ``control.Environment`` (as with ``dm_control.suite.load``), e.g.
+    ``flat_observation=True``.
+    """
     xml = scene.build_scene_xml(task.scene_options)
     physics = ScenePhysics.from_xml_string(xml)
     control_timestep = physics.timestep() * task.n_sub_steps
     # Half a step of slack: dm_control compares a float step limit with the step count.
-    time_limit = (task.episode_length - 0.5) * control_timestep
-    # legacy_step=False: one C call for all substeps (dm_control's legacy path loops in Python).
-    return control.Environment(physics, task, time_limit=time_limit, n_sub_steps=task.n_sub_steps,
-                               legacy_step=False)
+    kwargs = dict(time_limit=(task.episode_length - 0.5) * control_timestep, n_sub_steps=task.n_sub_steps,
+                  # legacy_step=False: one C call for all substeps (dm_control's legacy path loops in Python).
+                  legacy_step=False)
+    kwargs.update(environment_kwargs)
+    return SceneEnvironment(physics, task, **kwargs)

@@ -1,6 +1,6 @@
 """Stage 1 and stage 2 scenes: the head moves, nothing else does.
 
-Both tasks share the MDP of the paper (§III-C/D): state (I_left, I_right, q_camera), action
+The fixation tasks share the MDP of the paper (§III-C/D): state (I_left, I_right, q_camera), action
 Δq_camera. Arm, fingers and object are placed kinematically at the start of an episode; the
 physics is still stepped (one 5 ms step per control step, which costs ~15 µs) so the tasks stay
 ordinary dm_control tasks.
@@ -10,12 +10,24 @@ from __future__ import annotations
 
 import collections
 import colorsys
+import dataclasses
 
 import numpy as np
 from dm_env import specs
 
 from stagewise_trl.tasks import scene
-from stagewise_trl.tasks.common import SceneTask, flag, image, vector
+from stagewise_trl.tasks.common import (
+    SceneTask,
+    TaskOptions,
+    check_ball_xy,
+    check_bool,
+    check_choice,
+    check_real,
+    flag,
+    image,
+    privileged,
+    vector,
+)
 
 # Our choice: at most ≈5.7° per step per head joint, so a fixation takes a few to ~15 steps.
 CAMERA_ACTION_BOUND = 0.1
@@ -24,15 +36,44 @@ CAMERA_ACTION_BOUND = 0.1
 GAZES = ("near_target", "uniform")
 
 
+@dataclasses.dataclass(frozen=True)
+class FixationOptions(TaskOptions):
+    """Options of the fixation tasks (``image_size`` and ``episode_length``: see ``TaskOptions``)."""
+
+    action_bound: float = CAMERA_ACTION_BOUND  # our choice: max |Δq_camera| per joint and step (rad)
+    initial_gaze: str = "near_target"  # our choice: "near_target" or "uniform" (SceneTask.initial_head)
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._set("action_bound", check_real("action_bound", self.action_bound, "rad"))
+        self._set("initial_gaze", check_choice("initial_gaze", self.initial_gaze, GAZES))
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectFixationOptions(FixationOptions):
+    with_object: bool = True  # our choice: False gives the same scenes without the object (stage 0's images)
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._set("with_object", check_bool("with_object", self.with_object))
+
+
+@dataclasses.dataclass(frozen=True)
+class BallFixationOptions(FixationOptions):
+    ball_xy: tuple[float, float] = scene.DEFAULT_BALL_XY  # our choice, as the touch task's (m; check_ball_xy)
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._set("ball_xy", check_ball_xy(self.ball_xy))
+
+
 class _FixationTask(SceneTask):
-    def __init__(self, image_size=64, episode_length=30, action_bound=CAMERA_ACTION_BOUND,
-                 initial_gaze="near_target", random=None):
-        super().__init__(image_size=image_size, random=random)
-        if initial_gaze not in GAZES:
-            raise ValueError(f"unknown initial_gaze {initial_gaze!r}; valid: {GAZES}")
-        self.initial_gaze = initial_gaze
-        self.episode_length = episode_length
-        self.action_bound = action_bound
+    Options = FixationOptions
+
+    def __init__(self, random=None, **options):
+        super().__init__(random=random, **options)
+        self.initial_gaze = self.options.initial_gaze
+        self.action_bound = self.options.action_bound
         self._arm_q = np.deg2rad(scene.HOME_DEG)
 
     def action_spec(self, physics):
@@ -64,12 +105,12 @@ class _FixationTask(SceneTask):
         )
 
     @staticmethod
-    def _privileged_target(prefix: str):
-        return collections.OrderedDict(**{
+    def _privileged_target(prefix: str) -> dict:
+        return {
             f"{prefix}_px_left": vector(2), f"{prefix}_px_right": vector(2),
             f"{prefix}_visible_left": flag(), f"{prefix}_visible_right": flag(),
             f"{prefix}_fixation_q_camera": vector(3),
-        })
+        }
 
     def _target_privileged(self, physics, prefix: str, point: np.ndarray, target_geoms) -> dict:
         proj = self.project(physics, point, target_geoms)
@@ -81,24 +122,65 @@ class _FixationTask(SceneTask):
         }
 
 
-class ObjectFixationTask(_FixationTask):
-    """A random object (shape, size, colour) at a random place above the table; random gaze."""
+class _ObjectSceneTask(_FixationTask):
+    """The stage-1 scene (table, arm at home, mocap objects) with at most one object shown per episode."""
 
-    def __init__(self, image_size=64, episode_length=30, action_bound=CAMERA_ACTION_BOUND,
-                 initial_gaze="near_target", with_object=True, random=None):
-        super().__init__(image_size=image_size, episode_length=episode_length, action_bound=action_bound,
-                         initial_gaze=initial_gaze, random=random)
-        self.with_object = with_object
+    def __init__(self, random=None, **options):
+        super().__init__(random=random, **options)
         self.scene_options = scene.SceneOptions(with_table=True, with_fixation_objects=True,
-                                                image_size=image_size)
+                                                image_size=self.image_size)
         self._shape = None
         self._object_pos = scene.PARK_POS.copy()
+
+    def draw_object(self) -> tuple[str | None, np.ndarray, tuple, np.ndarray, np.ndarray]:
+        """The episode's (shape or None for no object, size, rgb, position, quaternion); the gaze aims at position."""
+        raise NotImplementedError
 
     def initialize_episode(self, physics):
         idx = physics.index
         model, data = physics.model.ptr, physics.data.ptr
         for shape in scene.OBJECT_SHAPES:
             data.mocap_pos[idx.object_mocap[shape]] = scene.PARK_POS
+        shape, size, rgb, position, quat = self.draw_object()
+        self._shape = shape
+        self._object_pos = scene.PARK_POS.copy()
+        if shape is not None:
+            geom = idx.object_geom[shape]
+            model.geom_size[geom] = size
+            model.geom_rgba[geom][:3] = rgb
+            self._object_pos = position
+            data.mocap_pos[idx.object_mocap[shape]] = position
+            data.mocap_quat[idx.object_mocap[shape]] = quat
+        self.place_arm(physics, self._arm_q)
+        self.set_head(physics, self.initial_head(position))
+        self.update_kinematics(physics)
+        super().initialize_episode(physics)
+
+    def observations(self):
+        obs = self._common_observations()
+        obs.update(privileged(**self._privileged_target("object"), object_pos=vector(3)))
+        return obs
+
+    def get_observation(self, physics):
+        left, right = self.render_pair(physics)
+        targets = {physics.index.object_geom[self._shape]} if self._shape is not None else set()
+        values = self._target_privileged(physics, "object", self._object_pos, targets)
+        obs = collections.OrderedDict(pixels_left=left, pixels_right=right, q_camera=self._head_q.astype(np.float32))
+        obs.update(privileged(**values, object_pos=self._object_pos.astype(np.float32)))
+        return obs
+
+
+class ObjectFixationTask(_ObjectSceneTask):
+    """A random object (shape, size, colour) at a random place above the table; random gaze."""
+
+    name = "object_fixation"
+    Options = ObjectFixationOptions
+
+    def __init__(self, random=None, **options):
+        super().__init__(random=random, **options)
+        self.with_object = self.options.with_object
+
+    def draw_object(self):
         # The object is drawn even without it in the scene, so the gaze (and the random stream)
         # follows the same distribution in the autoencoder's object-free images.
         shape = scene.OBJECT_SHAPES[self.random.randint(len(scene.OBJECT_SHAPES))]
@@ -110,38 +192,46 @@ class ObjectFixationTask(_FixationTask):
         position = np.array([self.random.uniform(0.35, 0.85), self.random.uniform(-0.35, 0.35),
                              scene.TABLE_HEIGHT + extent + self.random.uniform(0.0, 0.30)])
         angle = self.random.uniform(0, 2 * np.pi)
-        self._shape = None
-        self._object_pos = scene.PARK_POS.copy()
-        if self.with_object:
-            self._shape = shape
-            geom = idx.object_geom[shape]
-            model.geom_size[geom] = size
-            model.geom_rgba[geom][:3] = rgb
-            self._object_pos = position
-            data.mocap_pos[idx.object_mocap[shape]] = position
-            data.mocap_quat[idx.object_mocap[shape]] = [np.cos(angle / 2), 0, 0, np.sin(angle / 2)]
-        self.place_arm(physics, self._arm_q)
-        self.set_head(physics, self.initial_head(position))
-        self.update_kinematics(physics)
-        super().initialize_episode(physics)
+        quat = np.array([np.cos(angle / 2), 0, 0, np.sin(angle / 2)])
+        return (shape if self.with_object else None), size, rgb, position, quat
 
-    def observations(self):
-        obs = self._common_observations()
-        privileged = self._privileged_target("object")
-        privileged["object_pos"] = vector(3)
-        obs["privileged"] = privileged
-        return obs
 
-    def get_observation(self, physics):
-        left, right = self.render_pair(physics)
-        if self._shape is not None:
-            privileged = self._target_privileged(physics, "object", self._object_pos,
-                                                 {physics.index.object_geom[self._shape]})
-        else:
-            privileged = self._target_privileged(physics, "object", self._object_pos, set())
-        privileged["object_pos"] = self._object_pos.astype(np.float32)
-        return collections.OrderedDict(pixels_left=left, pixels_right=right,
-                                       q_camera=self._head_q.astype(np.float32), privileged=privileged)
+class BallFixationTask(_ObjectSceneTask):
+    r"""Object fixation on the touch scene's ball: the task that gives q_fix for stage 3.
+
+    The MDP of ``object_fixation`` (action Δq_camera; observations ``pixels_left/right``, ``q_camera``;
+    privileged ``object_px_left/right``, ``object_visible_left/right``, ``object_fixation_q_camera``,
+    ``object_pos``), with the touch task's blue ball (radius ``scene.BALL_RADIUS`` = 0.045 m, colour
+    ``scene.BALL_RGBA``) resting on the table at ``ball_xy`` and the arm held still at the home pose.
+    Only the initial gaze is random. The stage-1 policy run here reaches q_fix, the camera pose the
+    touch task holds (its ``camera_pose`` option).
+
+    The scene is the object-fixation scene, the sphere object given the ball's size, colour and
+    place, so its images equal stage 0's object-free renders (``object_fixation`` with
+    ``with_object=False``) at the same head pose everywhere but on the ball's pixels: the stage-0
+    autoencoder sees nothing new but the ball, as in stage 1.
+
+    | option | default | meaning |
+    |---|---|---|
+    | ``image_size`` | 64 | images are ``image_size²`` (our choice) |
+    | ``episode_length`` | 30 | steps per episode (our choice, as the fixation tasks) |
+    | ``action_bound`` | 0.1 rad | max \|Δq_camera\| per joint and step (our choice) |
+    | ``initial_gaze`` | ``near_target`` | ``near_target``: analytic fixation of the ball + U(±20°) per head joint; ``uniform``: U over (10…40°, −45…5°, −45…5°) (our choice) |
+    | ``ball_xy`` | (0.6, 0.1) m | ball centre on the table, as the touch task's (our choice; valid range: ``check_ball_xy``) |
+    """
+
+    name = "ball_fixation"
+    Options = BallFixationOptions
+
+    def __init__(self, random=None, **options):
+        super().__init__(random=random, **options)
+        self.ball_xy = np.asarray(self.options.ball_xy, dtype=np.float64)
+
+    def draw_object(self):
+        position = np.array([self.ball_xy[0], self.ball_xy[1], scene.TABLE_HEIGHT + scene.BALL_RADIUS])
+        # The touch scene's ball: same radius, colour and (identity) orientation, which fixes the
+        # sphere's tessellation as it renders there.
+        return "sphere", np.full(3, scene.BALL_RADIUS), scene.BALL_RGBA[:3], position, np.array([1.0, 0.0, 0.0, 0.0])
 
 
 class HandFixationTask(_FixationTask):
@@ -152,15 +242,14 @@ class HandFixationTask(_FixationTask):
     (``pixels_left_after``/``pixels_right_after``), from which the hand is found by differencing.
     """
 
+    name = "hand_fixation"
     # "uniform" gaze range: the hand hovers about the head's height, to its right (our choice).
     GAZE_LOW_DEG = (-30.0, -50.0, -50.0)
     GAZE_HIGH_DEG = (30.0, 0.0, 0.0)
 
-    def __init__(self, image_size=64, episode_length=30, action_bound=CAMERA_ACTION_BOUND,
-                 initial_gaze="near_target", random=None):
-        super().__init__(image_size=image_size, episode_length=episode_length, action_bound=action_bound,
-                         initial_gaze=initial_gaze, random=random)
-        self.scene_options = scene.SceneOptions(with_table=False, image_size=image_size)
+    def __init__(self, random=None, **options):
+        super().__init__(random=random, **options)
+        self.scene_options = scene.SceneOptions(with_table=False, image_size=self.image_size)
         self._hand_geoms: set[int] | None = None
 
     def sample_arm(self) -> np.ndarray:
@@ -183,9 +272,7 @@ class HandFixationTask(_FixationTask):
         obs["pixels_right_after"] = image(n)
         idx_low = np.deg2rad(-scene.ARM_RANGE_DEG)
         obs["q_robot"] = vector(7, idx_low, -idx_low)
-        privileged = self._privileged_target("hand")
-        privileged["palm_pos"] = vector(3)
-        obs["privileged"] = privileged
+        obs.update(privileged(**self._privileged_target("hand"), palm_pos=vector(3)))
         return obs
 
     def get_observation(self, physics):
@@ -201,9 +288,10 @@ class HandFixationTask(_FixationTask):
         self.place_arm(physics, self._arm_q, fingers=scene.FINGER_OPEN)
         self.update_kinematics(physics)
         palm = physics.data.site_xpos[idx.palm_site].copy()
-        privileged = self._target_privileged(physics, "hand", palm, self._hand_geoms)
-        privileged["palm_pos"] = palm.astype(np.float32)
-        return collections.OrderedDict(
+        values = self._target_privileged(physics, "hand", palm, self._hand_geoms)
+        obs = collections.OrderedDict(
             pixels_left=left, pixels_right=right, q_camera=self._head_q.astype(np.float32),
             pixels_left_after=left_after, pixels_right_after=right_after,
-            q_robot=physics.data.qpos[idx.arm_qpos].astype(np.float32), privileged=privileged)
+            q_robot=physics.data.qpos[idx.arm_qpos].astype(np.float32))
+        obs.update(privileged(**values, palm_pos=palm.astype(np.float32)))
+        return obs

@@ -18,6 +18,8 @@ TABLE_X = (0.15, 0.95)
 TABLE_Y = (-0.5, 0.5)
 BALL_RADIUS = 0.045  # ≈ 6 px across at 64×64 from the head (DESIGN §4)
 BALL_RGBA = (0.1, 0.25, 0.95, 1.0)  # the paper's blue ball
+# Our choice: inside the region where the palm reaches the ball from above (common.check_ball_xy).
+DEFAULT_BALL_XY = (0.6, 0.1)
 
 ARM_JOINTS = tuple(f"arm_j{i}" for i in range(1, 8))
 ARM_RANGE_DEG = np.array([170, 120, 170, 120, 170, 120, 175], dtype=np.float64)  # iiwa-like, DESIGN §4
@@ -128,15 +130,15 @@ def _head_xml() -> str:
         cams.append(f"""
     <body name="cam_{side}_body" pos="0 {dy} 0" gravcomp="1">
       <joint name="{joint}" axis="0 0 1" range="{lo[k]} {hi[k]}"/>
-      <geom type="box" size="0.02 0.02 0.02" rgba="0.2 0.2 0.2 1" contype="0" conaffinity="0" mass="0.05"
-            group="{HEAD_GEOM_GROUP}"/>
+      <geom name="cam_{side}_geom" type="box" size="0.02 0.02 0.02" rgba="0.2 0.2 0.2 1" contype="0"
+            conaffinity="0" mass="0.05" group="{HEAD_GEOM_GROUP}"/>
       <camera name="{side}" pos="0.021 0 0" xyaxes="0 -1 0 0 0 1" fovy="{CAMERA_FOVY_DEG}"/>
     </body>""")
     return f"""
   <body name="head" pos="{HEAD_POS[0]} {HEAD_POS[1]} {HEAD_POS[2]}" gravcomp="1">
     <joint name="head_tilt" axis="0 1 0" range="{lo[0]} {hi[0]}"/>
-    <geom type="box" size="0.02 0.07 0.015" rgba="0.3 0.3 0.3 1" contype="0" conaffinity="0" mass="0.1"
-          group="{HEAD_GEOM_GROUP}"/>
+    <geom name="head_geom" type="box" size="0.02 0.07 0.015" rgba="0.3 0.3 0.3 1" contype="0" conaffinity="0"
+          mass="0.1" group="{HEAD_GEOM_GROUP}"/>
     {"".join(cams)}
   </body>"""
 
@@ -169,7 +171,7 @@ def build_scene_xml(options: SceneOptions) -> str:
     ball = ""
     if options.with_ball:
         ball = f"""
-  <body name="ball" pos="0.6 0.1 {TABLE_HEIGHT + BALL_RADIUS}">
+  <body name="ball" pos="{DEFAULT_BALL_XY[0]} {DEFAULT_BALL_XY[1]} {TABLE_HEIGHT + BALL_RADIUS}">
     <freejoint name="ball_free"/>
     <geom name="ball_geom" type="sphere" size="{BALL_RADIUS}" rgba="{' '.join(map(str, BALL_RGBA))}"
           mass="0.1" friction="0.8 0.01 0.001" condim="4"/>

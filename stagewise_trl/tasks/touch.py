@@ -9,42 +9,83 @@ The episode ends on a palm-pad ↔ ball contact (terminated) or after ``episode_
 from __future__ import annotations
 
 import collections
+import dataclasses
 
 import mujoco
 import numpy as np
 from dm_env import specs
 
 from stagewise_trl.tasks import scene
-from stagewise_trl.tasks.common import SceneTask, flag, image, vector
+from stagewise_trl.tasks.common import (
+    SceneTask,
+    TaskOptions,
+    check_ball_xy,
+    check_bool,
+    check_choice,
+    check_head_pose,
+    check_real,
+    flag,
+    image,
+    privileged,
+    vector,
+)
 
 PROTOCOLS = ("P1", "P2")
 ACTION_BOUND_DEG = 5.0  # our choice (DESIGN §4: Δ up to ~5° a step)
 CONTROL_SUBSTEPS = 10  # our choice: 0.05 s control period (10 × 5 ms)
-DEFAULT_BALL_XY = (0.6, 0.1)
+DEFAULT_BALL_XY = scene.DEFAULT_BALL_XY
 # Our choice: the gaze that cameras hold during touch learning when no q_fix is given; the
 # pipeline replaces it with the stage-1 fixation (q_fix) on this scene.
-DEFAULT_CAMERA_POSE = tuple(np.deg2rad([35.0, -10.0, -10.0]))
+DEFAULT_CAMERA_POSE = tuple(float(q) for q in np.deg2rad([35.0, -10.0, -10.0]))
 MAX_INITIAL_TRIES = 50
 COS_FACING = float(np.cos(np.deg2rad(45.0)))  # "palm faced the ball": normal within 45° (DESIGN §4)
 
 
+@dataclasses.dataclass(frozen=True)
+class TouchOptions(TaskOptions):
+    """Options of the touch task (``image_size``: see ``TaskOptions``; used only with ``render``)."""
+
+    episode_length: int = 100  # paper: N_eps = 100 steps
+    protocol: str = "P1"  # paper: P1 one fixed initial pose, P2 uniform initial joints
+    ball_xy: tuple[float, float] = DEFAULT_BALL_XY  # our choice (m; valid range: check_ball_xy)
+    camera_pose: tuple[float, float, float] = DEFAULT_CAMERA_POSE  # our choice until q_fix (rad; head range)
+    action_bound_deg: float = ACTION_BOUND_DEG  # our choice: max |Δq_robot| per joint and step (degrees)
+    p1_perturbation_deg: float = 0.0  # our choice: U(±x°) on the P1 initial joints, for P1 test episodes
+    render: bool = False  # our choice: also emit pixels_left/right (touch learning needs no images)
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._set("protocol", check_choice("protocol", self.protocol, PROTOCOLS))
+        self._set("ball_xy", check_ball_xy(self.ball_xy))
+        self._set("camera_pose", check_head_pose("camera_pose", self.camera_pose))
+        self._set("action_bound_deg", check_real("action_bound_deg", self.action_bound_deg, "degrees"))
+        self._set("p1_perturbation_deg", check_real("p1_perturbation_deg", self.p1_perturbation_deg, "degrees",
+                                                    inclusive=True))
+        self._set("render", check_bool("render", self.render))
+
+
 class TouchTask(SceneTask):
+    """Palm-touch the ball from the protocol's initial arm pose, the head held at ``camera_pose``.
+
+    The fixation angles and pixel projections of ball and palm (``derived_observations()``) are pure
+    geometry that ``derive_batch`` computes for a whole batch of robots at once; a lone dm_control
+    environment's observations leave them out (``TouchTask.derive_batch([task], batch_of_one)`` adds them).
+    """
+
+    name = "touch"
+    Options = TouchOptions
     n_sub_steps = CONTROL_SUBSTEPS
 
-    def __init__(self, protocol: str = "P1", ball_xy=DEFAULT_BALL_XY, camera_pose=DEFAULT_CAMERA_POSE,
-                 episode_length: int = 100, action_bound_deg: float = ACTION_BOUND_DEG,
-                 p1_perturbation_deg: float = 0.0, render: bool = False, image_size: int = 64, random=None):
-        super().__init__(image_size=image_size, random=random)
-        if protocol not in PROTOCOLS:
-            raise ValueError(f"unknown protocol {protocol!r}; valid: {PROTOCOLS}")
-        self.protocol = protocol
-        self.ball_xy = np.asarray(ball_xy, dtype=np.float64)
-        self.camera_pose = np.asarray(camera_pose, dtype=np.float64)
-        self.episode_length = episode_length
-        self.action_bound = np.deg2rad(action_bound_deg)
-        self.p1_perturbation = np.deg2rad(p1_perturbation_deg)
-        self.render = render
-        self.scene_options = scene.SceneOptions(with_table=True, with_ball=True, image_size=image_size)
+    def __init__(self, random=None, **options):
+        super().__init__(random=random, **options)
+        options = self.options
+        self.protocol = options.protocol
+        self.ball_xy = np.asarray(options.ball_xy, dtype=np.float64)
+        self.camera_pose = np.asarray(options.camera_pose, dtype=np.float64)
+        self.action_bound = np.deg2rad(options.action_bound_deg)
+        self.p1_perturbation = np.deg2rad(options.p1_perturbation_deg)
+        self.render = options.render
+        self.scene_options = scene.SceneOptions(with_table=True, with_ball=True, image_size=self.image_size)
         self._touch = False
         self._blocked = False
         self._other_ball_contact = False
@@ -133,10 +174,6 @@ class TouchTask(SceneTask):
     def get_termination(self, physics):
         return 0.0 if self._touch else None
 
-    @property
-    def touched(self) -> bool:
-        return self._touch
-
     # -- observations ---------------------------------------------------------------------------
     def observations(self):
         low = np.deg2rad(-scene.ARM_RANGE_DEG)
@@ -149,13 +186,14 @@ class TouchTask(SceneTask):
         if self.render:
             obs["pixels_left"] = image(self.image_size)
             obs["pixels_right"] = image(self.image_size)
-        obs["privileged"] = collections.OrderedDict(
-            palm_pos=vector(3), palm_normal=vector(3), object_pos=vector(3),
-            palm_facing_object=flag(), other_contact_object=flag(),
-            object_fixation_q_camera=vector(3), hand_fixation_q_camera=vector(3),
-            object_px_left=vector(2), object_px_right=vector(2), hand_px_left=vector(2), hand_px_right=vector(2),
-        )
+        obs.update(privileged(palm_pos=vector(3), palm_normal=vector(3), object_pos=vector(3),
+                              palm_facing_object=flag(), other_contact_object=flag()))
         return obs
+
+    def derived_observations(self):
+        return privileged(object_fixation_q_camera=vector(3), hand_fixation_q_camera=vector(3),
+                          object_px_left=vector(2), object_px_right=vector(2),
+                          hand_px_left=vector(2), hand_px_right=vector(2))
 
     def get_observation(self, physics):
         idx = physics.index
@@ -166,21 +204,19 @@ class TouchTask(SceneTask):
         to_ball = ball - palm
         facing = float(normal @ to_ball) >= COS_FACING * float(np.sqrt(to_ball @ to_ball))
         obs = collections.OrderedDict(
-            q_camera=self._head_q32,
+            q_camera=self._head_q32.copy(),  # a fresh array per step: observations must not alias
             q_robot=data.qpos[idx.arm_qpos].astype(np.float32),
             palm_touch=np.array([self._touch]),
             blocked=np.array([self._blocked]),
         )
         if self.render:
             obs["pixels_left"], obs["pixels_right"] = self.render_pair(physics)
-        obs["privileged"] = collections.OrderedDict(
-            palm_pos=palm, palm_normal=normal, object_pos=ball,
-            palm_facing_object=np.array([facing]), other_contact_object=np.array([self._other_ball_contact]),
-        )
+        obs["privileged/palm_pos"] = palm
+        obs["privileged/palm_normal"] = normal
+        obs["privileged/object_pos"] = ball
+        obs["privileged/palm_facing_object"] = np.array([facing])
+        obs["privileged/other_contact_object"] = np.array([self._other_ball_contact])
         return obs
-
-    DERIVED_PRIVILEGED = ("object_fixation_q_camera", "hand_fixation_q_camera",
-                          "object_px_left", "object_px_right", "hand_px_left", "hand_px_right")
 
     @classmethod
     def derive_batch(cls, tasks: list[TouchTask], observation: dict) -> None:
@@ -189,10 +225,9 @@ class TouchTask(SceneTask):
         Per robot these few-element numpy calls would cost more than the physics step; over the
         batch they cost about as much as for one robot.
         """
-        privileged = observation["privileged"]
-        points = {"object": privileged["object_pos"], "hand": privileged["palm_pos"]}
+        points = {"object": observation["privileged/object_pos"], "hand": observation["privileged/palm_pos"]}
         for target, point in points.items():
-            privileged[f"{target}_fixation_q_camera"] = scene.fixation_angles(point).astype(np.float32)
+            observation[f"privileged/{target}_fixation_q_camera"] = scene.fixation_angles(point).astype(np.float32)
         size = tasks[0].image_size
         for c, camera in enumerate(scene.CAMERAS):
             # The head is still during touch episodes: the camera poses cached at reset stay valid.
@@ -200,4 +235,4 @@ class TouchTask(SceneTask):
             mat = np.stack([t._camera_poses[c][1] for t in tasks])
             for target, point in points.items():
                 px = scene.projection(pos, mat, point, size, size)[0]
-                privileged[f"{target}_px_{camera}"] = px.astype(np.float32)
+                observation[f"privileged/{target}_px_{camera}"] = px.astype(np.float32)
