@@ -239,6 +239,108 @@ def bench_loop_sb3(frames: int, warmup: int, buffer: int, num_envs: int = 1, dir
     return frames / (time.perf_counter() - t)
 
 
+# -- (c) the fixation stages' pixel update ------------------------------------------------------------
+def _pixel_batch(gen: torch.Generator, size: int = 32, detector_size: int = 64) -> TensorDict:
+    def img():
+        return torch.randint(0, 256, (B, size, size, 3), generator=gen, dtype=torch.uint8)
+
+    def obs():
+        return {"pixels_left": img(), "pixels_right": img(), "q_camera": torch.randn(B, 3, generator=gen) * 0.3,
+                **{f"object_px_{c}": torch.rand(B, 2, generator=gen) * (detector_size - 1) for c in ("left", "right")},
+                **{f"object_conf_{c}": torch.rand(B, 1, generator=gen) for c in ("left", "right")}}
+
+    return TensorDict({**obs(), "action": torch.randn(B, 3, generator=gen) * 0.05,
+                       "next": {**obs(), "reward": torch.randn(B, 1, generator=gen),
+                                "done": torch.zeros(B, 1, dtype=torch.bool),
+                                "terminated": torch.zeros(B, 1, dtype=torch.bool)}}, [B])
+
+
+class PlainPixelUpdate:
+    """The same pixel update in plain PyTorch: DDPG (one backward, fused Adam) on detached keypoint
+    features, soft targets by one _foreach_lerp_, then one Adam step of the detector regression."""
+
+    def __init__(self, actor_net, critic_net, low, high, *, gamma=0.9, tau=0.005, detector_size=64):
+        from stagewise_trl.models.fixation import _target_features
+
+        self.features = _target_features
+        self.actor, self.critic = actor_net, critic_net
+        self.target_actor, self.target_critic = copy.deepcopy((actor_net, critic_net))
+        for p in [*self.target_actor.parameters(), *self.target_critic.parameters()]:
+            p.requires_grad_(False)
+        enc = set(map(id, critic_net.encoder.parameters()))
+        heads = [p for p in [*actor_net.parameters(), *critic_net.parameters()] if id(p) not in enc]
+        self.opt = torch.optim.Adam(heads, lr=1e-3, fused=True)
+        self.aux_opt = torch.optim.Adam(critic_net.encoder.parameters(), lr=1e-3)
+        self.low, self.high, self.gamma, self.tau = low, high, gamma, tau
+        self.targets = [*self.target_actor.parameters(), *self.target_critic.parameters()]
+        self.sources = [*self.actor.parameters(), *self.critic.parameters()]
+        self.q_params = list(critic_net.q.parameters())
+        self.half, self.centre = detector_size / 2, (detector_size - 1) / 2
+
+    def __call__(self, td):
+        left, right, qc = td["pixels_left"], td["pixels_right"], td["q_camera"]
+        nxt = td["next"]
+        with torch.no_grad():
+            f = self.features(self.critic.encoder, left, right)
+            nf = self.features(self.target_critic.encoder, nxt["pixels_left"], nxt["pixels_right"])
+            na = self.target_actor.pi(torch.cat([nf, nxt["q_camera"]], -1))
+            nq = self.target_critic.q(torch.cat([nf, nxt["q_camera"], na], -1))
+            y = nxt["reward"] + self.gamma * (~nxt["terminated"]).float() * nq
+        loss_c = (self.critic.q(torch.cat([f, qc, td["action"]], -1)) - y).pow(2).mean()
+        for p in self.q_params:
+            p.requires_grad_(False)
+        a = invert_gradients(self.actor.pi(torch.cat([f, qc], -1)), self.low, self.high)
+        loss_a = -self.critic.q(torch.cat([f, qc, a], -1)).mean()
+        for p in self.q_params:
+            p.requires_grad_(True)
+        self.opt.zero_grad()
+        (loss_a + loss_c).backward()
+        self.opt.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self.targets, self.sources, self.tau)
+        out = self.critic.encoder(left, right)
+        loss = 0.0
+        for cam, c in enumerate(("left", "right")):
+            target = (td[f"object_px_{c}"] - self.centre) / self.half
+            seen = (td[f"object_conf_{c}"] >= 0.5).float()
+            pred = out[..., 3 * cam:3 * cam + 3]
+            loss = loss + ((pred[..., :2] - target).pow(2).sum(-1, keepdim=True) * seen).sum() / seen.sum().clamp_min(1)
+            loss = loss + 0.1 * torch.nn.functional.binary_cross_entropy_with_logits(pred[..., 2:3], seen)
+        self.aux_opt.zero_grad()
+        (loss / 2).backward()
+        self.aux_opt.step()
+
+
+def bench_pixel_update(rounds: int, n: int, warmup: int = 10) -> dict:
+    """Stage 1's update (AuxiliaryUpdate over DDPGUpdate, TargetEncoder nets, 2x32x32 images) vs plain PyTorch."""
+    from torchrl.data import Bounded
+
+    from stagewise_trl.models.fixation import make_target_fixation_actor_critic
+    from stagewise_trl.objectives.auxiliary import AuxiliaryUpdate, DetectorRegression
+    from stagewise_trl.trainer import DDPGConfig
+
+    torch.manual_seed(0)
+    spec = Bounded(low=-0.1, high=0.1, shape=(3,))
+    td = _pixel_batch(torch.Generator().manual_seed(0))
+    actor, critic, encoder = make_target_fixation_actor_critic(spec)
+    actor_copy, critic_copy = copy.deepcopy((actor.module, critic.module))
+    plain = PlainPixelUpdate(actor_copy, critic_copy, spec.space.low, spec.space.high)
+    ours = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4)),
+                           DetectorRegression(encoder))
+    fns = {"ours": lambda: ours(td.clone()), "plain": lambda: plain(td)}
+    rates: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            for _ in range(warmup):
+                fn()
+            t = time.perf_counter()
+            for _ in range(n):
+                fn()
+            rates[name].append(n / (time.perf_counter() - t))
+    ratio = statistics.median(o / p for o, p in zip(rates["ours"], rates["plain"], strict=True))
+    return {"rates": {k: statistics.median(v) for k, v in rates.items()}, "ratio": ratio}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="short run (< 3 min)")
@@ -255,6 +357,10 @@ def main() -> None:
         print(f"update {k:18s} {v:8.1f} updates/s (median of {rounds} rounds x {n})")
     for k, v in res["ratios"].items():
         print(f"ratio ours / {k:18s} {v:.3f}")
+    pixel = bench_pixel_update(3 if args.quick else 7, 30 if args.quick else 100)
+    for k, v in pixel["rates"].items():
+        print(f"pixel update {k:12s} {v:8.1f} updates/s (stage 1: batch {B}, two 32x32 images, keypoint encoder)")
+    print(f"ratio pixel ours / plain       {pixel['ratio']:.3f}")
     loop, sb3 = float("nan"), float("nan")
     if not args.skip_loop:
         loop = bench_loop_ours(frames, warmup, buffer)
@@ -272,7 +378,8 @@ def main() -> None:
                   f"ratio {v_ours / v_sb3:.3f}")
     print(f"load avg after {os.getloadavg()}")
     print(f"ddpg_speed: update_ratio_vs_plain={res['ratios']['best_plain']:.3f} loop_steps_per_s={loop:.1f} "
-          f"loop_ratio_vs_sb3={loop / sb3 if sb3 == sb3 else float('nan'):.3f}")
+          f"loop_ratio_vs_sb3={loop / sb3 if sb3 == sb3 else float('nan'):.3f} "
+          f"pixel_update_ratio_vs_plain={pixel['ratio']:.3f} pixel_updates_per_s={pixel['rates']['ours']:.1f}")
 
 
 if __name__ == "__main__":

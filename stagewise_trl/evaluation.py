@@ -231,6 +231,7 @@ class TrainSuccessCounter:
         self.episodes = 0
         self.successes = 0
         self.recent: collections.deque[bool] = collections.deque(maxlen=self.window)
+        self.history: list[bool] = []  # every finished episode's success, for the learning curve
 
     def __call__(self, data: TensorDictBase) -> dict[str, float]:
         done = data["next", "done"].reshape(-1)
@@ -240,6 +241,7 @@ class TrainSuccessCounter:
         hit = data["next", self.success_key].reshape(-1) & done
         for h in hit[done].tolist():
             self.recent.append(bool(h))
+            self.history.append(bool(h))
         self.episodes += int(done.sum())
         self.successes += int(hit.sum())
         rate = float(np.mean(self.recent)) if self.recent else 0.0
@@ -250,11 +252,53 @@ class TrainSuccessCounter:
                 "success_rate_window": float(np.mean(self.recent)) if self.recent else 0.0}
 
     def state_dict(self) -> dict:
-        return {"episodes": self.episodes, "successes": self.successes, "recent": list(self.recent)}
+        return {"episodes": self.episodes, "successes": self.successes, "recent": list(self.recent),
+                "history": list(self.history)}
 
     def load_state_dict(self, state: dict) -> None:
         self.episodes, self.successes = int(state["episodes"]), int(state["successes"])
         self.recent = collections.deque(state["recent"], maxlen=self.window)
+        self.history = list(state["history"])
+
+    def curve(self) -> list[float]:
+        """The touching frequency over the last ``window`` episodes, after each episode (the paper's curve)."""
+        hits = np.asarray(self.history, dtype=float)
+        if hits.size == 0:
+            return []
+        csum = np.concatenate([[0.0], np.cumsum(hits)])
+        idx = np.arange(1, hits.size + 1)
+        start = np.maximum(0, idx - self.window)
+        return ((csum[idx] - csum[start]) / (idx - start)).tolist()
+
+
+@torch.no_grad()
+def touch_test(policy, env_fn: Callable[[], EnvBase], *, episodes: int, seed: int, max_steps: int = 100
+               ) -> dict[str, float]:
+    """Test episodes of a touch policy (run as given; wrap in DETERMINISTIC for noise-free tests).
+
+    Per episode (the first of each robot in a rollout): success = a palm touch at some step; of the
+    touches, the share with the palm facing the ball (``privileged/palm_facing_object`` at the touch
+    step); and the share of episodes in which another link touched the ball.
+    """
+    env = env_fn()
+    env.set_seed(seed)
+    succ, facing, other, lengths = [], [], [], []
+    while len(succ) < episodes:
+        roll, before_end = first_episodes(env.rollout(max_steps, policy, break_when_any_done=False))
+        nxt = roll["next"]
+        touch = nxt["palm_touch"].reshape(before_end.shape) & before_end
+        face = nxt["privileged", "palm_facing_object"].reshape(before_end.shape)
+        contact = nxt["privileged", "other_contact_object"].reshape(before_end.shape) & before_end
+        succ += touch.any(-1).tolist()
+        facing += [bool(f[t].any()) if t.any() else None for f, t in zip(face, touch)]
+        other += contact.any(-1).tolist()
+        lengths += before_end.sum(-1).tolist()
+    env.close()
+    succ, other, lengths = succ[:episodes], other[:episodes], lengths[:episodes]
+    facing = [f for f in facing[:episodes] if f is not None]
+    return {"episodes": episodes, "success_rate": float(np.mean(succ)),
+            "palm_facing_share": float(np.mean(facing)) if facing else float("nan"),
+            "other_link_contact_rate": float(np.mean(other)), "episode_length": float(np.mean(lengths))}
 
 
 def random_touch_rate(protocol: str, episodes: int = 200, num_envs: int = 20, seed: int = 1,

@@ -9,7 +9,7 @@ from pathlib import Path
 
 log = logging.getLogger("stagewise_trl.plots")
 
-__all__ = ["plot_fixation_curve"]
+__all__ = ["plot_fixation_curve", "plot_touch_curve"]
 
 
 def _pyplot():
@@ -49,6 +49,32 @@ def plot_fixation_curve(history: Sequence[dict], path: str | Path, title: str) -
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    out = _save(fig, path)
+    plt.close(fig)
+    return out
+
+
+def plot_touch_curve(results: dict, path: str | Path) -> Path | None:
+    """The paper's Fig. 4/5 curve: training touching frequency over episodes, eval success, random rate."""
+    plt = _pyplot()
+    curve = results.get("train_curve") or []
+    if plt is None or not curve:
+        log.info("no touch-curve PNG (%s)", "matplotlib not installed" if plt is None else "no episode")
+        return None
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(range(1, len(curve) + 1), curve, label="training touching frequency (sliding window)")
+    history = results.get("eval_history") or []
+    if history:
+        per_episode = results["train_episodes"] / max(results["frames"], 1)
+        ax.plot([h["frames"] * per_episode for h in history], [h["success_rate"] for h in history], "o",
+                ms=3, label="noise-free evaluation")
+    ax.axhline(results["random_policy_touch_rate"], color="grey", ls=":", label="random policy")
+    ax.set_xlabel("episodes")
+    ax.set_ylabel("touching frequency")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(f"{results['reward']} / {results['protocol']} / seed {results['seed']}")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
     out = _save(fig, path)
     plt.close(fig)
     return out

@@ -296,7 +296,12 @@ def run_hand_fixation(cfg: HandFixationConfig) -> dict[str, Any]:
                                  seed=cfg.seed + 3)
         actor, summary = _train(cfg, DifferenceDetector(), on_batch=[learner], run_config=config)
         online = hand_eye_error_deg(learner.model, poses=cfg.hand_eye_test_poses, seed=cfg.seed + 60_000)
-        final_loss = learner.fit(cfg.hand_eye_final_steps) if cfg.hand_eye_final_steps else learner.last_loss
+        if len(learner) >= cfg.hand_eye_batch:
+            final_loss = learner.fit(cfg.hand_eye_final_steps) if cfg.hand_eye_final_steps else learner.last_loss
+        else:  # a too-short stage 2: f_η stays (nearly) untrained, which the reported error shows
+            log.warning("stage 2: D holds %d pairs (< batch %d): f_eta was not fitted; train stage 2 longer",
+                        len(learner), cfg.hand_eye_batch)
+            final_loss = float("nan")
         fitted = hand_eye_error_deg(learner.model, poses=cfg.hand_eye_test_poses, seed=cfg.seed + 60_000)
         test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + 50_000)
         payload = _payload(cfg, actor, summary, test)

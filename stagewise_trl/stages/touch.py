@@ -1,0 +1,246 @@
+"""Stage 3: touching the ball with the palm, with the paper's rewards, in its P1/P2 protocols (§III-E, §IV).
+
+The state is q = (q_camera, q_robot) with the cameras held at q_fix; the action Δq_robot. The reward
+is a transform on the touch env (``stagewise_trl.transforms``):
+
+* ``r_cam`` (the method): HandEyeLookup(f_η) then CameraSpaceShaping(q_fix) — stages 1-2's outputs,
+  no privileged data;
+* ``r_cam_oracle`` (ablation, ours): the same reward with the analytic hand-eye and ball-fixation
+  angles, i.e. r_cam with perfect stages 1-2;
+* ``r_cart`` (baseline): CartesianShaping on the privileged palm and ball positions;
+* ``r_sparsePen`` (baseline): SparsePenalty.
+
+Training adds the paper's ContactBacktrack; ``privileged`` is removed from the training env after
+the reward, so the learner never sees it (r_cart's reward reads it first, as the paper's baseline
+does). Test: the best and the last policy, noise-free, P1 300 episodes at the exact pose and 300
+from initial joints perturbed by U(±3°), P2 1000 episodes; success, palm facing the ball, other-link
+contacts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torchrl.envs import Compose, ExcludeTransform, ExplorationType, TransformedEnv, set_exploration_type
+
+from stagewise_trl.artifacts import atomic_write_text
+from stagewise_trl.config import choice, param, require, to_dict
+from stagewise_trl.evaluation import EpisodeSuccess, TrainSuccessCounter, random_touch_rate, touch_test
+from stagewise_trl.exploration import touch_sigma
+from stagewise_trl.models import HandEyeMLP, make_touch_actor, make_touch_critic
+from stagewise_trl.tasks import PROTOCOLS, make_env, scene
+from stagewise_trl.trainer import (
+    DDPGConfig,
+    OffPolicyTrainer,
+    TrainerConfig,
+    load_policy,
+    make_ddpg_update,
+    make_exploration,
+    make_replay_buffer,
+    make_td3_update,
+)
+from stagewise_trl.transforms import (
+    CameraSpaceShaping,
+    CartesianShaping,
+    ContactBacktrack,
+    HandEyeLookup,
+    SparsePenalty,
+)
+
+__all__ = ["REWARDS", "ALGORITHMS", "TouchConfig", "make_reward", "run_touch", "needs_stages"]
+
+REWARDS = ("r_cam", "r_cam_oracle", "r_cart", "r_sparsePen")
+ALGORITHMS = ("ddpg", "td3")
+P1_TEST_PERTURBATION_DEG = 3.0  # README: P1 is deterministic, so its test also starts from U(±3°)
+
+
+def needs_stages(reward: str) -> bool:
+    """Only r_cam needs the learned stages 0-2 (and q_fix)."""
+    return reward == "r_cam"
+
+
+@dataclasses.dataclass
+class TouchConfig:
+    """Stage 3: palm touching with DDPG (or TD3) + inverting gradients."""
+
+    out_dir: str = param("runs/touch3", "folder of the stage's checkpoint, logs, results")
+    reward: str = param("r_cam", "r_cam (paper's method) | r_cam_oracle (analytic stages 1-2) | r_cart | "
+                                 "r_sparsePen (paper's baselines)")
+    protocol: str = param("P1", "P1: one initial pose | P2: uniform initial joints (paper)")
+    algorithm: str = param("ddpg", "ddpg (paper) | td3 (ours: twin critics, smoothing, delayed actor)")
+    train_episodes: int = param(600, "training episodes (our choice for a laptop; paper P1 4000, P2 40 000)")
+    num_envs: int = param(4, "robots stepped per env call (our choice; the paper has one robot)")
+    episode_length: int = param(100, "steps per episode N_eps (paper)")
+    ball_xy: tuple[float, ...] = param((0.6, 0.1), "ball position on the table, m (our choice)")
+    backtrack: bool = param(True, "the paper's training-time contact trick (ContactBacktrack)")
+    backtrack_buffer: int = param(5, "its circular buffer of contact-free poses (our choice; paper: 'short')")
+    batch_size: int = param(32, "minibatch N_b (paper)")
+    buffer_size: int = param(1_000_000, "replay capacity (our choice)")
+    gamma: float = param(0.99, "discount (paper)")
+    tau: float = param(0.001, "soft target update rate (our choice, as Lillicrap et al.)")
+    actor_lr: float = param(1e-4, "actor Adam learning rate (our choice, as Lillicrap et al.)")
+    critic_lr: float = param(1e-3, "critic Adam learning rate (our choice, as Lillicrap et al.)")
+    sigma_trans: float = param(0.01, "exploration std of the translating joints, rad (paper)")
+    sigma_rot: float = param(0.04, "exploration std of the wrist joints, rad (paper; wrist = last 3: our choice)")
+    init_random_episodes: int = param(10, "uniformly random warm-up episodes (our choice)")
+    updates_per_frame: float = param(1.0, "gradient updates per robot-step (our choice, as DDPG)")
+    eval_every_episodes: int = param(50, "training episodes between noise-free evaluations (our choice)")
+    eval_episodes: int = param(20, "episodes per evaluation (our choice; P1: from the ±3° perturbed pose)")
+    test_episodes: int = param(0, "test episodes; 0 = the paper's (P1 300 exact + 300 perturbed, P2 1000)")
+    window: int = param(50, "training touching frequency over the last N episodes (our choice, the curve)")
+    seed: int = param(0, "seed of the envs, networks, noise")
+    threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)")
+    wandb_mode: str = param("offline", "wandb: offline | online | disabled")
+    wandb_group: str = param("", "wandb group of a grid of runs")
+    progress: bool = param(True, "tqdm progress bar")
+
+    def __post_init__(self) -> None:
+        choice("reward", self.reward, REWARDS)
+        choice("protocol", self.protocol, PROTOCOLS)
+        choice("algorithm", self.algorithm, ALGORITHMS)
+        choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
+        for name in ("train_episodes", "num_envs", "episode_length", "backtrack_buffer", "eval_every_episodes",
+                     "eval_episodes", "window", "threads"):
+            v = getattr(self, name)
+            require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f"{name} must be an int >= 1, got {v!r}")
+        require(self.test_episodes >= 0 and self.init_random_episodes >= 0, "test/init episodes must be >= 0")
+        require(self.sigma_trans >= 0 and self.sigma_rot >= 0, "exploration sigmas must be >= 0")
+        require(len(self.ball_xy) == 2, f"ball_xy needs 2 values (m), got {self.ball_xy}")
+        make_env("touch", ball_xy=tuple(self.ball_xy), protocol=self.protocol)  # an unreachable ball fails here
+        self.trainer_config()
+        self.ddpg_config()
+
+    @property
+    def frames_per_batch(self) -> int:
+        # a quarter episode per robot between update phases (our choice; the frames are rounded to it)
+        return self.num_envs * max(1, self.episode_length // 4)
+
+    def _frames(self, episodes: int) -> int:
+        f = episodes * self.episode_length
+        return -(-f // self.frames_per_batch) * self.frames_per_batch
+
+    def trainer_config(self) -> TrainerConfig:
+        total = self._frames(self.train_episodes)
+        every = self._frames(self.eval_every_episodes)
+        return TrainerConfig(
+            total_frames=total, frames_per_batch=self.frames_per_batch,
+            init_random_frames=self._frames(self.init_random_episodes) if self.init_random_episodes else 0,
+            updates_per_frame=self.updates_per_frame, batch_size=self.batch_size, buffer_size=self.buffer_size,
+            eval_every_frames=every, eval_episodes=self.eval_episodes, checkpoint_every_frames=min(total, 5 * every),
+            log_every_frames=every, out_dir=str(Path(self.out_dir) / "train"),
+            exp_name=f"touch_{self.reward}_{self.protocol}", wandb_mode=self.wandb_mode,
+            wandb_group=self.wandb_group, seed=self.seed, num_threads=self.threads, progress=self.progress)
+
+    def ddpg_config(self) -> DDPGConfig:
+        return DDPGConfig(gamma=self.gamma, tau=self.tau, actor_lr=self.actor_lr, critic_lr=self.critic_lr)
+
+    def test_plan(self) -> dict[str, tuple[int, float]]:
+        """Test name -> (episodes, P1 perturbation in degrees)."""
+        if self.protocol == "P1":
+            n = self.test_episodes or 300
+            return {"exact": (n, 0.0), "perturbed": (n, P1_TEST_PERTURBATION_DEG)}
+        return {"random_initial": (self.test_episodes or 1000, 0.0)}
+
+
+def _analytic_q_fix(ball_xy) -> torch.Tensor:
+    ball = np.array([ball_xy[0], ball_xy[1], scene.TABLE_HEIGHT + scene.BALL_RADIUS])
+    return torch.as_tensor(scene.fixation_angles(ball), dtype=torch.float32)
+
+
+def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEyeMLP | None = None) -> list:
+    """The reward transforms of ``reward`` (see the module docstring)."""
+    choice("reward", reward, REWARDS)
+    if reward == "r_cam":
+        if q_fix is None or f_eta is None:
+            raise ValueError("r_cam needs q_fix (stage 1 on the ball) and f_eta (stage 2): run stages 0-2 first")
+        return [HandEyeLookup(f_eta), CameraSpaceShaping(q_fix)]
+    if reward == "r_cam_oracle":
+        return [CameraSpaceShaping(q_fix_key=("privileged", "object_fixation_q_camera"),
+                                   q_virt_key=("privileged", "hand_fixation_q_camera"))]
+    if reward == "r_cart":
+        return [CartesianShaping()]
+    return [SparsePenalty()]
+
+
+def _privileged_leaves(env) -> list:
+    return [("privileged", *((k,) if isinstance(k, str) else k))
+            for k in env.observation_spec["privileged"].keys(True, True)]
+
+
+def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | None = None, f_eta: HandEyeMLP | None = None,
+              random_rate: dict | None = None) -> dict[str, Any]:
+    """Train (resuming from ``out_dir/train``), test best and last policies, write ``results.json``."""
+    torch.set_num_threads(cfg.threads)
+    camera_pose = q_fix if cfg.reward == "r_cam" else _analytic_q_fix(cfg.ball_xy)
+    env_opts = dict(protocol=cfg.protocol, ball_xy=tuple(cfg.ball_xy), episode_length=cfg.episode_length,
+                    camera_pose=tuple(float(v) for v in camera_pose))
+    reward = make_reward(cfg.reward, q_fix=q_fix, f_eta=f_eta)  # fails before any training
+
+    def train_env():
+        env = make_env("touch", num_envs=cfg.num_envs, seed=cfg.seed, **env_opts)
+        blind = ExcludeTransform(*_privileged_leaves(env))  # after the reward: the learner never sees privileged
+        extra = [ContactBacktrack(cfg.backtrack_buffer)] if cfg.backtrack else []
+        return TransformedEnv(env, Compose(*[t.clone() for t in reward], blind, *extra))
+
+    def eval_env(perturbation: float = 0.0, num_envs: int = 10, seed: int = cfg.seed + 999):
+        opts = dict(env_opts)
+        if cfg.protocol == "P1":
+            opts["p1_perturbation_deg"] = perturbation
+        return lambda: TransformedEnv(make_env("touch", num_envs=num_envs, seed=seed, **opts),
+                                      Compose(*[t.clone() for t in reward]))
+
+    spec = make_env("touch", **env_opts).action_spec
+    torch.manual_seed(cfg.seed)
+    actor, critic = make_touch_actor(spec), make_touch_critic(spec)
+    build = make_td3_update if cfg.algorithm == "td3" else make_ddpg_update
+    update = build(actor, critic, spec, cfg.ddpg_config())
+    counter = TrainSuccessCounter("palm_touch", window=cfg.window)
+    periodic = P1_TEST_PERTURBATION_DEG if cfg.protocol == "P1" else 0.0
+    run_config = {"stage": "touch", **{k: v for k, v in to_dict(cfg).items()
+                                       if k not in ("out_dir", "threads", "progress", "wandb_mode", "wandb_group")},
+                  "q_fix": [float(v) for v in camera_pose]}
+    trainer = OffPolicyTrainer(
+        cfg.trainer_config(), train_env, actor, update,
+        exploration=make_exploration(spec, touch_sigma(sigma_trans=cfg.sigma_trans, sigma_rot=cfg.sigma_rot),
+                                     seed=cfg.seed + 1),
+        replay_buffer=make_replay_buffer(cfg.buffer_size),
+        evaluation=EpisodeSuccess(eval_env(periodic, num_envs=min(cfg.eval_episodes, 10)),
+                                  max_steps=cfg.episode_length),
+        on_batch=[counter], run_config=run_config)
+    t0 = time.perf_counter()
+    summary = trainer.train()
+    wall = time.perf_counter() - t0
+    trainer.close()
+
+    tests: dict[str, dict] = {}
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        tests["last"] = {name: touch_test(actor, eval_env(pert, num_envs=50, seed=cfg.seed + 20_000 + i),
+                                          episodes=n, seed=cfg.seed + 20_000 + i, max_steps=cfg.episode_length)
+                         for i, (name, (n, pert)) in enumerate(cfg.test_plan().items())}
+        if summary.get("best_policy") and Path(summary["best_policy"]).is_file():
+            best_actor = make_touch_actor(spec)
+            load_policy(summary["best_policy"], best_actor)
+            tests["best"] = {name: touch_test(best_actor, eval_env(pert, num_envs=50, seed=cfg.seed + 20_000 + i),
+                                              episodes=n, seed=cfg.seed + 20_000 + i, max_steps=cfg.episode_length)
+                             for i, (name, (n, pert)) in enumerate(cfg.test_plan().items())}
+    random_rate = random_rate or random_touch_rate(cfg.protocol, episodes=200, num_envs=20, seed=cfg.seed + 7,
+                                                   ball_xy=tuple(cfg.ball_xy),
+                                                   camera_pose=tuple(float(v) for v in camera_pose))
+    results = {"reward": cfg.reward, "protocol": cfg.protocol, "algorithm": cfg.algorithm, "seed": cfg.seed,
+               "train_episodes": summary["episodes"], "frames": summary["frames"], "updates": summary["updates"],
+               "wall_s": wall, "q_fix": [float(v) for v in camera_pose], "test": tests,
+               "random_policy_touch_rate": random_rate["touch_rate"],
+               "eval_history": summary["eval_history"], "train_curve": counter.curve(),
+               "resumed_from": summary["resumed_from"], "config": to_dict(cfg)}
+    out = Path(cfg.out_dir)
+    atomic_write_text(out / "results.json", json.dumps(results, indent=1))
+    from stagewise_trl.plots import plot_touch_curve
+
+    plot_touch_curve(results, out / "touch_curve.png")
+    return results
