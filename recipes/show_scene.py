@@ -13,11 +13,11 @@ import dataclasses
 from pathlib import Path
 
 import cv2
-import mujoco
 import numpy as np
 
 from stagewise_trl.config import param, parse_config, require
 from stagewise_trl.tasks import TASKS, make_env
+from stagewise_trl.video import overview
 
 
 @dataclasses.dataclass
@@ -31,13 +31,6 @@ class ShowSceneConfig:
     def __post_init__(self):
         require(self.episodes >= 1, f"episodes must be ≥ 1, got {self.episodes}")
         require(self.upscale >= 1, f"upscale must be ≥ 1, got {self.upscale}")
-
-
-def overview(task, physics) -> np.ndarray:
-    camera = mujoco.MjvCamera()
-    camera.lookat[:] = (0.45, 0.05, 0.85)
-    camera.distance, camera.azimuth, camera.elevation = 2.4, 30.0, -25.0
-    return task.renderer(physics).render_camera(physics.data.ptr, camera, width=320, height=240)
 
 
 def save(path: Path, rgb: np.ndarray, upscale: int = 1) -> None:
@@ -58,7 +51,7 @@ def main(cfg: ShowSceneConfig) -> None:
             keys = [k for k in ("pixels_left", "pixels_right", "pixels_left_after", "pixels_right_after") if k in td.keys()]
             row = np.concatenate([td[k].numpy() for k in keys], axis=1)
             save(out / f"{name}_{episode}_cameras.png", row, cfg.upscale)
-            save(out / f"{name}_{episode}_overview.png", overview(dm_env.task, dm_env.physics))
+            save(out / f"{name}_{episode}_overview.png", overview(dm_env.task, dm_env.physics, 320, 240))
             print(f"{name} episode {episode}: {', '.join(keys)} -> {out}/{name}_{episode}_*.png")
         env.close()
 

@@ -41,6 +41,12 @@ class ArtifactError(RuntimeError):
     """An artifact is missing, corrupt, of the wrong kind or from another configuration."""
 
 
+def _file_mode() -> int:
+    mask = os.umask(0)  # read the umask (set back at once): mkstemp's 0600 would hide results from other users
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def _atomic_write(path: str | os.PathLike, chunks: Iterable[bytes | memoryview]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -50,6 +56,7 @@ def _atomic_write(path: str | os.PathLike, chunks: Iterable[bytes | memoryview])
             for chunk in chunks:
                 fh.write(chunk)
             fh.flush()
+            os.fchmod(fh.fileno(), _file_mode())
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:

@@ -25,6 +25,7 @@ from tqdm import tqdm
 from stagewise_trl.artifacts import ArtifactError, load_artifact
 from stagewise_trl.config import param, require, to_dict
 from stagewise_trl.models import ConvAutoencoder, load_autoencoder, save_autoencoder, to_float_image
+from stagewise_trl.stages.cache import stage_lock
 from stagewise_trl.tasks import make_env
 from stagewise_trl.transforms import AnomalyDetector
 
@@ -186,7 +187,15 @@ def train(cfg: PretrainAutoencoderConfig, images: torch.Tensor, logger=None) -> 
 
 
 def run(cfg: PretrainAutoencoderConfig) -> dict:
-    """Stage 0, cached: returns the artifact's metrics (with ``"artifact"``: its path, ``"reused"``)."""
+    """Stage 0, cached: returns the artifact's metrics (with ``"artifact"``: its path, ``"reused"``).
+
+    Concurrent runs asking for the same artifact take turns (:func:`~stagewise_trl.stages.cache.stage_lock`).
+    """
+    with stage_lock(cfg.out):
+        return _run(cfg)
+
+
+def _run(cfg: PretrainAutoencoderConfig) -> dict:
     torch.set_num_threads(cfg.threads)
     config = to_dict(cfg)
     out = Path(cfg.out)

@@ -94,6 +94,7 @@ class TouchConfig:
     eval_episodes: int = param(20, "episodes per evaluation (our choice; P1: from the ±3° perturbed pose)")
     test_episodes: int = param(0, "test episodes; 0 = the paper's (P1 300 exact + 300 perturbed, P2 1000)")
     window: int = param(50, "training touching frequency over the last N episodes (our choice, the curve)")
+    video_episodes: int = param(2, "test episodes of the best policy in test_video.mp4 (head cameras + overview; 0: none)")
     seed: int = param(0, "seed of the envs, networks, noise")
     threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)")
     wandb_mode: str = param("offline", "wandb: offline | online | disabled")
@@ -109,7 +110,8 @@ class TouchConfig:
                      "eval_episodes", "window", "threads"):
             v = getattr(self, name)
             require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f"{name} must be an int >= 1, got {v!r}")
-        require(self.test_episodes >= 0 and self.init_random_episodes >= 0, "test/init episodes must be >= 0")
+        require(self.test_episodes >= 0 and self.init_random_episodes >= 0 and self.video_episodes >= 0,
+                "test, init and video episodes must be >= 0")
         require(self.sigma_trans >= 0 and self.sigma_rot >= 0, "exploration sigmas must be >= 0")
         require(len(self.ball_xy) == 2, f"ball_xy needs 2 values (m), got {self.ball_xy}")
         make_env("touch", ball_xy=tuple(self.ball_xy), protocol=self.protocol)  # an unreachable ball fails here
@@ -243,4 +245,13 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | None = None, f_eta: Han
     from stagewise_trl.plots import plot_touch_curve
 
     plot_touch_curve(results, out / "touch_curve.png")
+    if cfg.video_episodes:
+        from stagewise_trl.video import record_touch_video
+
+        video_actor = best_actor if "best" in tests else actor
+        opts = dict(env_opts, p1_perturbation_deg=P1_TEST_PERTURBATION_DEG) if cfg.protocol == "P1" else env_opts
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            results["video"] = str(record_touch_video(video_actor, out / "test_video.mp4", episodes=cfg.video_episodes,
+                                                      seed=cfg.seed + 30_000, **opts))
+        atomic_write_text(out / "results.json", json.dumps(results, indent=1))
     return results

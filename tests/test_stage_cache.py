@@ -1,0 +1,34 @@
+"""The shared stage cache: two runs asking for one stage at once build it once, and nothing is corrupt."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from stagewise_trl.models import load_autoencoder
+
+ROOT = Path(__file__).parents[1]
+
+RUN_STAGE0 = """
+import json, sys
+import stagewise_trl
+from stagewise_trl.stages import autoencoder as stage0
+cfg = stage0.PretrainAutoencoderConfig(image_size=32, num_images=40, epochs=1, steps_per_episode=2, num_envs=2,
+                                       out=sys.argv[1], log_dir=sys.argv[2], progress=False)
+m = stage0.run(cfg)
+print("RESULT", json.dumps({"reused": m["reused"], "train_time_s": m["train_time_s"]}))
+"""
+
+
+def test_two_processes_on_one_empty_cache_train_the_stage_once(tmp_path):
+    out = tmp_path / "cache" / "autoencoder_32.pt"
+    env = {"OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl", "PATH": "/usr/bin:/bin"}
+    procs = [subprocess.Popen([sys.executable, "-c", RUN_STAGE0, str(out), str(tmp_path / f"log{i}")],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env) for i in range(2)]
+    outputs = [p.communicate(timeout=240)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), outputs
+    results = [json.loads(o.split("RESULT", 1)[1]) for o in outputs]
+    assert sorted(r["reused"] for r in results) == [False, True], results  # one trained, one waited and reused
+    assert results[0]["train_time_s"] == results[1]["train_time_s"]  # the same artifact, not two
+    assert load_autoencoder(out, image_size=32).image_size == 32
+    assert sorted(p.name for p in out.parent.iterdir()) == ["autoencoder_32.pt", "autoencoder_32.pt.lock"]
