@@ -115,6 +115,20 @@ class PlainDDPG:
             torch._foreach_lerp_(self.targets, self.sources, self.tau)
 
 
+def _interleaved_rates(fns: dict, rounds: int, n: int, warmup: int) -> dict[str, list[float]]:
+    """Calls per second of each function, in ``rounds`` rounds that alternate between them (load drifts alike)."""
+    rates: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            for _ in range(warmup):
+                fn()
+            t = time.perf_counter()
+            for _ in range(n):
+                fn()
+            rates[name].append(n / (time.perf_counter() - t))
+    return rates
+
+
 def bench_update(rounds: int, n: int, warmup: int = 50) -> dict:
     torch.manual_seed(0)
     spec = _touch_spec()
@@ -140,15 +154,7 @@ def bench_update(rounds: int, n: int, warmup: int = 50) -> dict:
     ours_torchrl_path = DDPGUpdate(loss_torchrl, actor_lr=1e-4, critic_lr=1e-3, tau=0.001)
     fns = {"ours": lambda: ours(td), "ours_torchrl_path": lambda: ours_torchrl_path(td),
            **{k: (lambda p=p: p(*args)) for k, p in plains.items()}}
-    rates: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            for _ in range(warmup):
-                fn()
-            t = time.perf_counter()
-            for _ in range(n):
-                fn()
-            rates[name].append(n / (time.perf_counter() - t))
+    rates = _interleaved_rates(fns, rounds, n, warmup)
     ratio = {k: statistics.median(o / p for o, p in zip(rates["ours"], rates[k], strict=True))
              for k in rates if k != "ours"}
     # headline: against the fastest plain variant of each round (the strictest comparison)
@@ -328,15 +334,7 @@ def bench_pixel_update(rounds: int, n: int, warmup: int = 10) -> dict:
     ours = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4)),
                            DetectorRegression(encoder))
     fns = {"ours": lambda: ours(td.clone()), "plain": lambda: plain(td)}
-    rates: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            for _ in range(warmup):
-                fn()
-            t = time.perf_counter()
-            for _ in range(n):
-                fn()
-            rates[name].append(n / (time.perf_counter() - t))
+    rates = _interleaved_rates(fns, rounds, n, warmup)
     ratio = statistics.median(o / p for o, p in zip(rates["ours"], rates["plain"], strict=True))
     return {"rates": {k: statistics.median(v) for k, v in rates.items()}, "ratio": ratio}
 
