@@ -494,3 +494,85 @@ def test_ball_fixation_privileged_truths_and_still_scene():
         td = env.step(td)["next"]
     np.testing.assert_allclose(physics.data.qpos[physics.index.arm_qpos], np.deg2rad(scene.HOME_DEG), atol=1e-9)
     np.testing.assert_array_equal(td["privileged", "object_pos"].numpy(), centre)
+
+
+# -- the strict touch event (palm_touch_strict, touch_event) ------------------------------------
+def _pad_contact_angle_deg(physics) -> float:
+    """Angle between the palm_pad ↔ ball contact normal (pad → ball) and the pad's outward normal."""
+    data, idx = physics.data.ptr, physics.index
+    for c in range(data.ncon):
+        pair = (int(data.contact.geom1[c]), int(data.contact.geom2[c]))
+        if set(pair) == {idx.palm_pad, idx.ball_geom}:
+            normal = data.contact.frame[c, :3] * (1.0 if pair[0] == idx.palm_pad else -1.0)
+            return float(np.rad2deg(np.arccos(normal @ data.site_xmat[idx.palm_site][2::3])))
+    raise AssertionError("no palm_pad ↔ ball contact")
+
+
+def _swipe_into_ball(elevation_deg: float, **options):
+    """Palm facing down (P1) held so that its pad face is r·sin(elevation) above the centre of a
+    ball resting on the table, then moved sideways (+x, the palm's −x side, between two fingers)
+    into the ball: the pad's edge meets it with the ball centre ``elevation_deg`` below the pad
+    plane, i.e. a contact normal 90° − elevation from the pad's normal. The palm box, 5 mm wider
+    than the pad, shields the edge below ≈30°; at 45° and above the pad's face takes the contact.
+
+    Returns the observation of the first step with a contact, and the env.
+    """
+    env = make_env("touch", seed=0, ball_xy=(0.78, 0.0), episode_length=150, **options)
+    td = env.reset()
+    physics = env.dm_envs[0].physics
+    bound = float(env.action_spec.space.high[0])
+    height = scene.TABLE_HEIGHT + scene.BALL_RADIUS * (1 + np.sin(np.deg2rad(elevation_deg)))
+    for _ in range(150):
+        palm = td["privileged", "palm_pos"].numpy().astype(np.float64)
+        dz = float(np.clip(height - palm[2], -0.01, 0.01))
+        sideways = 0.004 if abs(height - palm[2]) < 0.002 else 0.0  # level first, then swipe
+        td["action"] = torch.as_tensor(_jacobian_step(physics, np.array([sideways, -0.5 * palm[1], dz]), bound),
+                                       dtype=torch.float32)
+        td = env.step(td)["next"]
+        if td["palm_touch"].item() or td["blocked"].item():
+            return td, env
+    raise AssertionError("the swipe never reached the ball")
+
+
+def test_strict_touch_from_above_sets_both_flags():
+    td, _ = _lower_palm_onto_ball()
+    assert td["palm_touch"].item() and td["palm_touch_strict"].item()
+    assert td["terminated"].item()  # touch_event="palm" (the default): the paper's success
+
+
+def test_edge_swipe_is_a_palm_touch_but_not_a_strict_one():
+    td, env = _swipe_into_ball(37.0)
+    assert td["palm_touch"].item() and not td["palm_touch_strict"].item()
+    assert not td["blocked"].item() and not td["privileged", "other_contact_object"].item()  # the pad alone
+    assert not td["privileged", "palm_facing_object"].item()
+    assert 45.0 < _pad_contact_angle_deg(env.dm_envs[0].physics) < 60.0
+    assert td["terminated"].item()  # the paper's event counts it
+    # The same swipe with the ball meeting the pad's face (normal within 45°) is strict.
+    td, env = _swipe_into_ball(50.0)
+    assert td["palm_touch"].item() and td["palm_touch_strict"].item()
+    assert _pad_contact_angle_deg(env.dm_envs[0].physics) < 45.0
+
+
+def test_touch_event_strict_ends_episodes_on_strict_touches_only():
+    td, env = _swipe_into_ball(37.0, touch_event="strict")
+    assert td["palm_touch"].item() and not td["palm_touch_strict"].item()
+    assert not td["done"].item()  # an edge touch does not end a strict episode
+    probe = make_env("touch", seed=0)
+    palm = probe.reset()["privileged", "palm_pos"].numpy()
+    env = make_env("touch", seed=0, ball_xy=(float(palm[0]), float(palm[1])), touch_event="strict")
+    td = env.reset()
+    physics = env.dm_envs[0].physics
+    bound = float(env.action_spec.space.high[0])
+    for _ in range(100):
+        td["action"] = torch.as_tensor(_jacobian_step(physics, np.array([0.0, 0.0, -0.01]), bound), dtype=torch.float32)
+        td = env.step(td)["next"]
+        if td["done"].item():
+            break
+    assert td["palm_touch_strict"].item() and td["terminated"].item()
+
+
+@pytest.mark.parametrize("value", ["x", "Palm", 1, None])
+def test_touch_event_option_validates(value):
+    with pytest.raises(ValueError, match=f"unknown touch_event {value!r}; valid: palm, strict$"):
+        make_env("touch", touch_event=value)
+    assert make_task("touch").touch_event == "palm"

@@ -3,7 +3,13 @@
 State q = (q_camera, q_robot); action Δq_robot (7, bounded). The arm is driven by position
 servos whose target is the *measured* joint angle plus the action, so a blocked arm cannot wind
 up its target (DESIGN §4). The ball is a free body resting on the table: a push can roll it.
-The episode ends on a palm-pad ↔ ball contact (terminated) or after ``episode_length`` steps.
+The episode ends on the touch event (terminated) or after ``episode_length`` steps. The event is
+the paper's palm-pad ↔ ball contact (``touch_event="palm"``) or, stricter, such a contact whose
+normal is within 45° of the pad's outward normal (``"strict"``, what a tactile palm sensor would
+report: a swipe of the pad's edge into the ball does not count). Both flags are observed either way.
+
+This class is the definition of the task; ``vector_touch.VectorTouchEnv`` steps a batch of it in
+one MuJoCo call and must give the same observations and episodes (tests/test_vector_touch.py).
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from stagewise_trl.tasks.common import (
 )
 
 PROTOCOLS = ("P1", "P2")
+TOUCH_EVENTS = ("palm", "strict")  # what ends an episode as terminated (see the module docstring)
 ACTION_BOUND_DEG = 5.0  # our choice (DESIGN §4: Δ up to ~5° a step)
 CONTROL_SUBSTEPS = 10  # our choice: 0.05 s control period (10 × 5 ms)
 DEFAULT_BALL_XY = scene.DEFAULT_BALL_XY
@@ -39,6 +46,8 @@ DEFAULT_BALL_XY = scene.DEFAULT_BALL_XY
 DEFAULT_CAMERA_POSE = tuple(float(q) for q in np.deg2rad([35.0, -10.0, -10.0]))
 MAX_INITIAL_TRIES = 50
 COS_FACING = float(np.cos(np.deg2rad(45.0)))  # "palm faced the ball": normal within 45° (DESIGN §4)
+# Our choice: a strict touch is a palm-pad ↔ ball contact whose normal is within 45° of the pad's normal.
+COS_STRICT = float(np.cos(np.deg2rad(45.0)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,10 +61,12 @@ class TouchOptions(TaskOptions):
     action_bound_deg: float = ACTION_BOUND_DEG  # our choice: max |Δq_robot| per joint and step (degrees)
     p1_perturbation_deg: float = 0.0  # our choice: U(±x°) on the P1 initial joints, for P1 test episodes
     render: bool = False  # our choice: also emit pixels_left/right (touch learning needs no images)
+    touch_event: str = "palm"  # paper: "palm" (pad contact); our choice: "strict" (pad contact, normal ≤ 45°)
 
     def __post_init__(self):
         super().__post_init__()
         self._set("protocol", check_choice("protocol", self.protocol, PROTOCOLS))
+        self._set("touch_event", check_choice("touch_event", self.touch_event, TOUCH_EVENTS))
         self._set("ball_xy", check_ball_xy(self.ball_xy))
         self._set("camera_pose", check_head_pose("camera_pose", self.camera_pose))
         self._set("action_bound_deg", check_real("action_bound_deg", self.action_bound_deg, "degrees"))
@@ -85,8 +96,10 @@ class TouchTask(SceneTask):
         self.action_bound = np.deg2rad(options.action_bound_deg)
         self.p1_perturbation = np.deg2rad(options.p1_perturbation_deg)
         self.render = options.render
+        self.touch_event = options.touch_event
         self.scene_options = scene.SceneOptions(with_table=True, with_ball=True, image_size=self.image_size)
         self._touch = False
+        self._strict_touch = False
         self._blocked = False
         self._other_ball_contact = False
 
@@ -152,27 +165,50 @@ class TouchTask(SceneTask):
         self._update_contacts(physics)
 
     def _update_contacts(self, physics):
+        """Contact flags from ``data.contact``: after a step, MuJoCo's contacts of its last substep."""
         idx = physics.index
         data = physics.data.ptr
-        touch = blocked = other_ball = False
+        touch = strict = blocked = other_ball = False
         ncon = data.ncon
         if ncon:  # a handful of contacts: a Python loop beats numpy's per-call overhead here
             is_robot, is_table = idx.is_robot_list, idx.is_table_list
-            for a, b in zip(data.contact.geom1[:ncon].tolist(), data.contact.geom2[:ncon].tolist()):
+            contact = data.contact
+            for c, (a, b) in enumerate(zip(contact.geom1[:ncon].tolist(), contact.geom2[:ncon].tolist())):
                 if is_robot[a] == is_robot[b]:
                     continue  # robot self-contact, or ball ↔ table
                 robot, other = (a, b) if is_robot[a] else (b, a)
                 if other == idx.ball_geom:
                     if robot == idx.palm_pad:
                         touch = True
+                        # MuJoCo's contact normal points from geom1 to geom2: turn it to point pad → ball.
+                        n = contact.frame[c, :3].tolist()
+                        if a != idx.palm_pad:
+                            n = [-n[0], -n[1], -n[2]]
+                        strict = strict or self.strict_normal(n, data.site_xmat[idx.palm_site])
                     else:
                         other_ball = blocked = True
                 elif is_table[other]:
                     blocked = True
-        self._touch, self._blocked, self._other_ball_contact = touch, blocked, other_ball
+        self._touch, self._strict_touch = touch, strict
+        self._blocked, self._other_ball_contact = blocked, other_ball
+
+    @staticmethod
+    def strict_normal(normal, palm_xmat) -> bool:
+        """Whether a contact normal (unit, pad → ball) is within 45° of the pad's outward normal.
+
+        The outward normal is the palm frame's z axis (column 2 of the row-major ``palm_xmat``) at the
+        observed state. One explicit float64 expression, so that a numpy batch gives the same bits.
+        """
+        dot = normal[0] * float(palm_xmat[2]) + normal[1] * float(palm_xmat[5]) + normal[2] * float(palm_xmat[8])
+        return dot >= COS_STRICT
+
+    @property
+    def touched(self) -> bool:
+        """Whether the last step (or reset) made the touch event that ends the episode."""
+        return self._strict_touch if self.touch_event == "strict" else self._touch
 
     def get_termination(self, physics):
-        return 0.0 if self._touch else None
+        return 0.0 if self.touched else None
 
     # -- observations ---------------------------------------------------------------------------
     def observations(self):
@@ -181,6 +217,7 @@ class TouchTask(SceneTask):
             q_camera=vector(3, scene.HEAD_LOW, scene.HEAD_HIGH),
             q_robot=vector(7, low, -low),
             palm_touch=flag(),
+            palm_touch_strict=flag(),
             blocked=flag(),
         )
         if self.render:
@@ -202,11 +239,12 @@ class TouchTask(SceneTask):
         normal = data.site_xmat[idx.palm_site][2::3].astype(np.float32)  # the palm frame's z axis
         ball = data.qpos[idx.ball_qpos:idx.ball_qpos + 3].astype(np.float32)
         to_ball = ball - palm
-        facing = float(normal @ to_ball) >= COS_FACING * float(np.sqrt(to_ball @ to_ball))
+        facing = bool(self.facing(normal, to_ball))
         obs = collections.OrderedDict(
             q_camera=self._head_q32.copy(),  # a fresh array per step: observations must not alias
             q_robot=data.qpos[idx.arm_qpos].astype(np.float32),
             palm_touch=np.array([self._touch]),
+            palm_touch_strict=np.array([self._strict_touch]),
             blocked=np.array([self._blocked]),
         )
         if self.render:
@@ -218,6 +256,18 @@ class TouchTask(SceneTask):
         obs["privileged/other_contact_object"] = np.array([self._other_ball_contact])
         return obs
 
+    @staticmethod
+    def facing(normal: np.ndarray, to_ball: np.ndarray) -> np.ndarray:
+        """Palm normal within 45° of the direction to the ball (float32, (..., 3) arrays).
+
+        Written out term by term (not ``@``, whose BLAS order may differ) so that one robot and a
+        numpy batch give the same bits.
+        """
+        n, t = normal, to_ball
+        dot = n[..., 0] * t[..., 0] + n[..., 1] * t[..., 1] + n[..., 2] * t[..., 2]
+        norm = np.sqrt(t[..., 0] * t[..., 0] + t[..., 1] * t[..., 1] + t[..., 2] * t[..., 2])
+        return dot >= np.float32(COS_FACING) * norm
+
     @classmethod
     def derive_batch(cls, tasks: list[TouchTask], observation: dict) -> None:
         """Privileged quantities that are pure geometry of palm/ball positions, for all robots at once.
@@ -225,14 +275,23 @@ class TouchTask(SceneTask):
         Per robot these few-element numpy calls would cost more than the physics step; over the
         batch they cost about as much as for one robot.
         """
-        points = {"object": observation["privileged/object_pos"], "hand": observation["privileged/palm_pos"]}
-        for target, point in points.items():
-            observation[f"privileged/{target}_fixation_q_camera"] = scene.fixation_angles(point).astype(np.float32)
-        size = tasks[0].image_size
-        for c, camera in enumerate(scene.CAMERAS):
-            # The head is still during touch episodes: the camera poses cached at reset stay valid.
-            pos = np.stack([t._camera_poses[c][0] for t in tasks])
-            mat = np.stack([t._camera_poses[c][1] for t in tasks])
-            for target, point in points.items():
-                px = scene.projection(pos, mat, point, size, size)[0]
-                observation[f"privileged/{target}_px_{camera}"] = px.astype(np.float32)
+        # The head is still during touch episodes: the camera poses cached at reset stay valid.
+        cam_pos = np.stack([np.stack([t._camera_poses[c][0] for t in tasks]) for c in range(len(scene.CAMERAS))])
+        cam_mat = np.stack([np.stack([t._camera_poses[c][1] for t in tasks]) for c in range(len(scene.CAMERAS))])
+        derive_geometry(observation, cam_pos, cam_mat, tasks[0].image_size)
+
+
+def derive_geometry(observation: dict, cam_pos: np.ndarray, cam_mat: np.ndarray, size: int) -> None:
+    """``TouchTask.derive_batch``'s values from stacked camera poses ((cameras, robots, 3) and (…, 9)).
+
+    One call of each geometry function for both targets and both cameras (numpy's per-call cost
+    dominates at these sizes); the vectorised env calls it with the same shapes, hence the same bits.
+    """
+    points = np.stack([observation["privileged/object_pos"], observation["privileged/palm_pos"]])  # (2, n, 3)
+    angles = scene.fixation_angles(points).astype(np.float32)  # (2, n, 3)
+    px = scene.projection(cam_pos[:, None], cam_mat[:, None], points[None], size, size)[0].astype(np.float32)
+    for t, target in enumerate(("object", "hand")):
+        observation[f"privileged/{target}_fixation_q_camera"] = angles[t]
+    for c, camera in enumerate(scene.CAMERAS):
+        for t, target in enumerate(("object", "hand")):
+            observation[f"privileged/{target}_px_{camera}"] = px[c, t]
