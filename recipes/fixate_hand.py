@@ -2,10 +2,11 @@
 
 A thin command line over :func:`stagewise_trl.stages.fixation.run_hand_fixation`: DDPG on
 ``hand_fixation`` with the finger-move difference detector; every (q_robot, q_camera) whose fixation
-reward is above ``--sample_threshold`` joins D, and f_η (MLP 7-10-5-3, batch 32) is fitted online.
+reward is above ``sample_threshold`` joins D, and f_η (MLP 7-10-5-3, batch 32) is fitted online.
 
     python recipes/fixate_hand.py                          # ≈15 min on 2 CPU cores
-    python recipes/fixate_hand.py --total_frames 2400 --test_scenes 20     # a smoke run
+    python recipes/fixate_hand.py total_frames=2400 test_scenes=20     # a smoke run
+    python recipes/fixate_hand.py --help                   # every field
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import stagewise_trl  # noqa: F401
 import json
 import logging
 
-from stagewise_trl.config import parse_config
+from stagewise_trl.hydra_config import recipe
 from stagewise_trl.plots import plot_fixation_curve
 from stagewise_trl.stages.fixation import HandFixationConfig, run_hand_fixation
 
@@ -32,5 +33,7 @@ def main(cfg: HandFixationConfig) -> dict:
             "hand_eye": hand_eye}
 
 
+cli = recipe("fixate_hand", HandFixationConfig, run_dir="${out_dir}", description=__doc__)(main)
+
 if __name__ == "__main__":
-    main(parse_config(HandFixationConfig))
+    cli()

@@ -5,7 +5,8 @@ object-free autoencoder whose anomaly is the object) is trained first if its art
 through the same cached stage function that ``recipes/touch.py`` uses.
 
     python recipes/fixate_object.py                       # ≈15 min on 2 CPU cores, after stage 0
-    python recipes/fixate_object.py --total_frames 2400 --test_scenes 20   # a smoke run
+    python recipes/fixate_object.py total_frames=2400 test_scenes=20   # a smoke run
+    python recipes/fixate_object.py --help                # every field
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import dataclasses
 import json
 import logging
 
-from stagewise_trl.config import param, parse_config, require
+from stagewise_trl.config import param, require
+from stagewise_trl.hydra_config import recipe
 from stagewise_trl.plots import plot_fixation_curve
 from stagewise_trl.stages import autoencoder as stage0
 from stagewise_trl.stages.fixation import ObjectFixationConfig, run_object_fixation
@@ -53,5 +55,7 @@ def main(cfg: FixateObjectRecipe) -> dict:
     return report
 
 
+cli = recipe("fixate_object", FixateObjectRecipe, run_dir="${out_dir}", description=__doc__)(main)
+
 if __name__ == "__main__":
-    main(parse_config(FixateObjectRecipe))
+    cli()

@@ -1,6 +1,6 @@
 """How often a uniformly random policy touches the ball: the floor under every touch curve.
 
-    python recipes/random_touch_rate.py --episodes 200
+    python recipes/random_touch_rate.py episodes=200
 
 A thin command line over :func:`stagewise_trl.evaluation.random_touch_rate`.
 """
@@ -13,8 +13,9 @@ import stagewise_trl  # noqa: F401
 # isort: split
 import dataclasses
 
-from stagewise_trl.config import param, parse_config, require
+from stagewise_trl.config import param, require
 from stagewise_trl.evaluation import random_touch_rate
+from stagewise_trl.hydra_config import recipe
 from stagewise_trl.tasks import PROTOCOLS
 
 
@@ -39,5 +40,7 @@ def main(cfg: RandomTouchConfig) -> dict:
     return results
 
 
+cli = recipe("random_touch_rate", RandomTouchConfig, run_dir="outputs/random_touch_rate", description=__doc__)(main)
+
 if __name__ == "__main__":
-    main(parse_config(RandomTouchConfig))
+    cli()

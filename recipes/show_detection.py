@@ -1,6 +1,6 @@
 """Pictures of what the detectors see: image, error map, KDE, detected vs true point.
 
-One PNG per case under ``--out_dir``:
+One PNG per case under ``out_dir``:
 
 * ``object.png``: stage-1 scenes; error = |I - AE(I)|, ``AnomalyDetector``;
 * ``hand.png``: stage-2 scenes; error = |I_before - I_after|, ``DifferenceDetector``;
@@ -11,12 +11,12 @@ projection (green o, when visible), the error map as the KDE sees it, and the KD
 points; the row title gives the pixel error and the detector's confidence. The first rows are
 the first visible views drawn, then the worst visible ones, then hidden/out-of-view ones.
 
-    .venv/bin/python recipes/show_detection.py --autoencoder artifacts/autoencoder_64.pt
+    .venv/bin/python recipes/show_detection.py autoencoder=artifacts/autoencoder_64.pt scenes=40
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 from pathlib import Path
 
 import matplotlib
@@ -26,11 +26,32 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 import stagewise_trl  # noqa: E402,F401  (MUJOCO_GL default before mujoco loads)
+from stagewise_trl.config import param, require  # noqa: E402
+from stagewise_trl.hydra_config import recipe  # noqa: E402
 from stagewise_trl.models import load_autoencoder  # noqa: E402
 from stagewise_trl.tasks import make_env  # noqa: E402
 from stagewise_trl.transforms import AnomalyDetector, DifferenceDetector, kde_density  # noqa: E402
 
 CAMERAS = ("left", "right")
+
+
+@dataclasses.dataclass
+class ShowDetectionConfig:
+    """Pictures of the detectors at work on fresh scenes (stage 1, stage 2, object-free)."""
+
+    autoencoder: str = param("artifacts/autoencoder_64.pt", "stage-0 artifact of the object detector")
+    image_size: int = param(64, "camera image size; must be the autoencoder's (our choice: 64)")
+    rows: int = param(6, "camera views per picture")
+    hidden_rows: int = param(2, "extra rows with the target hidden/out of view")
+    worst_rows: int = param(2, "extra rows: the visible views with the largest error")
+    scenes: int = param(16, "scenes drawn per case (the worst rows come from these)")
+    seed: int = param(7, "seed of the scenes")
+    out_dir: str = param("outputs/detection", "folder of the PNGs")
+
+    def __post_init__(self) -> None:
+        require(self.image_size > 0 and self.rows >= 1 and self.scenes >= 1,
+                "image_size, rows and scenes must be >= 1")
+        require(self.hidden_rows >= 0 and self.worst_rows >= 0, "hidden_rows and worst_rows must be >= 0")
 
 
 def visible_views(td, target, want, include_hidden):
@@ -94,17 +115,7 @@ def figure(td, out, detector, target, views, title, path):
     print(f"wrote {path}")
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--autoencoder", default="artifacts/autoencoder_64.pt")
-    p.add_argument("--image_size", type=int, default=64)
-    p.add_argument("--rows", type=int, default=6, help="camera views per picture")
-    p.add_argument("--hidden_rows", type=int, default=2, help="extra rows with the target hidden/out of view")
-    p.add_argument("--worst_rows", type=int, default=2, help="extra rows: the visible views with the largest error")
-    p.add_argument("--scenes", type=int, default=16, help="scenes drawn per case (the worst rows come from these)")
-    p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--out_dir", default="outputs/detection")
-    args = p.parse_args(argv)
+def main(args: ShowDetectionConfig) -> None:
     torch.set_num_threads(1)
     out = Path(args.out_dir)
     ae = load_autoencoder(args.autoencoder, image_size=args.image_size)
@@ -128,5 +139,7 @@ def main(argv=None):
         figure(td, detected, det, target, views, title, out / name)
 
 
+cli = recipe("show_detection", ShowDetectionConfig, run_dir="${out_dir}", description=__doc__)(main)
+
 if __name__ == "__main__":
-    main()
+    cli()

@@ -1,6 +1,6 @@
 """Write PNGs of both head cameras and an overview for each task, for a person to look at.
 
-    python recipes/show_scene.py --out scene_png --image_size 64
+    python recipes/show_scene.py out=scene_png image_size=64
 """
 
 from __future__ import annotations
@@ -15,13 +15,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from stagewise_trl.config import param, parse_config, require
+from stagewise_trl.config import param, require
+from stagewise_trl.hydra_config import recipe
 from stagewise_trl.tasks import TASKS, make_env
 from stagewise_trl.video import overview
 
 
 @dataclasses.dataclass
 class ShowSceneConfig:
+    """PNGs of both head cameras and an overview, per task."""
+
     out: str = param("scene_png", "folder for the PNGs")
     image_size: int = param(64, "head camera image size in pixels (our choice: 64, as the envs' default)")
     seed: int = param(0, "seed of the scene draws")
@@ -56,5 +59,7 @@ def main(cfg: ShowSceneConfig) -> None:
         env.close()
 
 
+cli = recipe("show_scene", ShowSceneConfig, run_dir="${out}", description=__doc__)(main)
+
 if __name__ == "__main__":
-    main(parse_config(ShowSceneConfig))
+    cli()

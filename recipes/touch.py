@@ -1,19 +1,24 @@
-"""The main job: the paper's stage-wise pipeline, stage 0 to stage 3, on one command.
+"""The main job: the paper's stage-wise pipeline, stage 0 to stage 3, on one command (a Hydra app).
 
-    python recipes/touch.py                                   # laptop-CPU defaults, the whole chain
-    python recipes/touch.py --reward r_cart --protocol P2     # a baseline (needs no stage 0-2)
+    python recipes/touch.py                                     # laptop-CPU budget, the whole chain
+    python recipes/touch.py reward=r_cart protocol=P2 seed=1    # a baseline (needs no stage 0-2)
+    python recipes/touch.py touch.batch_size=64 stage1.total_frames=48000 budget=paper
+    python recipes/touch.py -m reward=r_cam,r_cart protocol=P1,P2 seed=0,1,2   # a grid (local processes)
+    python recipes/touch.py --help                              # every field, with its source
 
 Stages (paper §III; each a cached, resumable library function in ``stagewise_trl.stages``):
-  0  autoencoder of the object-free scene                   stages.autoencoder.run
-  1  object fixation from pixels (eq. 6)                     stages.fixation.run_object_fixation
-  2  hand fixation from pixels (eq. 7), D and f_η            stages.fixation.run_hand_fixation
-  q_fix  stage 1's policy fixating the ball                  stages.qfix.compute_q_fix
-  3  touching with r_cam / r_cam_oracle / r_cart / r_sparsePen   stages.touch.run_touch
+  0  autoencoder of the object-free scene                   stages.autoencoder.run           stage0.*
+  1  object fixation from pixels (eq. 6)                     stages.fixation.run_object_fixation   stage1.*
+  2  hand fixation from pixels (eq. 7), D and f_η            stages.fixation.run_hand_fixation     stage2.*
+  q_fix  stage 1's policy fixating the ball                  stages.qfix.compute_q_fix        q_fix_starts
+  3  touching with r_cam / r_cam_oracle / r_cart / r_sparsePen   stages.touch.run_touch       touch.*
 
-Only r_cam needs stages 0-2. Every stage's artifact lives under ``out_dir`` and is reused when its
-configuration matches; a killed run (even with SIGKILL) continues where it stopped when the same
-command is run again. The result: ``out_dir/summary.json``, the stage-3 ``results.json`` and
-``touch_curve.png``, and the test success printed at the end.
+Only r_cam needs stages 0-2. They live in ``<out_dir>/seed<seed>/stages``, shared by every run of that
+seed (a grid trains them once per seed: the stage cache is locked, a second run waits for the first);
+stage 3 lives in ``<out_dir>/seed<seed>/<reward>_<protocol>_<algorithm>``. Every stage's artifact is
+reused when its configuration matches; a killed run (even with SIGKILL) continues where it stopped
+when the same command is run again. The result: ``summary.json``, the stage-3 ``results.json`` and
+``touch_curve.png`` in the run's folder, and the test success printed at the end.
 """
 
 from __future__ import annotations
@@ -25,15 +30,19 @@ import stagewise_trl  # noqa: F401
 import dataclasses
 import json
 import logging
+import os
+import platform
 import time
 from pathlib import Path
 
 import torch
 
 from stagewise_trl.artifacts import atomic_write_text
-from stagewise_trl.config import choice, param, parse_config, require, to_dict
+from stagewise_trl.config import choice, param, require, to_dict
+from stagewise_trl.hydra_config import recipe
 from stagewise_trl.models import HandEyeMLP
 from stagewise_trl.stages import autoencoder as stage0
+from stagewise_trl.stages.autoencoder import PretrainAutoencoderConfig
 from stagewise_trl.stages.fixation import (
     HandFixationConfig,
     ObjectFixationConfig,
@@ -45,90 +54,143 @@ from stagewise_trl.stages.touch import ALGORITHMS, REWARDS, TouchConfig, needs_s
 from stagewise_trl.tasks import PROTOCOLS
 
 
-@dataclasses.dataclass
-class TouchPipelineConfig:
-    """Stage-wise palm-touch learning (de La Bourdonnaye et al., 2018), stages 0-3."""
+def _node(cls: type, help: str):
+    return dataclasses.field(default_factory=cls, metadata={"help": help})
 
-    out_dir: str = param("runs/touch", "folder for every stage's artifacts and logs")
+
+@dataclasses.dataclass
+class TouchRecipeConfig:
+    """Stage-wise palm-touch learning (de La Bourdonnaye et al., 2018), stages 0-3.
+
+    The top-level keys are shared: every stage follows image_size, seed, threads, wandb and progress,
+    stage 3 follows reward, protocol, algorithm and ball_xy. The stage nodes (stage0, stage1, stage2,
+    touch) are the library's own configs; the budget (budget=laptop|paper|tiny) sets their sizes.
+    Build it with ``stagewise_trl.hydra_config.compose("touch", overrides)``: the folders and the shared
+    keys are wired by interpolations in the registered config, not by these Python defaults.
+    """
+
+    out_dir: str = param("runs/touch", "root folder of the run, or of a grid of runs")
+    budget: str = param("laptop", "the sizes of every stage: laptop | paper | tiny (see below); a key set on the "
+                                  "command line wins over the budget's")
     reward: str = param("r_cam", "touch reward: " + " | ".join(REWARDS) + " (r_cam: the paper's method)")
     protocol: str = param("P1", "touch protocol: " + " | ".join(PROTOCOLS) + " (paper)")
     algorithm: str = param("ddpg", "stage-3 algorithm: " + " | ".join(ALGORITHMS) + " (paper: ddpg)")
+    seed: int = param(0, "seed of every stage; one stage cache per seed")
     image_size: int = param(64, "camera image size of stages 0-2 (our choice)")
-    seed: int = param(0, "seed of every stage")
-    ae_num_images: int = param(2400, "stage 0: object-free renders (our choice for a laptop; full: 12000)")
-    ae_epochs: int = param(40, "stage 0: training epochs (our choice for a laptop; full: 50)")
-    fixation_frames: int = param(24_000, "stages 1 and 2: env steps each (our choice for a laptop; "
-                                         "recipes/fixate_*.py default 48 000)")
-    fixation_test_scenes: int = param(200, "stages 1 and 2: held-out test scenes of the final evaluation (issue: 200)")
+    ball_xy: tuple[float, ...] = param((0.6, 0.1), "ball position on the table, m (our choice): q_fix and stage 3")
     q_fix_starts: int = param(10, "q_fix: initial gazes the stage-1 policy fixates the ball from (our choice)")
-    touch_episodes: int = param(600, "stage 3: training episodes (our choice; paper P1 4000, P2 40 000)")
-    test_episodes: int = param(0, "stage 3: test episodes, 0 = the paper's (P1 300 + 300 perturbed, P2 1000)")
-    ball_xy: tuple[float, ...] = param((0.6, 0.1), "ball position on the table, m (our choice)")
-    threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)")
-    wandb_mode: str = param("offline", "wandb: offline | online | disabled")
+    threads: int = param(1, "torch threads per run (1 is fastest on a shared 2-core CPU)")
+    wandb_mode: str = param("offline", "wandb: offline | online | disabled (offline: wandb sync later)")
+    wandb_group: str = param("", "wandb group of every stage's run (a grid's name; our choice: none)")
     progress: bool = param(True, "tqdm progress bars (our choice)")
+    stages_dir: str = param("???", "stage cache of stages 0-2, shared by every run of a seed "
+                                   "(default <out_dir>/seed<seed>/stages)")
+    run_dir: str = param("???", "this run's stage-3 folder, Hydra's .hydra/ and log included "
+                                "(default <out_dir>/seed<seed>/<reward>_<protocol>_<algorithm>)")
+    stage0: PretrainAutoencoderConfig = _node(PretrainAutoencoderConfig, "stage 0: the autoencoder")
+    stage1: ObjectFixationConfig = _node(ObjectFixationConfig, "stage 1: object fixation")
+    stage2: HandFixationConfig = _node(HandFixationConfig, "stage 2: hand fixation and f_eta")
+    touch: TouchConfig = _node(TouchConfig, "stage 3: touching")
 
     def __post_init__(self):
         choice("reward", self.reward, REWARDS)
         choice("protocol", self.protocol, PROTOCOLS)
-        require(self.image_size > 0, f"image_size must be > 0, got {self.image_size}")
-        require(self.ae_num_images >= 20 and self.ae_epochs >= 1, "ae_num_images ≥ 20 and ae_epochs ≥ 1")
+        choice("algorithm", self.algorithm, ALGORITHMS)
         require(self.q_fix_starts >= 1, f"q_fix_starts must be ≥ 1, got {self.q_fix_starts}")
-        # every stage's config is validated now, before any stage runs (bad values fail at start-up)
-        self.stage0_config()
-        self.object_config()
-        self.hand_config()
-        self.touch_config()
-
-    def _fixation_common(self) -> dict:
-        frames = self.fixation_frames
-        batch = ObjectFixationConfig.frames_per_batch  # evaluations and checkpoints on its multiples
-        return dict(image_size=self.image_size, total_frames=frames, seed=self.seed, threads=self.threads,
-                    wandb_mode=self.wandb_mode, progress=self.progress, test_scenes=self.fixation_test_scenes,
-                    eval_every_frames=max(batch, frames // 8 // batch * batch),
-                    checkpoint_every_frames=max(batch, frames // 4 // batch * batch))
-
-    def stage0_config(self) -> stage0.PretrainAutoencoderConfig:
-        out = Path(self.out_dir)
-        return stage0.PretrainAutoencoderConfig(
-            image_size=self.image_size, num_images=self.ae_num_images, epochs=self.ae_epochs, seed=self.seed,
-            threads=self.threads, out=str(out / f"autoencoder_{self.image_size}.pt"), log_dir=str(out / "logs"),
-            progress=self.progress)
-
-    def object_config(self) -> ObjectFixationConfig:
-        return ObjectFixationConfig(out_dir=str(Path(self.out_dir) / "stage1"), **self._fixation_common())
-
-    def hand_config(self) -> HandFixationConfig:
-        return HandFixationConfig(out_dir=str(Path(self.out_dir) / "stage2"), **self._fixation_common())
-
-    def touch_config(self) -> TouchConfig:
-        return TouchConfig(out_dir=str(Path(self.out_dir) / f"stage3_{self.reward}_{self.protocol}_{self.algorithm}"),
-                           reward=self.reward, protocol=self.protocol, algorithm=self.algorithm,
-                           train_episodes=self.touch_episodes, test_episodes=self.test_episodes,
-                           ball_xy=tuple(self.ball_xy), seed=self.seed, threads=self.threads,
-                           wandb_mode=self.wandb_mode, progress=self.progress)
+        require("???" not in (self.stages_dir, self.run_dir),
+                "stages_dir and run_dir are unset: build this config with "
+                "stagewise_trl.hydra_config.compose('touch', overrides) or from the command line")
+        # the nested stages follow the top-level keys (interpolations); an override of one stage's copy
+        # alone would split the chain (stage 1 on another image size than stage 0, a folder named after
+        # another seed): refuse it, naming the top-level key to set instead
+        shared = [(f"stage{i}.{k}", getattr(s, k), k) for i, s in enumerate((self.stage0, self.stage1, self.stage2))
+                  for k in ("image_size", "seed")]
+        shared += [(f"touch.{k}", getattr(self.touch, k), k) for k in ("reward", "protocol", "algorithm", "seed")]
+        shared.append(("touch.ball_xy", list(self.touch.ball_xy), "ball_xy"))
+        for name, value, key in shared:
+            top = getattr(self, key)
+            top = list(top) if isinstance(top, (tuple, list)) else top
+            require(value == top, f"{name}={value!r} differs from {key}={top!r}: set {key}=... at the top level, "
+                                  f"which every stage follows")
 
 
-def main(cfg: TouchPipelineConfig) -> dict:
+# The registered config: the folders, and the stage keys tied to the top-level ones.
+_SHARED = {"seed": "${seed}", "threads": "${threads}", "progress": "${progress}"}
+_FIXATION = {**_SHARED, "image_size": "${image_size}", "wandb_mode": "${wandb_mode}", "wandb_group": "${wandb_group}",
+             # evaluations every 1/8 and checkpoints every 1/4 of the stage, on multiples of frames_per_batch
+             "eval_every_frames": "${every:${.total_frames},${.frames_per_batch},8}",
+             "checkpoint_every_frames": "${every:${.total_frames},${.frames_per_batch},4}"}
+WIRING = {
+    "stages_dir": "${out_dir}/seed${seed}/stages",
+    "run_dir": "${out_dir}/seed${seed}/${reward}_${protocol}_${algorithm}",
+    "stage0": {**_SHARED, "image_size": "${image_size}", "out": "${stages_dir}/autoencoder_${image_size}.pt",
+               "log_dir": "${stages_dir}/logs"},
+    "stage1": {**_FIXATION, "out_dir": "${stages_dir}/stage1"},
+    "stage2": {**_FIXATION, "out_dir": "${stages_dir}/stage2"},
+    "touch": {**_SHARED, "out_dir": "${run_dir}", "reward": "${reward}", "protocol": "${protocol}",
+              "algorithm": "${algorithm}", "ball_xy": "${ball_xy}", "wandb_mode": "${wandb_mode}",
+              "wandb_group": "${wandb_group}"},
+}
+
+# budget=...: the sizes of every stage (training episodes of stage 3 per protocol, paper Table II)
+BUDGETS = {
+    "laptop": {"stage0": {"num_images": 2400, "epochs": 40}, "stage1": {"total_frames": 24_000},
+               "stage2": {"total_frames": 24_000}, "touch": {"train_episodes": 600}},
+    "paper": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 48_000},
+              "stage2": {"total_frames": 48_000},
+              "touch": {"train_episodes": {"by": "protocol", "P1": 4000, "P2": 40_000}}},
+    # tiny: seconds per stage (CI); small replay buffers, since a checkpoint holds the buffer's capacity
+    "tiny": {"image_size": 32, "q_fix_starts": 2, "progress": False, "wandb_mode": "disabled",
+             "stage0": {"num_images": 40, "epochs": 1, "steps_per_episode": 2},
+             "stage1": {"total_frames": 240, "test_scenes": 4, "eval_episodes": 4, "buffer_size": 1000},
+             "stage2": {"total_frames": 240, "test_scenes": 4, "eval_episodes": 4, "buffer_size": 1000,
+                        "hand_eye_final_steps": 100, "hand_eye_test_poses": 4},
+             "touch": {"train_episodes": 4, "test_episodes": 4, "eval_episodes": 4, "buffer_size": 10_000,
+                       "video_episodes": 0}},
+}
+BUDGET_HELP = ("budget: laptop (default: stage 0 2400 renders x 40 epochs, stages 1-2 24 000 steps, 600 touch "
+               "episodes; ≈1 h on 2 cores) | paper (stage 0 12 000 x 50, stages 1-2 48 000, touch P1 4000 / "
+               "P2 40 000 episodes: paper Table II) | tiny (a smoke run of seconds: CI)")
+
+
+def machine_info() -> dict:
+    """The machine a run ran on (for the results table): CPU, cores, GPU, versions."""
+    cpu = platform.processor() or ""
+    try:
+        cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                    if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
+    return {"platform": platform.platform(), "cpu": cpu, "cores": os.cpu_count(), "gpu": gpu,
+            "python": platform.python_version(), "torch": torch.__version__}
+
+
+def main(cfg: TouchRecipeConfig) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(cfg.threads)
-    out = Path(cfg.out_dir)
+    summary: dict = {"config": to_dict(cfg), "machine": machine_info(), "stages": {}}
+    out = Path(cfg.run_dir)
     out.mkdir(parents=True, exist_ok=True)
-    summary: dict = {"config": to_dict(cfg), "stages": {}}
     t0 = time.perf_counter()
     q_fix = f_eta = None
     if needs_stages(cfg.reward):
-        print(f"[stage 0] autoencoder of the object-free scene -> {out}")
-        s0 = stage0.run(cfg.stage0_config())
-        summary["stages"]["0"] = {"artifact": s0["artifact"], "reused": s0["reused"], "val_loss": s0.get("val_loss")}
+        print(f"[stage 0] autoencoder of the object-free scene -> {cfg.stages_dir}")
+        t = time.perf_counter()
+        s0 = stage0.run(cfg.stage0)
+        summary["stages"]["0"] = {"artifact": s0["artifact"], "reused": s0["reused"], "val_loss": s0.get("val_loss"),
+                                  "wall_s": time.perf_counter() - t}  # wall_s: building, or waiting and reusing
         print("[stage 1] object fixation from pixels")
-        s1 = run_object_fixation(cfg.object_config(), s0["artifact"])
-        summary["stages"]["1"] = {"artifact": s1["artifact"], "reused": s1["reused"], "test": s1["test"]["policy"]}
+        t = time.perf_counter()
+        s1 = run_object_fixation(cfg.stage1, s0["artifact"])
+        summary["stages"]["1"] = {"artifact": s1["artifact"], "reused": s1["reused"], "test": s1["test"]["policy"],
+                                  "wall_s": time.perf_counter() - t}
         print("[stage 2] hand fixation from pixels, D and f_eta")
-        s2 = run_hand_fixation(cfg.hand_config())
+        t = time.perf_counter()
+        s2 = run_hand_fixation(cfg.stage2)
         hand_eye = {k: v for k, v in s2["hand_eye"].items() if k not in ("model", "dataset")}
         summary["stages"]["2"] = {"artifact": s2["artifact"], "reused": s2["reused"], "test": s2["test"]["policy"],
-                                  "hand_eye": hand_eye}
+                                  "hand_eye": hand_eye, "wall_s": time.perf_counter() - t}
         print("[q_fix] stage-1 policy fixating the ball on the touch scene")
         fix = compute_q_fix(s1["artifact"], ball_xy=tuple(cfg.ball_xy), starts=cfg.q_fix_starts, seed=cfg.seed)
         summary["stages"]["q_fix"] = fix
@@ -138,7 +200,7 @@ def main(cfg: TouchPipelineConfig) -> dict:
         print(f"        q_fix = {[round(v, 2) for v in fix['q_fix_deg']]} deg, {fix['error_deg']:.2f} deg from the "
               f"analytic fixation; f_eta median error {hand_eye['error']['median_deg']:.2f} deg")
     print(f"[stage 3] touching with {cfg.reward}, protocol {cfg.protocol}, {cfg.algorithm}")
-    results = run_touch(cfg.touch_config(), q_fix=q_fix, f_eta=f_eta)
+    results = run_touch(cfg.touch, q_fix=q_fix, f_eta=f_eta)
     summary["stages"]["3"] = {k: results[k] for k in ("test", "train_episodes", "wall_s", "random_policy_touch_rate")}
     summary["wall_s"] = time.perf_counter() - t0
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
@@ -152,5 +214,9 @@ def main(cfg: TouchPipelineConfig) -> dict:
     return summary
 
 
+cli = recipe("touch", TouchRecipeConfig, values=WIRING, presets={"budget": BUDGETS},
+             run_dir="${run_dir}", sweep_dir="${out_dir}", sweep_subdir="${relpath:${run_dir},${out_dir}}",
+             description=__doc__ + "\n" + BUDGET_HELP)(main)
+
 if __name__ == "__main__":
-    main(parse_config(TouchPipelineConfig))
+    cli()

@@ -3,6 +3,7 @@
 #   bash scripts/setup.sh            # library + recipes
 #   bash scripts/setup.sh test       # + test tools
 #   bash scripts/setup.sh test,bench # + benchmark extras (stable-baselines3)
+#   bash scripts/setup.sh sweep      # + the Slurm launcher (hydra/launcher=submitit_slurm)
 # torch is installed first and pinned: an unpinned torch pulled in by a dependency would
 # download a multi-GB CUDA build (DEVELOPERS.md).
 set -euo pipefail

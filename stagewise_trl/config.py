@@ -1,9 +1,12 @@
-"""One configuration mechanism for every recipe: typed dataclasses read from the command line.
+"""Typed config dataclasses: one field per hyperparameter, with its help and its start-up check.
 
 Each hyperparameter is a dataclass field whose ``metadata["help"]`` says what it is and where
-its value comes from ("paper" or "our choice"). ``parse_config(Cls, argv)`` accepts
-``--name value`` / ``--name=value``; ``__post_init__`` of each config validates values so a bad
-setting fails at start-up, not an hour into training.
+its value comes from ("paper" or "our choice"); ``__post_init__`` of each config validates values so
+a bad setting fails at start-up, not an hour into training.
+
+The recipes read these dataclasses as Hydra structured configs (``key=value`` overrides, ``-m``
+grids: :mod:`stagewise_trl.hydra_config`). ``parse_config(Cls, argv)`` is the plain ``--name value`` /
+``--name=value`` reader of one dataclass, kept for the benchmarks and for tests.
 """
 
 from __future__ import annotations

@@ -58,8 +58,8 @@ __all__ = ["TrainerConfig", "DDPGConfig", "OffPolicyTrainer", "Update", "DDPGUpd
 log = logging.getLogger("stagewise_trl.trainer")
 
 # Fields a resumed run may change: how it is displayed, and total_frames (to train a finished run longer).
-RESUMABLE_FIELDS = ("progress", "wandb_mode", "wandb_project", "wandb_group", "log_every_frames", "num_threads",
-                    "out_dir", "exp_name", "total_frames")
+RESUMABLE_FIELDS = ("progress", "wandb_mode", "wandb_project", "wandb_group", "wandb_name", "log_every_frames",
+                    "num_threads", "out_dir", "exp_name", "total_frames")
 
 
 class NonFiniteError(RuntimeError):
@@ -92,6 +92,7 @@ class TrainerConfig:
     wandb_mode: str = param("offline", "wandb: offline | online | disabled (our choice: offline, no account needed)")
     wandb_project: str = param("stagewise_trl", "wandb project (our choice)")
     wandb_group: str = param("", "wandb run group, e.g. one grid of runs (our choice: none)")
+    wandb_name: str = param("", "wandb run name (our choice: empty = '<exp_name>/seed<seed>')")
     seed: int = param(0, "seed of torch/numpy/python RNGs and of the envs (our choice)")
     num_threads: int = param(1, "torch CPU threads; 0 keeps torch's default (our choice: 1, two spin-wait under load)")
     progress: bool = param(True, "tqdm progress bar (our choice)")
@@ -408,7 +409,8 @@ class OffPolicyTrainer:
         if cfg.wandb_mode != "disabled":
             from torchrl.record.loggers import WandbLogger
 
-            self.loggers.append(WandbLogger(cfg.exp_name, offline=cfg.wandb_mode == "offline",
+            self.loggers.append(WandbLogger(cfg.wandb_name or f"{cfg.exp_name}/seed{cfg.seed}",
+                                            offline=cfg.wandb_mode == "offline",
                                             save_dir=str(self.out_dir), project=cfg.wandb_project,
                                             group=cfg.wandb_group or None, log_env_packages=False,
                                             config=self.full_config))

@@ -305,24 +305,27 @@ def _pretrain_recipe():
 
 @pytest.mark.slow
 def test_pretrain_recipe_end_to_end(tmp_path):
-    recipe = _pretrain_recipe()
+    from stagewise_trl.config import ConfigError
+    from stagewise_trl.hydra_config import compose
+
+    recipe = _pretrain_recipe()  # registers its config
     out = tmp_path / "ae.pt"
-    argv = ["--image_size", "32", "--num_images", "48", "--epochs", "1", "--steps_per_episode", "2",
-            "--num_envs", "2", "--out", str(out), "--log_dir", str(tmp_path / "csv")]
-    metrics = recipe.main(argv)
+    argv = ["image_size=32", "num_images=48", "epochs=1", "steps_per_episode=2", "num_envs=2", f"out={out}",
+            f"log_dir={tmp_path / 'csv'}"]
+    metrics = recipe.main(compose("pretrain_autoencoder", argv))
     assert out.is_file() and metrics["num_params"] > 0 and metrics["train_time_s"] > 0
     assert (tmp_path / "csv" / "pretrain_autoencoder" / "scalars" / "val" / "loss.csv").is_file()
     ae = load_autoencoder(out, image_size=32)
     assert ae.image_size == 32
     # same config again: nothing is retrained, the stored metrics come back
-    assert recipe.main(argv)["train_time_s"] == metrics["train_time_s"]
+    assert recipe.main(compose("pretrain_autoencoder", argv))["train_time_s"] == metrics["train_time_s"]
     # a new calibration quantile recalibrates the same weights instead of retraining
-    recalibrated = recipe.main(argv + ["--calibration_quantile", "0.6"])
+    recalibrated = recipe.main(compose("pretrain_autoencoder", argv + ["calibration_quantile=0.6"]))
     assert recalibrated["train_time_s"] == metrics["train_time_s"]
     assert recalibrated["reference_mass"] < metrics["reference_mass"]
     assert float(load_autoencoder(out).object_free_peak_mass) == pytest.approx(recalibrated["reference_mass"])
-    with pytest.raises(SystemExit):
-        recipe.main(["--image_size", "30"])                        # not a multiple of 8: fails at start-up
+    with pytest.raises(ConfigError):
+        compose("pretrain_autoencoder", ["image_size=30"])  # not a multiple of 16: fails at start-up
 
 
 @pytest.mark.slow

@@ -62,7 +62,7 @@ def test_stage_1_runs_end_to_end_and_is_cached(tmp_path, autoencoder):
     assert len(q["q_fix"]) == 3 and _finite(q) and q["starts"] == 3
     actor, payload = load_fixation_policy(out["artifact"], "object")
     assert payload["env"]["image_size"] == 32
-    with pytest.raises(StageArtifactError, match=r"trained on 32x32 images.*recipes/fixate_object.py --image_size 64"):
+    with pytest.raises(StageArtifactError, match=r"trained on 32x32 images.*recipes/fixate_object.py image_size=64"):
         load_fixation_policy(out["artifact"], "object", image_size=64)
 
 

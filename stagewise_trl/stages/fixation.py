@@ -194,8 +194,8 @@ def make_detector(cfg: ObjectFixationConfig, autoencoder_path: str | Path | None
         model = load_autoencoder(autoencoder_path, image_size=cfg.image_size)
     except ArtifactError as err:
         raise StageArtifactError(f"stage 0 (the object-free autoencoder) is needed by stage 1: {err}. Make it with: "
-                                 f"python recipes/pretrain_autoencoder.py --image_size {cfg.image_size} "
-                                 f"--out {autoencoder_path}") from err
+                                 f"python recipes/pretrain_autoencoder.py image_size={cfg.image_size} "
+                                 f"out={autoencoder_path}") from err
     return AnomalyDetector(model)
 
 
@@ -328,7 +328,7 @@ def load_fixation_policy(path: str | Path, target: str = "object", *, image_size
     if image_size is not None and env["image_size"] != image_size:
         raise StageArtifactError(f"{stage} artifact {path} was trained on {env['image_size']}x{env['image_size']} "
                                  f"images, this run uses {image_size}x{image_size}. Make a matching one with: "
-                                 f"{RECIPE[target]} --image_size {image_size}")
+                                 f"{RECIPE[target]} image_size={image_size}")
     cfg = ObjectFixationConfig(image_size=env["image_size"], policy_image_size=payload["networks"]["policy_image_size"],
                                channels=payload["networks"]["channels"], keypoints=payload["networks"]["keypoints"],
                                action_bound=env["action_bound"], episode_length=env["episode_length"])

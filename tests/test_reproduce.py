@@ -1,0 +1,152 @@
+"""recipes/reproduce.py: the paper's grid as touch.py multiruns over a shared stage cache, and its table."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from stagewise_trl.config import ConfigError
+from stagewise_trl.hydra_config import compose
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def reproduce():
+    if "reproduce" in sys.modules and hasattr(sys.modules["reproduce"], "aggregate"):
+        return sys.modules["reproduce"]
+    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "recipes" / "reproduce.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["reproduce"] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_grid_is_every_reward_protocol_and_seed_with_sparse_once(reproduce):
+    cfg = compose("reproduce", ["name=g1"])
+    assert cfg.out_dir == "runs/g1"
+    sweeps = reproduce.sweeps(cfg)
+    assert sweeps == [
+        ["out_dir=runs/g1", "budget=laptop", "algorithm=ddpg", "wandb_group=g1", "reward=r_cam,r_cart,r_cam_oracle",
+         "protocol=P1,P2", "seed=0,1,2"],
+        ["out_dir=runs/g1", "budget=laptop", "algorithm=ddpg", "wandb_group=g1", "reward=r_sparsePen",
+         "protocol=P1,P2", "seed=0"]]
+    jobs = reproduce.jobs(cfg)
+    assert len(jobs) == 3 * 2 * 3 + 2 and len({tuple(j) for j in jobs}) == len(jobs)
+    runs = reproduce.validate_jobs(cfg)  # every job's touch.py config, validated before any run
+    dirs = sorted(r.run_dir for r in runs)
+    assert "runs/g1/seed0/r_sparsePen_P2_ddpg" in dirs and "runs/g1/seed1/r_sparsePen_P1_ddpg" not in dirs
+    assert {r.stages_dir for r in runs if r.seed == 2} == {"runs/g1/seed2/stages"}  # one cache per seed
+    assert all(r.wandb_group == "g1" and r.touch.wandb_group == "g1" for r in runs)
+    cmds = reproduce.multirun_commands(cfg, ["hydra/launcher=submitit_slurm", "hydra.launcher.partition=cpu"])
+    assert all(c[1:3] == [str(ROOT / "recipes" / "touch.py"), "-m"] and c[-1] == "hydra.launcher.partition=cpu"
+               for c in cmds)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["rewards=[r_dense]"], "unknown reward 'r_dense'"),
+    (["protocols=[P3]"], "unknown protocol 'P3'"),
+    (["seeds=[0,0]"], "seeds holds a value twice"),
+    (["rewards=[]", "sparse_seeds=[]"], "nothing to run"),
+    (["name=a/b"], "must be a non-empty word"),
+])
+def test_a_bad_grid_fails_at_start_up(reproduce, overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        compose("reproduce", overrides)
+
+
+def test_a_bad_touch_override_fails_before_any_run(reproduce):
+    cfg = compose("reproduce", ['overrides=["touch.batch_size=0"]'])
+    with pytest.raises(ConfigError, match="batch_size must be > 0"):
+        reproduce.validate_jobs(cfg)
+
+
+def _fake_run(out: Path, reward: str, protocol: str, seed: int, success: float, built: bool) -> None:
+    """A stage-3 run's results.json and the touch recipe's summary.json, as touch.py writes them."""
+    run = out / f"seed{seed}" / f"{reward}_{protocol}_ddpg"
+    run.mkdir(parents=True)
+    test = ({"exact": {"success_rate": success, "episodes": 300, "palm_facing_share": 0.9,
+                       "other_link_contact_rate": 0.1},
+             "perturbed": {"success_rate": success / 2, "episodes": 300, "palm_facing_share": float("nan"),
+                           "other_link_contact_rate": 0.0}} if protocol == "P1" else
+            {"random_initial": {"success_rate": success, "episodes": 1000, "palm_facing_share": 0.8,
+                                "other_link_contact_rate": 0.2}})
+    curve = [min(1.0, success * i / 20) for i in range(1, 21 + seed)]
+    (run / "results.json").write_text(json.dumps({
+        "reward": reward, "protocol": protocol, "algorithm": "ddpg", "seed": seed, "train_episodes": 20,
+        "frames": 2000, "wall_s": 60.0 + seed, "test": {"last": test, "best": test},
+        "random_policy_touch_rate": 0.03, "train_curve": curve, "eval_history": []}))
+    stages = {"3": {}}
+    if reward == "r_cam":
+        stages.update({k: {"reused": not built, "wall_s": 100.0} for k in ("0", "1", "2")})
+    (run / "summary.json").write_text(json.dumps({
+        "config": {"reward": reward, "image_size": 64, "stage0": {"num_images": 2400, "epochs": 40},
+                   "stage1": {"total_frames": 24000}, "stage2": {"total_frames": 24000}},
+        "machine": {"cpu": "Test CPU", "cores": 2, "gpu": "none", "platform": "Linux", "python": "3.11",
+                    "torch": "2.13.0"},
+        "stages": stages, "wall_s": 400.0}))
+
+
+def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_path):
+    grid = tmp_path / "grid"
+    for protocol in ("P1", "P2"):
+        for seed in (0, 1, 2):
+            _fake_run(grid, "r_cam", protocol, seed, 0.95 if seed == 1 else 0.9, built=protocol == "P1")
+            _fake_run(grid, "r_cart", protocol, seed, 1.0, built=False)
+        _fake_run(grid, "r_sparsePen", protocol, 0, 0.0, built=False)
+    (grid / "seed0" / "stages").mkdir()
+    (grid / "seed0" / "stages" / "results.json").write_text("{}")  # not a stage-3 result: skipped
+    out = tmp_path / "results"
+    summary = reproduce.aggregate(grid, out, name="g", command="python recipes/reproduce.py name=g")
+    written = json.loads((out / "summary.json").read_text())
+    assert written == json.loads(json.dumps(summary, default=str).replace("NaN", "null"))
+    assert set(written) == {"P1", "P2"} and set(written["P1"]) == {"cam", "cart", "sparse_pen"}
+    cam = written["P1"]["cam"]
+    assert cam["test_success"] == [0.9, 0.95, 0.9] and cam["seeds"] == [0, 1, 2] and cam["episodes"] == 20
+    assert cam["wall_s"] == [60.0, 61.0, 62.0] and cam["stages_wall_s"] == [300.0] * 3
+    assert cam["palm_facing_share"] == [0.9] * 3 and cam["test_success_perturbed"] == [0.45, 0.475, 0.45]
+    assert written["P2"]["cam"]["stages_wall_s"] == [None] * 3  # P1's runs built the stages, P2's reused them
+    assert written["P1"]["sparse_pen"]["test_success"] == [0.0] and written["P2"]["cart"]["test_episodes"] == 1000
+    readme = (out / "README.md").read_text()
+    for text in ("94.9 %", "95.4 %", "100 %", "≈ 0", "python recipes/reproduce.py name=g", "| P2 | 20 | 40000 |",
+                 "Test CPU, 2 cores", "wandb sync", "`r_sparsePen`", "91.7 ± 2.9 %"):
+        assert text in readme, text
+    if importlib.util.find_spec("matplotlib") is not None:
+        assert (out / "curves_P1.png").stat().st_size > 1000 and (out / "curves_P2.png").is_file()
+        assert "![curves_P1](curves_P1.png)" in readme
+
+
+def test_a_tiny_grid_shares_one_stage_cache_and_is_aggregated(tmp_path):
+    """CI's grid: a two-job multirun (r_cam in P1 and P2, seed 0) over one empty stage cache, then the table."""
+    path = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONPATH": path, "OMP_NUM_THREADS": "1"}
+    grid, results = tmp_path / "grid", tmp_path / "results"
+    t0 = time.perf_counter()
+    run = subprocess.run([sys.executable, "recipes/reproduce.py", "budget=tiny", "name=ci", f"out_dir={grid}",
+                          f"results_dir={results}", "rewards=[r_cam]", "protocols=[P1,P2]", "seeds=[0]",
+                          "sparse_seeds=[]", "hydra.launcher.n_jobs=2"],
+                         capture_output=True, text=True, timeout=900, env=env, cwd=ROOT)
+    wall = time.perf_counter() - t0
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-5000:]
+    assert "python recipes/touch.py -m" in run.stdout and "hydra.launcher.n_jobs=2" in run.stdout
+    summaries = [json.loads((grid / "seed0" / f"r_cam_{p}_ddpg" / "summary.json").read_text()) for p in ("P1", "P2")]
+    for k in ("0", "1", "2"):  # one run trained each stage, the other waited for it and reused it
+        assert sorted(s["stages"][k]["reused"] for s in summaries) == [False, True], k
+    stages = grid / "seed0" / "stages"
+    assert sorted(p.name for p in stages.glob("**/*.pt") if p.parent.name != "train") == [
+        "autoencoder_32.pt", "hand_fixation.pt", "object_fixation.pt"]
+    for p in ("P1", "P2"):
+        run_dir = grid / "seed0" / f"r_cam_{p}_ddpg"
+        assert (run_dir / ".hydra" / "config.yaml").is_file() and (run_dir / "results.json").is_file()
+    summary = json.loads((results / "summary.json").read_text())
+    assert set(summary) == {"P1", "P2"} and all(set(summary[p]) == {"cam"} for p in summary)
+    assert len(summary["P1"]["cam"]["test_success"]) == 1 and summary["P2"]["cam"]["episodes"] >= 4
+    assert "budget=tiny" in (results / "README.md").read_text()
+    print(f"tiny grid: {wall:.0f} s")
