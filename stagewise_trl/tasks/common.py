@@ -14,6 +14,10 @@ bad value and what is valid). ``SceneTask.validate_options`` is the one entry po
 
 from __future__ import annotations
 
+# First: gl sets its fork-safe driver defaults before dm_control (imported below) initialises EGL.
+from stagewise_trl.tasks import gl  # noqa: F401
+
+# isort: split
 import collections
 import dataclasses
 import math

@@ -13,6 +13,8 @@ import math
 import mujoco
 import numpy as np
 
+from stagewise_trl.tasks import gl
+
 TABLE_HEIGHT = 0.75  # top surface, DESIGN §4
 TABLE_X = (0.15, 0.95)
 TABLE_Y = (-0.5, 0.5)
@@ -318,13 +320,20 @@ class SceneIndex:
 
 
 class StereoRenderer:
-    """Renders both head cameras with one reused ``mujoco.Renderer`` (a new one per call is ~5× slower)."""
+    """Renders both head cameras with one reused ``mujoco.Renderer`` (a new one per call is ~5× slower).
+
+    Renderers are made through :mod:`stagewise_trl.tasks.gl`, which keeps rendering fork-safe where
+    the driver allows and otherwise raises a ``RuntimeError`` naming the fix in a forked child, at
+    its first render, instead of hanging there.
+    """
 
     def __init__(self, model: mujoco.MjModel, image_size: int):
-        self.renderer = mujoco.Renderer(model, height=image_size, width=image_size)
+        self.renderer = gl.new_renderer(model, height=image_size, width=image_size)
         self.image_size = image_size
+        self._extra: dict[tuple[int, int], mujoco.Renderer] = {}  # render_camera's, one per (width, height)
 
     def render(self, data: mujoco.MjData, camera_ids: tuple[int, ...]) -> list[np.ndarray]:
+        gl.check_can_render()  # an inherited renderer in a forked child: fail fast rather than hang
         images = []
         for cam in camera_ids:
             self.renderer.update_scene(data, camera=cam)
@@ -332,10 +341,21 @@ class StereoRenderer:
         return images
 
     def render_camera(self, data: mujoco.MjData, camera, width: int, height: int) -> np.ndarray:
-        """A one-off image from any camera (overviews for people, not the hot path)."""
-        with mujoco.Renderer(self.renderer.model, height=height, width=width) as extra:
-            extra.update_scene(data, camera=camera)
-            return extra.render()
+        """An image from any camera at any size (overviews for people, e.g. every frame of a video).
+
+        One renderer per size is made on first use and reused: a new one per call costs a GL context
+        and MuJoCo's textures and shaders, 150-600 ms per 320x240 frame here, against a few ms.
+        """
+        gl.check_can_render()
+        extra = self._extra.get((width, height))
+        if extra is None:
+            extra = self._extra[width, height] = gl.new_renderer(self.renderer.model, height=height, width=width)
+        extra.update_scene(data, camera=camera)
+        return extra.render()
 
     def close(self) -> None:
+        # in a child forked unsafely gl has disarmed them: no GL call, no hang
+        for extra in self._extra.values():
+            extra.close()
+        self._extra.clear()
         self.renderer.close()
