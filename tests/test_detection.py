@@ -333,9 +333,12 @@ def test_trained_autoencoder_finds_objects_in_the_real_env(tmp_path):
     # A short stage 0 (≈70 s; the recipe's default takes ~13 min) must already locate objects on
     # fresh real scenes in most views: measured over 64 views with seeds 0-2, median 1.2-2.1 px
     # (the full-length autoencoder's accuracy, 0.35 px, is benchmarks/detection_accuracy.py's).
+    from stagewise_trl.hydra_config import compose
+
     path = tmp_path / "ae.pt"
-    _pretrain_recipe().main(["--num_images", "3000", "--epochs", "15", "--out", str(path),
-                             "--log_dir", str(tmp_path / "csv")])
+    recipe = _pretrain_recipe()  # registers its config
+    recipe.main(compose("pretrain_autoencoder", ["num_images=3000", "epochs=15", f"out={path}",
+                                                 f"log_dir={tmp_path / 'csv'}"]))
     base = _make_env("object_fixation", num_envs=8, image_size=64, seed=4242)
     env = TransformedEnv(base, Compose(AnomalyDetector(load_autoencoder(path, image_size=64)), FixationReward(64)))
     errs = []
