@@ -52,7 +52,7 @@ from stagewise_trl.transforms import AnomalyDetector, DifferenceDetector, Fixati
 from stagewise_trl.transforms.images import DownsampleImages
 
 __all__ = ["ObjectFixationConfig", "HandFixationConfig", "run_object_fixation", "run_hand_fixation",
-           "load_fixation_policy", "make_policy_env", "evaluate_fixation"]
+           "load_fixation_policy", "make_policy_env", "evaluate_fixation", "privileged_leaves"]
 
 log = logging.getLogger("stagewise_trl.stages.fixation")
 
@@ -161,6 +161,12 @@ class HandFixationConfig(ObjectFixationConfig):
 
 
 # -- envs ----------------------------------------------------------------------------------------------
+def privileged_leaves(env) -> list:
+    """Every ``("privileged", ...)`` leaf key of ``env``: TorchRL's ExcludeTransform takes leaves, not a sub-TensorDict."""
+    return [("privileged", *((k,) if isinstance(k, str) else k))
+            for k in env.observation_spec["privileged"].keys(True, True)]
+
+
 def _after_keys(target: str) -> list[str]:
     return ["pixels_left_after", "pixels_right_after"] if target == "hand" else []
 
@@ -179,9 +185,8 @@ def make_policy_env(cfg: ObjectFixationConfig, *, seed: int, num_envs: int | Non
         transforms += [detector, FixationReward(cfg.image_size, target=cfg.target)]
     transforms.append(DownsampleImages(factor=cfg.image_size // cfg.policy_image_size))
     dropped: list = _after_keys(cfg.target)
-    if not keep_privileged:  # TorchRL's ExcludeTransform takes leaves, not a whole sub-TensorDict
-        dropped += [("privileged", *((k,) if isinstance(k, str) else k))
-                    for k in env.observation_spec["privileged"].keys(True, True)]
+    if not keep_privileged:
+        dropped += privileged_leaves(env)
     if dropped:
         transforms.append(ExcludeTransform(*dropped))
     return TransformedEnv(env, Compose(*transforms))

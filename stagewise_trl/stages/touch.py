@@ -34,6 +34,7 @@ from stagewise_trl.config import choice, param, require, to_dict
 from stagewise_trl.evaluation import EpisodeSuccess, TrainSuccessCounter, random_touch_rate, touch_test
 from stagewise_trl.exploration import touch_sigma
 from stagewise_trl.models import HandEyeMLP, make_touch_actor, make_touch_critic
+from stagewise_trl.stages.fixation import privileged_leaves
 from stagewise_trl.tasks import PROTOCOLS, make_env, scene
 from stagewise_trl.trainer import (
     DDPGConfig,
@@ -170,11 +171,6 @@ def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEy
     return [SparsePenalty()]
 
 
-def _privileged_leaves(env) -> list:
-    return [("privileged", *((k,) if isinstance(k, str) else k))
-            for k in env.observation_spec["privileged"].keys(True, True)]
-
-
 def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | None = None, f_eta: HandEyeMLP | None = None,
               random_rate: dict | None = None) -> dict[str, Any]:
     """Train (resuming from ``out_dir/train``), test best and last policies, write ``results.json``."""
@@ -186,7 +182,7 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | None = None, f_eta: Han
 
     def train_env():
         env = make_env("touch", num_envs=cfg.num_envs, seed=cfg.seed, **env_opts)
-        blind = ExcludeTransform(*_privileged_leaves(env))  # after the reward: the learner never sees privileged
+        blind = ExcludeTransform(*privileged_leaves(env))  # after the reward: the learner never sees privileged
         extra = [ContactBacktrack(cfg.backtrack_buffer)] if cfg.backtrack else []
         return TransformedEnv(env, Compose(*[t.clone() for t in reward], blind, *extra))
 
@@ -222,15 +218,16 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | None = None, f_eta: Han
 
     tests: dict[str, dict] = {}
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        tests["last"] = {name: touch_test(actor, eval_env(pert, num_envs=50, seed=cfg.seed + 20_000 + i),
-                                          episodes=n, seed=cfg.seed + 20_000 + i, max_steps=cfg.episode_length)
-                         for i, (name, (n, pert)) in enumerate(cfg.test_plan().items())}
+        def test_all(policy) -> dict[str, dict]:
+            return {name: touch_test(policy, eval_env(pert, num_envs=50, seed=cfg.seed + 20_000 + i), episodes=n,
+                                     seed=cfg.seed + 20_000 + i, max_steps=cfg.episode_length)
+                    for i, (name, (n, pert)) in enumerate(cfg.test_plan().items())}
+
+        tests["last"] = test_all(actor)
         if summary.get("best_policy") and Path(summary["best_policy"]).is_file():
             best_actor = make_touch_actor(spec)
             load_policy(summary["best_policy"], best_actor)
-            tests["best"] = {name: touch_test(best_actor, eval_env(pert, num_envs=50, seed=cfg.seed + 20_000 + i),
-                                              episodes=n, seed=cfg.seed + 20_000 + i, max_steps=cfg.episode_length)
-                             for i, (name, (n, pert)) in enumerate(cfg.test_plan().items())}
+            tests["best"] = test_all(best_actor)
     random_rate = random_rate or random_touch_rate(cfg.protocol, episodes=200, num_envs=20, seed=cfg.seed + 7,
                                                    ball_xy=tuple(cfg.ball_xy),
                                                    camera_pose=tuple(float(v) for v in camera_pose))
