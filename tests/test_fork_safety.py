@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -163,7 +164,8 @@ def _software_gl(out: str) -> bool:
 def _assert_fails_fast(err: str) -> None:
     # the worker's error, then TorchRL's report of the dead worker, in the parent
     assert "RuntimeError: cannot render in process" in err and "mp_start_method='spawn'" in err, err[-4000:]
-    assert "worker 0" in err and "dead" in err, err[-4000:]
+    # whichever worker fails first is reported (worker 0 or 1: a race between them)
+    assert re.search(r"worker \d+ (dead|\(exit code)", err), err[-4000:]
 
 
 @pytest.mark.parametrize("case", ["fork", "spawn"])
