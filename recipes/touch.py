@@ -49,8 +49,15 @@ from stagewise_trl.stages.fixation import (
     run_hand_fixation,
     run_object_fixation,
 )
-from stagewise_trl.stages.qfix import compute_q_fix
-from stagewise_trl.stages.touch import ALGORITHMS, REWARDS, TouchConfig, needs_stages, run_touch
+from stagewise_trl.stages.qfix import compute_q_fix, compute_q_fix_pool
+from stagewise_trl.stages.touch import (
+    ALGORITHMS,
+    REWARDS,
+    TouchConfig,
+    ball_positions,
+    needs_stages,
+    run_touch,
+)
 from stagewise_trl.tasks import PROTOCOLS
 
 
@@ -78,6 +85,8 @@ class TouchRecipeConfig:
     seed: int = param(0, "seed of every stage; one stage cache per seed")
     image_size: int = param(64, "camera image size of stages 0-2 (our choice)")
     ball_xy: tuple[float, ...] = param((0.6, 0.1), "ball position on the table, m (our choice): q_fix and stage 3")
+    ball: str = param("fixed", "fixed: the ball at ball_xy (paper) | random: a new ball each episode, q_fix by "
+                               "stage 1 at every position of the pool (ours; see touch.ball)")
     q_fix_starts: int = param(10, "q_fix: initial gazes the stage-1 policy fixates the ball from (our choice)")
     threads: int = param(1, "torch threads per run (1 is fastest on a shared 2-core CPU)")
     wandb_mode: str = param("offline", "wandb: offline | online | disabled (offline: wandb sync later)")
@@ -105,7 +114,8 @@ class TouchRecipeConfig:
         # another seed): refuse it, naming the top-level key to set instead
         shared = [(f"stage{i}.{k}", getattr(s, k), k) for i, s in enumerate((self.stage0, self.stage1, self.stage2))
                   for k in ("image_size", "seed")]
-        shared += [(f"touch.{k}", getattr(self.touch, k), k) for k in ("reward", "protocol", "algorithm", "seed")]
+        shared += [(f"touch.{k}", getattr(self.touch, k), k)
+                   for k in ("reward", "protocol", "algorithm", "seed", "ball")]
         shared.append(("touch.ball_xy", list(self.touch.ball_xy), "ball_xy"))
         for name, value, key in shared:
             top = getattr(self, key)
@@ -128,7 +138,7 @@ WIRING = {
     "stage1": {**_FIXATION, "out_dir": "${stages_dir}/stage1"},
     "stage2": {**_FIXATION, "out_dir": "${stages_dir}/stage2"},
     "touch": {**_SHARED, "out_dir": "${run_dir}", "reward": "${reward}", "protocol": "${protocol}",
-              "algorithm": "${algorithm}", "ball_xy": "${ball_xy}", "wandb_mode": "${wandb_mode}",
+              "algorithm": "${algorithm}", "ball_xy": "${ball_xy}", "ball": "${ball}", "wandb_mode": "${wandb_mode}",
               "wandb_group": "${wandb_group}"},
 }
 
@@ -192,13 +202,22 @@ def main(cfg: TouchRecipeConfig) -> dict:
         summary["stages"]["2"] = {"artifact": s2["artifact"], "reused": s2["reused"], "test": s2["test"]["policy"],
                                   "hand_eye": hand_eye, "wall_s": time.perf_counter() - t}
         print("[q_fix] stage-1 policy fixating the ball on the touch scene")
-        fix = compute_q_fix(s1["artifact"], ball_xy=tuple(cfg.ball_xy), starts=cfg.q_fix_starts, seed=cfg.seed)
-        summary["stages"]["q_fix"] = fix
-        q_fix = torch.tensor(fix["q_fix"])
         f_eta = HandEyeMLP()
         f_eta.load_state_dict(s2["hand_eye"]["model"])
-        print(f"        q_fix = {[round(v, 2) for v in fix['q_fix_deg']]} deg, {fix['error_deg']:.2f} deg from the "
-              f"analytic fixation; f_eta median error {hand_eye['error']['median_deg']:.2f} deg")
+        positions = ball_positions(cfg.touch)
+        if positions is None:
+            fix = compute_q_fix(s1["artifact"], ball_xy=tuple(cfg.ball_xy), starts=cfg.q_fix_starts, seed=cfg.seed)
+            q_fix = torch.tensor(fix["q_fix"])
+            print(f"        q_fix = {[round(v, 2) for v in fix['q_fix_deg']]} deg, {fix['error_deg']:.2f} deg from "
+                  "the analytic fixation", end="")
+        else:  # one q_fix per ball of the training pool and of the held-out test positions
+            fix = {part: compute_q_fix_pool(s1["artifact"], xy, starts=cfg.q_fix_starts, seed=cfg.seed,
+                                            progress=cfg.progress) for part, xy in positions.items()}
+            q_fix = {part: torch.tensor(f["q_fix"]) for part, f in fix.items()}
+            print(f"        q_fix at {len(positions['train'])} + {len(positions['test'])} ball positions, median "
+                  f"{fix['train']['median_error_deg']:.2f} deg from the analytic fixations", end="")
+        summary["stages"]["q_fix"] = fix
+        print(f"; f_eta median error {hand_eye['error']['median_deg']:.2f} deg")
     print(f"[stage 3] touching with {cfg.reward}, protocol {cfg.protocol}, {cfg.algorithm}")
     results = run_touch(cfg.touch, q_fix=q_fix, f_eta=f_eta)
     summary["stages"]["3"] = {k: results[k] for k in ("test", "train_episodes", "wall_s", "random_policy_touch_rate")}

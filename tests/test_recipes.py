@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from stagewise_trl.config import ConfigError
 from stagewise_trl.hydra_config import compose
+from stagewise_trl.models import HandEyeMLP
 
 RECIPES = Path(__file__).parents[1] / "recipes"
 
@@ -52,6 +55,19 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, capsy
     again = touch.main(cfg)  # the same command: every stage's artifact is reused, stage 3 resumes at its end
     assert all(again["stages"][k]["reused"] for k in ("0", "1", "2"))
 
+    # ball=random on the same stages: q_fix by stage 1 at every ball of the pool, tests on held-out balls
+    random_dir = tmp_path / "random_ball"
+    pool = ["ball=random", "touch.ball_pool_size=3", "touch.test_ball_positions=2", f"run_dir={random_dir}"]
+    summary = touch.main(compose("touch", [f"out_dir={tmp_path}", *TINY_CHAIN, *pool]))
+    assert all(summary["stages"][k]["reused"] for k in ("0", "1", "2"))
+    fix = summary["stages"]["q_fix"]
+    assert [len(fix[part]["q_fix"]) for part in ("train", "test")] == [3, 2]
+    results = json.loads((random_dir / "results.json").read_text())
+    train, test = (results["ball_positions"][part] for part in ("train", "test"))
+    assert len(train) == 3 and len(test) == 2 and not {tuple(p) for p in train} & {tuple(p) for p in test}
+    assert results["q_fix"]["test"] == fix["test"]["q_fix"]  # the held-out balls' gazes are stage 1's
+    assert set(results["test"]["last"]) == {"exact", "perturbed"}
+
 
 def test_touch_recipe_baselines_need_no_learned_stage(tmp_path):
     touch = _load("touch")
@@ -60,12 +76,33 @@ def test_touch_recipe_baselines_need_no_learned_stage(tmp_path):
     assert (tmp_path / "seed0" / "r_cart_P1_ddpg" / "results.json").is_file()
 
 
+def test_random_ball_baseline_holds_the_head_at_the_analytic_gaze_of_each_ball(tmp_path):
+    import numpy as np
+
+    from stagewise_trl.stages.touch import BALL_REGION, run_touch
+    from stagewise_trl.tasks import scene
+
+    touch = _load("touch")
+    cfg = compose("touch", [f"out_dir={tmp_path}", "reward=r_cart", "ball=random", "touch.ball_pool_size=4",
+                            "touch.test_ball_positions=2", *TINY_CHAIN])
+    touch.main(cfg)
+    results = json.loads((tmp_path / "seed0" / "r_cart_P1_ddpg" / "results.json").read_text())
+    for part in ("train", "test"):
+        xy = np.array(results["ball_positions"][part])
+        assert ((xy >= [BALL_REGION[0][0], BALL_REGION[1][0]]) & (xy <= [BALL_REGION[0][1], BALL_REGION[1][1]])).all()
+        analytic = [scene.fixation_angles(np.array([x, y, scene.TABLE_HEIGHT + scene.BALL_RADIUS])) for x, y in xy]
+        assert np.allclose(results["q_fix"][part], analytic, atol=1e-6)
+    with pytest.raises(ValueError, match=r"ball=random with r_cam needs q_fix = \{'train'"):
+        run_touch(dataclasses.replace(cfg.touch, reward="r_cam"), q_fix=torch.zeros(3), f_eta=HandEyeMLP())
+
+
 @pytest.mark.parametrize("overrides, message", [
     (["reward=r_dense"], "unknown reward 'r_dense'; valid: 'r_cam', 'r_cam_oracle', 'r_cart', 'r_sparsePen'"),
     (["protocol=P3"], "unknown protocol 'P3'; valid: 'P1', 'P2'"),
     (["image_size=-4"], "image_size -4 must be a positive multiple of 16"),
     (["algorithm=sac"], "unknown algorithm 'sac'; valid: 'ddpg', 'td3'"),
     (["ball_xy=[5,5]"], "ball_xy"),
+    (["ball=anywhere"], "unknown ball 'anywhere'; valid: 'fixed', 'random'"),
     (["touch.train_episodes=0"], "train_episodes must be an int >= 1"),
     (["stage1.image_size=32"], "stage1.image_size=32 differs from image_size=64: set image_size=... at the top level"),
     (["touch.reward=r_cart"], "touch.reward='r_cart' differs from reward='r_cam'"),

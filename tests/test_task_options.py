@@ -63,6 +63,13 @@ BAD_OPTIONS = [
     (dict(name="touch", num_envs=0), "num_envs must be an int ≥ 1, got 0"),
     (dict(name="touch", seed=-1), r"seed must be an int in 0..4294967295, got -1"),
     (dict(name="touch", seed=1.5, num_envs=2), r"seed must be an int in 0..4294967294, got 1.5"),
+    (dict(name="touch", ball_pool=((0.6, 0.1), (5, 5)), camera_pool=((0.5, -0.3, -0.2),) * 2),
+     r"ball_pool\[1\]: ball_xy=\(5.0, 5.0\) puts the ball off the table"),
+    (dict(name="touch", ball_pool=((0.6, 0.1),), camera_pool=((0.5, 2.0, -0.2),)),
+     r"camera_pool\[0\]=\(0.5, 2.0, -0.2\) is outside the head's joint range"),
+    (dict(name="touch", ball_pool=((0.6, 0.1), (0.55, 0.0)), camera_pool=((0.5, -0.3, -0.2),)),
+     "camera_pool needs one gaze per ball_pool position: 2 positions, 1 gazes"),
+    (dict(name="touch", ball_pool=0.6, camera_pool=()), r"ball_pool must be a sequence of positions, got 0.6"),
 ]
 
 
@@ -111,3 +118,21 @@ def test_step_without_action_names_the_missing_key():
     with pytest.raises(KeyError, match=r"env.step needs the key 'action' in its TensorDict; it has: blocked, done, .*privileged/palm_pos, "
                        r"q_camera, q_robot"):
         env.step(td)
+
+
+POOL = ((0.55, 0.05), (0.65, 0.15), (0.6, 0.0))
+
+
+@pytest.mark.parametrize("vectorized", [False, True])
+def test_a_ball_pool_draws_each_episode_s_ball_and_holds_the_head_at_its_gaze(vectorized):
+    gazes = tuple(tuple(float(v) for v in scene.fixation_angles(np.array([x, y, scene.TABLE_HEIGHT + scene.BALL_RADIUS])))
+                  for x, y in POOL)
+    env = make_env("touch", num_envs=4, seed=3, episode_length=2, ball_pool=POOL, camera_pool=gazes,
+                   vectorized=vectorized)
+    roll = env.rollout(12, break_when_any_done=False)  # 6 episodes per robot
+    balls = roll["privileged", "object_pos"][..., :2].reshape(-1, 2)
+    heads = roll["q_camera"].reshape(-1, 3)
+    index = (balls[:, None] - torch.tensor(POOL, dtype=torch.float32)).norm(dim=-1).argmin(1)
+    assert torch.allclose(balls, torch.tensor(POOL, dtype=torch.float32)[index], atol=1e-4)  # pool balls only
+    assert torch.allclose(heads, torch.tensor(gazes, dtype=torch.float32)[index])  # each with its own gaze
+    assert len(set(index.tolist())) == len(POOL)  # every ball drawn within 24 episodes

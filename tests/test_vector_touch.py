@@ -145,9 +145,14 @@ def test_scripted_strict_touch_and_edge_swipe_are_equal_in_both_paths(mode, touc
         assert len(touches) == 5 and not any(t for _, t in touches[:-1])  # the swipe went on after the edge touch
 
 
-def test_single_robot_and_p2_episodes_are_equal():
-    ref, vec = _pair(1, seed=4, protocol="P2", episode_length=12)
-    assert ref.batch_size == vec.batch_size == torch.Size([])
+POOL = dict(ball_pool=((0.55, 0.05), (0.65, 0.15), (0.6, 0.0)),
+            camera_pool=((0.61, -0.36, -0.25), (0.55, -0.22, -0.11), (0.58, -0.4, -0.29)))
+
+
+@pytest.mark.parametrize("num_envs, options", [(1, {}), (3, POOL)], ids=["one_robot", "ball_pool"])
+def test_single_robot_and_p2_episodes_are_equal(num_envs, options):
+    ref, vec = _pair(num_envs, seed=4, protocol="P2", episode_length=12, **options)
+    assert ref.batch_size == vec.batch_size == (torch.Size([]) if num_envs == 1 else torch.Size([num_envs]))
     td_ref, td_vec = ref.reset(), vec.reset()
     generator = torch.Generator().manual_seed(1)
     low, high = ref.action_spec.space.low, ref.action_spec.space.high

@@ -16,12 +16,19 @@ from typing import Any
 
 import torch
 from torchrl.envs import ExplorationType, set_exploration_type
+from tqdm import tqdm
 
 from stagewise_trl.evaluation import fixation_summary
 from stagewise_trl.stages.fixation import ObjectFixationConfig, load_fixation_policy, make_policy_env
 from stagewise_trl.tasks.scene import CAMERAS
 
-__all__ = ["compute_q_fix"]
+__all__ = ["compute_q_fix", "compute_q_fix_pool"]
+
+
+def _fixation_env_config(payload: dict, steps: int) -> ObjectFixationConfig:
+    env_cfg = payload["env"]
+    return ObjectFixationConfig(image_size=env_cfg["image_size"], action_bound=env_cfg["action_bound"],
+                                episode_length=steps, policy_image_size=payload["networks"]["policy_image_size"])
 
 
 @torch.no_grad()
@@ -31,9 +38,27 @@ def compute_q_fix(policy_path: str | Path, *, ball_xy: tuple[float, float] = (0.
     if starts < 1 or steps < 1:
         raise ValueError(f"starts and steps must be >= 1, got {starts}, {steps}")
     actor, payload = load_fixation_policy(policy_path, "object")
-    env_cfg = payload["env"]
-    cfg = ObjectFixationConfig(image_size=env_cfg["image_size"], action_bound=env_cfg["action_bound"],
-                               episode_length=steps, policy_image_size=payload["networks"]["policy_image_size"])
+    return _fixate(actor, _fixation_env_config(payload, steps), ball_xy, starts, steps, seed)
+
+
+@torch.no_grad()
+def compute_q_fix_pool(policy_path: str | Path, positions, *, starts: int = 10, steps: int = 30,
+                       seed: int = 0, progress: bool = False) -> dict[str, Any]:
+    """``compute_q_fix`` at each ball position (N, 2) (``ball=random`` of stage 3): q_fix (N, 3) and its errors."""
+    if starts < 1 or steps < 1:
+        raise ValueError(f"starts and steps must be >= 1, got {starts}, {steps}")
+    actor, payload = load_fixation_policy(policy_path, "object")
+    cfg = _fixation_env_config(payload, steps)
+    positions = [tuple(float(v) for v in xy) for xy in positions]
+    fixes = [_fixate(actor, cfg, xy, starts, steps, seed + i)
+             for i, xy in enumerate(tqdm(positions, desc="q_fix", unit="ball", disable=not progress))]
+    errors = torch.tensor([f["error_deg"] for f in fixes])
+    return {"q_fix": [f["q_fix"] for f in fixes], "ball_xy": [list(xy) for xy in positions],
+            "error_deg": errors.tolist(), "median_error_deg": float(errors.median()),
+            "p90_error_deg": float(errors.quantile(0.9)), "starts": starts, "steps": steps}
+
+
+def _fixate(actor, cfg: ObjectFixationConfig, ball_xy, starts: int, steps: int, seed: int) -> dict[str, Any]:
     env = make_policy_env(cfg, seed=seed, num_envs=starts, task="ball_fixation", keep_privileged=True,
                           ball_xy=tuple(float(v) for v in ball_xy))
     with set_exploration_type(ExplorationType.DETERMINISTIC):

@@ -10,6 +10,11 @@ is a transform on the touch env (``stagewise_trl.transforms``):
 * ``r_cart`` (baseline): CartesianShaping on the privileged palm and ball positions;
 * ``r_sparsePen`` (baseline): SparsePenalty.
 
+``ball=random`` (ours, beyond the paper): a new ball each episode, drawn from a pool of
+``ball_pool_size`` positions in ``BALL_REGION``, the head held at the ball's q_fix (stage 1's gaze at
+it for r_cam, read from ``q_camera`` by the reward; the analytic gaze for the other rewards); the
+policy, which sees q_camera, serves every ball; the tests run on ``test_ball_positions`` held-out ones.
+
 Training adds the paper's ContactBacktrack; ``privileged`` is removed from the training env after
 the reward, so the learner never sees it (r_cart's reward reads it first, as the paper's baseline
 does). Test: the best and the last policy, noise-free, P1 300 episodes at the exact pose and 300
@@ -54,10 +59,15 @@ from stagewise_trl.transforms import (
     SparsePenalty,
 )
 
-__all__ = ["REWARDS", "ALGORITHMS", "TouchConfig", "make_reward", "run_touch", "needs_stages"]
+__all__ = ["REWARDS", "ALGORITHMS", "BALLS", "BALL_REGION", "TouchConfig", "ball_positions", "make_reward", "run_touch",
+           "needs_stages"]
 
 REWARDS = ("r_cam", "r_cam_oracle", "r_cart", "r_sparsePen")
 ALGORITHMS = ("ddpg", "td3")
+BALLS = ("fixed", "random")
+# ball=random (ours, beyond the paper): x and y ranges (m) of the ball positions, a 20 cm square around
+# the default ball (0.6, 0.1) inside the palm's reach (tasks.common.check_ball_xy).
+BALL_REGION = ((0.5, 0.7), (0.0, 0.2))
 P1_TEST_PERTURBATION_DEG = 3.0  # README: P1 is deterministic, so its test also starts from U(±3°)
 
 
@@ -78,7 +88,12 @@ class TouchConfig:
     train_episodes: int = param(600, "training episodes (our choice for a laptop; paper P1 4000, P2 40 000)")
     num_envs: int = param(4, "robots stepped per env call (our choice; the paper has one robot)")
     episode_length: int = param(100, "steps per episode N_eps (paper)")
-    ball_xy: tuple[float, ...] = param((0.6, 0.1), "ball position on the table, m (our choice)")
+    ball_xy: tuple[float, ...] = param((0.6, 0.1), "ball position on the table, m (our choice; ball=fixed)")
+    ball: str = param("fixed", "fixed: the ball at ball_xy (paper) | random: a new ball each episode from a pool of "
+                               "positions in BALL_REGION, the head at stage 1's q_fix of it; tested on held-out "
+                               "positions (ours)")
+    ball_pool_size: int = param(64, "ball=random: training positions, each with its own q_fix (our choice)")
+    test_ball_positions: int = param(16, "ball=random: held-out test positions (our choice)")
     backtrack: bool = param(True, "the paper's training-time contact trick (ContactBacktrack)")
     backtrack_buffer: int = param(5, "its circular buffer of contact-free poses (our choice; paper: 'short')")
     batch_size: int = param(32, "minibatch N_b (paper)")
@@ -106,9 +121,10 @@ class TouchConfig:
         choice("reward", self.reward, REWARDS)
         choice("protocol", self.protocol, PROTOCOLS)
         choice("algorithm", self.algorithm, ALGORITHMS)
+        choice("ball", self.ball, BALLS)
         choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
         for name in ("train_episodes", "num_envs", "episode_length", "backtrack_buffer", "eval_every_episodes",
-                     "eval_episodes", "window", "threads"):
+                     "eval_episodes", "window", "threads", "ball_pool_size", "test_ball_positions"):
             v = getattr(self, name)
             require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f"{name} must be an int >= 1, got {v!r}")
         require(self.test_episodes >= 0 and self.init_random_episodes >= 0 and self.video_episodes >= 0,
@@ -156,13 +172,30 @@ def _analytic_q_fix(ball_xy) -> torch.Tensor:
     return torch.as_tensor(scene.fixation_angles(ball), dtype=torch.float32)
 
 
-def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEyeMLP | None = None) -> list:
-    """The reward transforms of ``reward`` (see the module docstring)."""
+def ball_positions(cfg: TouchConfig) -> dict[str, np.ndarray] | None:
+    """ball=random: the training pool and the held-out test positions (x, y), drawn from the seed; else None."""
+    if cfg.ball != "random":
+        return None
+    rng = np.random.default_rng([cfg.seed, 3])  # a stream of its own: the same positions for every reward
+    n = cfg.ball_pool_size + cfg.test_ball_positions
+    (x0, x1), (y0, y1) = BALL_REGION
+    xy = np.stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n)], axis=1)
+    return {"train": xy[:cfg.ball_pool_size], "test": xy[cfg.ball_pool_size:]}
+
+
+def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEyeMLP | None = None,
+                q_fix_key: str | None = None) -> list:
+    """The reward transforms of ``reward`` (see the module docstring).
+
+    r_cam reads q_fix from ``q_fix_key`` when given (ball=random: the head is held at each episode's
+    q_fix, so ``"q_camera"``), else holds the tensor ``q_fix``.
+    """
     choice("reward", reward, REWARDS)
     if reward == "r_cam":
-        if q_fix is None or f_eta is None:
+        if (q_fix is None and q_fix_key is None) or f_eta is None:
             raise ValueError("r_cam needs q_fix (stage 1 on the ball) and f_eta (stage 2): run stages 0-2 first")
-        return [HandEyeLookup(f_eta), CameraSpaceShaping(q_fix)]
+        shaping = CameraSpaceShaping(q_fix_key=q_fix_key) if q_fix_key is not None else CameraSpaceShaping(q_fix)
+        return [HandEyeLookup(f_eta), shaping]
     if reward == "r_cam_oracle":
         return [CameraSpaceShaping(q_fix_key=("privileged", "object_fixation_q_camera"),
                                    q_virt_key=("privileged", "hand_fixation_q_camera"))]
@@ -171,14 +204,45 @@ def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEy
     return [SparsePenalty()]
 
 
-def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | None = None, f_eta: HandEyeMLP | None = None,
+def _ball_options(cfg: TouchConfig, q_fix) -> tuple[dict, dict, dict]:
+    """Env options of training and of the tests, and the record of the balls and gazes (results, resume check).
+
+    ball=fixed: the head at q_fix (r_cam) or at the analytic ball fixation. ball=random: ``q_fix`` is
+    {"train": (N, 3), "test": (M, 3)}, stage 1's gaze at each position (r_cam), else the analytic gazes.
+    """
+    positions = ball_positions(cfg)
+    if positions is None:
+        gaze = q_fix if cfg.reward == "r_cam" else _analytic_q_fix(cfg.ball_xy)
+        opts = dict(ball_xy=tuple(cfg.ball_xy), camera_pose=tuple(float(v) for v in gaze))
+        return opts, opts, {"q_fix": [float(v) for v in gaze]}
+    if cfg.reward == "r_cam":
+        if not isinstance(q_fix, dict) or any(len(q_fix.get(k, ())) != len(positions[k]) for k in positions):
+            raise ValueError("ball=random with r_cam needs q_fix = {'train': (N, 3), 'test': (M, 3)}: stage 1's "
+                             f"gaze at each of ball_positions(cfg)'s {len(positions['train'])} + "
+                             f"{len(positions['test'])} positions")
+        gazes = {k: np.asarray(torch.as_tensor(q_fix[k]), dtype=np.float64) for k in positions}
+    else:
+        gazes = {k: np.stack([_analytic_q_fix(xy).numpy() for xy in v]) for k, v in positions.items()}
+    pools = {k: dict(ball_pool=tuple(map(tuple, positions[k].tolist())),
+                     camera_pool=tuple(map(tuple, gazes[k].astype(float).tolist()))) for k in positions}
+    record = {"q_fix": {k: gazes[k].tolist() for k in positions},
+              "ball_positions": {k: positions[k].tolist() for k in positions}}
+    return pools["train"], pools["test"], record
+
+
+def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_eta: HandEyeMLP | None = None,
               random_rate: dict | None = None) -> dict[str, Any]:
-    """Train (resuming from ``out_dir/train``), test best and last policies, write ``results.json``."""
+    """Train (resuming from ``out_dir/train``), test best and last policies, write ``results.json``.
+
+    ``q_fix``: stage 1's gaze at the ball, (3,) for ball=fixed, or a dict of (N, 3) per pool for
+    ball=random (``ball_positions``); only r_cam reads it.
+    """
     torch.set_num_threads(cfg.threads)
-    camera_pose = q_fix if cfg.reward == "r_cam" else _analytic_q_fix(cfg.ball_xy)
-    env_opts = dict(protocol=cfg.protocol, ball_xy=tuple(cfg.ball_xy), episode_length=cfg.episode_length,
-                    camera_pose=tuple(float(v) for v in camera_pose))
-    reward = make_reward(cfg.reward, q_fix=q_fix, f_eta=f_eta)  # fails before any training
+    base = dict(protocol=cfg.protocol, episode_length=cfg.episode_length)
+    train_balls, test_balls, ball_record = _ball_options(cfg, q_fix)
+    env_opts, test_opts = dict(base, **train_balls), dict(base, **test_balls)
+    reward = make_reward(cfg.reward, q_fix=q_fix if cfg.ball == "fixed" else None, f_eta=f_eta,
+                         q_fix_key="q_camera" if cfg.ball == "random" else None)  # fails before any training
 
     def train_env():
         env = make_env("touch", num_envs=cfg.num_envs, seed=cfg.seed, **env_opts)
@@ -186,8 +250,8 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | None = None, f_eta: Han
         extra = [ContactBacktrack(cfg.backtrack_buffer)] if cfg.backtrack else []
         return TransformedEnv(env, Compose(*[t.clone() for t in reward], blind, *extra))
 
-    def eval_env(perturbation: float = 0.0, num_envs: int = 10, seed: int = cfg.seed + 999):
-        opts = dict(env_opts)
+    def eval_env(perturbation: float = 0.0, num_envs: int = 10, seed: int = cfg.seed + 999, held_out: bool = False):
+        opts = dict(test_opts if held_out else env_opts)
         if cfg.protocol == "P1":
             opts["p1_perturbation_deg"] = perturbation
         return lambda: TransformedEnv(make_env("touch", num_envs=num_envs, seed=seed, **opts),
@@ -202,7 +266,7 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | None = None, f_eta: Han
     periodic = P1_TEST_PERTURBATION_DEG if cfg.protocol == "P1" else 0.0
     run_config = {"stage": "touch", **{k: v for k, v in to_dict(cfg).items()
                                        if k not in ("out_dir", "threads", "progress", "wandb_mode", "wandb_group")},
-                  "q_fix": [float(v) for v in camera_pose]}
+                  **ball_record}
     trainer = OffPolicyTrainer(
         cfg.trainer_config(), train_env, actor, update,
         exploration=make_exploration(spec, touch_sigma(sigma_trans=cfg.sigma_trans, sigma_rot=cfg.sigma_rot),
@@ -219,7 +283,8 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | None = None, f_eta: Han
     tests: dict[str, dict] = {}
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         def test_all(policy) -> dict[str, dict]:
-            return {name: touch_test(policy, eval_env(pert, num_envs=50, seed=cfg.seed + 20_000 + i), episodes=n,
+            return {name: touch_test(policy, eval_env(pert, num_envs=50, seed=cfg.seed + 20_000 + i, held_out=True),
+                                     episodes=n,
                                      seed=cfg.seed + 20_000 + i, max_steps=cfg.episode_length)
                     for i, (name, (n, pert)) in enumerate(cfg.test_plan().items())}
 
@@ -229,11 +294,10 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | None = None, f_eta: Han
             load_policy(summary["best_policy"], best_actor)
             tests["best"] = test_all(best_actor)
     random_rate = random_rate or random_touch_rate(cfg.protocol, episodes=200, num_envs=20, seed=cfg.seed + 7,
-                                                   ball_xy=tuple(cfg.ball_xy),
-                                                   camera_pose=tuple(float(v) for v in camera_pose))
+                                                   **test_balls)
     results = {"reward": cfg.reward, "protocol": cfg.protocol, "algorithm": cfg.algorithm, "seed": cfg.seed,
                "train_episodes": summary["episodes"], "frames": summary["frames"], "updates": summary["updates"],
-               "wall_s": wall, "q_fix": [float(v) for v in camera_pose], "test": tests,
+               "wall_s": wall, "ball": cfg.ball, **ball_record, "test": tests,
                "random_policy_touch_rate": random_rate["touch_rate"],
                "eval_history": summary["eval_history"], "train_curve": counter.curve(),
                "resumed_from": summary["resumed_from"], "config": to_dict(cfg)}
@@ -246,7 +310,7 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | None = None, f_eta: Han
         from stagewise_trl.video import record_touch_video
 
         video_actor = best_actor if "best" in tests else actor
-        opts = dict(env_opts, p1_perturbation_deg=P1_TEST_PERTURBATION_DEG) if cfg.protocol == "P1" else env_opts
+        opts = dict(test_opts, p1_perturbation_deg=P1_TEST_PERTURBATION_DEG) if cfg.protocol == "P1" else test_opts
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             results["video"] = str(record_touch_video(video_actor, out / "test_video.mp4", episodes=cfg.video_episodes,
                                                       seed=cfg.seed + 30_000, **opts))

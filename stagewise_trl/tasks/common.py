@@ -128,6 +128,22 @@ def check_ball_xy(value) -> tuple[float, float]:
     return xy
 
 
+def check_pool(name: str, value, check) -> tuple[tuple[float, ...], ...]:
+    """A sequence of values each passing ``check(item_name, value)``, as a tuple of tuples."""
+    try:
+        items = list(value)
+    except TypeError:
+        raise ValueError(f"{name} must be a sequence of positions, got {value!r}") from None
+    out = []
+    for i, item in enumerate(items):
+        try:
+            out.append(check(f"{name}[{i}]", item))
+        except ValueError as err:
+            where = f"{name}[{i}]"
+            raise ValueError(str(err) if str(err).startswith(where) else f"{where}: {err}") from None
+    return tuple(out)
+
+
 # A pose read back from a float32 observation at a joint limit can exceed the float64 limit by ~1e-7.
 HEAD_POSE_TOLERANCE = 1e-6  # rad
 

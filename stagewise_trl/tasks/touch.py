@@ -29,6 +29,7 @@ from stagewise_trl.tasks.common import (
     check_bool,
     check_choice,
     check_head_pose,
+    check_pool,
     check_real,
     flag,
     image,
@@ -62,6 +63,10 @@ class TouchOptions(TaskOptions):
     p1_perturbation_deg: float = 0.0  # our choice: U(±x°) on the P1 initial joints, for P1 test episodes
     render: bool = False  # our choice: also emit pixels_left/right (touch learning needs no images)
     touch_event: str = "palm"  # paper: "palm" (pad contact); our choice: "strict" (pad contact, normal ≤ 45°)
+    # Our choice (beyond the paper): a new ball each episode, drawn uniformly from these (x, y) positions,
+    # the head held at the matching gaze of camera_pool (stage 1's q_fix of that ball); () = ball_xy, camera_pose.
+    ball_pool: tuple[tuple[float, float], ...] = ()
+    camera_pool: tuple[tuple[float, float, float], ...] = ()
 
     def __post_init__(self):
         super().__post_init__()
@@ -73,6 +78,11 @@ class TouchOptions(TaskOptions):
         self._set("p1_perturbation_deg", check_real("p1_perturbation_deg", self.p1_perturbation_deg, "degrees",
                                                     inclusive=True))
         self._set("render", check_bool("render", self.render))
+        self._set("ball_pool", check_pool("ball_pool", self.ball_pool, lambda _, xy: check_ball_xy(xy)))
+        self._set("camera_pool", check_pool("camera_pool", self.camera_pool, check_head_pose))
+        if len(self.camera_pool) != len(self.ball_pool):
+            raise ValueError(f"camera_pool needs one gaze per ball_pool position: {len(self.ball_pool)} positions, "
+                             f"{len(self.camera_pool)} gazes")
 
 
 class TouchTask(SceneTask):
@@ -96,6 +106,8 @@ class TouchTask(SceneTask):
         self.action_bound = np.deg2rad(options.action_bound_deg)
         self.p1_perturbation = np.deg2rad(options.p1_perturbation_deg)
         self.render = options.render
+        self.ball_pool = np.asarray(options.ball_pool, dtype=np.float64).reshape(-1, 2)
+        self.camera_pool = np.asarray(options.camera_pool, dtype=np.float64).reshape(-1, 3)
         self.touch_event = options.touch_event
         self.scene_options = scene.SceneOptions(with_table=True, with_ball=True, image_size=self.image_size)
         self._touch = False
@@ -113,10 +125,17 @@ class TouchTask(SceneTask):
         half = scene.P2_AMPLITUDE_DEG / 2
         return np.deg2rad(scene.HOME_DEG + self.random.uniform(-half, half))
 
+    def draw_ball(self) -> None:
+        """With a ball pool: this episode's ball and gaze, drawn first (the vectorised env draws the same)."""
+        if len(self.ball_pool):
+            i = self.random.randint(len(self.ball_pool))
+            self.ball_xy, self.camera_pose = self.ball_pool[i].copy(), self.camera_pool[i].copy()
+
     def initialize_episode(self, physics):
         idx = physics.index
         data = physics.data.ptr
         model = physics.model.ptr
+        self.draw_ball()
         for _ in range(MAX_INITIAL_TRIES):
             q = self.sample_initial_arm()
             self._reset_state(physics, q)

@@ -180,6 +180,8 @@ class VectorTouchEnv(BatchEnvBase):
         b.reset(ids, stage=_STAGE_NONE)  # mj_resetData; the state rows are then written below
         # As TouchTask._reset_state, for all robots at once (the draws stay per robot, from its own stream).
         tasks = [self._tasks[i] for i in ids.tolist()]
+        for task in tasks:  # TouchTask.initialize_episode draws its ball before its arm
+            task.draw_ball()
         heads = np.stack([np.clip(t.camera_pose, scene.HEAD_LOW, scene.HEAD_HIGH) for t in tasks])  # SceneTask.set_head
         balls = np.stack([[t.ball_xy[0], t.ball_xy[1], scene.TABLE_HEIGHT + scene.BALL_RADIUS] for t in tasks])
         rows = ids[:, None]
