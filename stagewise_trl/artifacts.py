@@ -137,6 +137,9 @@ def load_artifact(path: str | os.PathLike, *, kind: str, expected_config: dict[s
         raise ArtifactError(f"{path} is not a stagewise_trl artifact (expected a {kind!r} artifact)")
     if blob["kind"] != kind:
         raise ArtifactError(f"{path} holds a {blob['kind']!r} artifact, expected {kind!r}")
+    if required and not isinstance(blob["payload"], dict):  # `k in payload` would be a bare TypeError
+        raise ArtifactError(f"{kind} artifact {path} holds a {type(blob['payload']).__name__}, not a dict "
+                            f"with {list(required)}")
     missing = [k for k in required if k not in blob["payload"]]
     if missing:
         raise ArtifactError(f"{kind} artifact {path} lacks {missing}")

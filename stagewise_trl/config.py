@@ -92,7 +92,7 @@ def parse_config(cls: type[T], argv: list[str] | None = None, description: str |
     values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(ns).items()}
     try:
         return cls(**values)
-    except ConfigError as err:
+    except ValueError as err:  # ConfigError, and the library checks a __post_init__ runs (e.g. make_env's)
         parser.error(str(err))
 
 

@@ -374,89 +374,21 @@ CONSTRUCTORS: dict[str, tuple[Callable[..., Any], dict[str, tuple[st.SearchStrat
     "DownsampleImages": (DownsampleImages, {"in_keys": (bad_key_lists, False), "factor": (bad_values, True)}),
 }
 
-# (class, argument) -> the defect the generated values found (xfail strict until fixed), with the minimal
-# examples FUZZ_SHRINK=1 gave and the line that raised. The fixes are outside the rendering code.
-_UNRAVEL = "tensordict's RuntimeError 'key should be a Sequence<NestedKey>' (unravel_key, from Transform.__init__)"
-_KEYS_FIX = ("fix: check keys first, with one helper in transforms/_offline.py: check_key(name, key) (a non-empty "
-             "str or a non-empty tuple of str) and check_keys(name, keys) (a list or tuple, not a str, of such keys), "
-             "raising ValueError(f'{name} must be ..., got {keys!r}')")
-_REAL_FIX = ("fix: check the type first: isinstance(v, numbers.Real) and not a bool, math.isfinite(v), then the "
-             "range, raising ValueError naming the argument")
-_INT_FIX = "fix: require an int (numbers.Integral, not a bool) >= 0, raising ValueError naming the argument"
-_BOOL_FIX = "fix: require a bool (common.check_bool does it for the envs), raising ValueError naming the argument"
+# (class, argument) -> a defect the generated values found and not fixed yet (an xfail strict case until
+# fixed), with the minimal examples FUZZ_SHRINK=1 gave and the line that raised. None open now.
+DEFECTS: dict[tuple[str, str], str] = {}
 
-
-def _keys(where: str, *examples: str) -> str:
-    return "; ".join(examples) + f" ({where}); {_KEYS_FIX}"
-
-
-DEFECTS: dict[tuple[str, str], str] = {
-    ("FixationReward", "image_size"): "None raises TypeError \"'NoneType' object is not iterable\", '' ValueError "
-        "'not enough values to unpack', tensor(nan) TypeError 'iteration over a 0-d tensor' (fixation.py _hw); fix: "
-        "_hw takes an int (not a bool) >= 1 or a pair of ints >= 1, else ValueError naming image_size",
-    ("FixationReward", "position_keys"): _keys("fixation.py FixationReward.__init__", "0 raises TypeError \"'int' "
-        "object is not iterable\"", "('', 0) AttributeError \"'int' object has no attribute 'replace'\""),
-    ("FixationReward", "confidence_keys"): _keys("fixation.py FixationReward.__init__", "0 raises TypeError \"object "
-        "of type 'int' has no len()\"", f"('', 0) {_UNRAVEL}"),
-    **{(cls, arg): _keys("Transform.__init__", f"None raises {_UNRAVEL}")
-       for cls, args in (("FixationReward", ("out_key",)),
-                         ("CameraSpaceShaping", ("q_fix_key", "q_virt_key", "touch_key", "out_key")),
-                         ("CartesianShaping", ("palm_key", "target_key", "touch_key", "out_key")),
-                         ("SparsePenalty", ("touch_key", "out_key")), ("HandEyeLookup", ("in_key", "out_key")),
-                         ("ContactBacktrack", ("q_key", "blocked_key", "action_key", "flag_key")))
-       for arg in args},
-    ("AnomalyDetector", "autoencoder"): "None raises AttributeError \"'NoneType' object has no attribute "
-        "'object_free_peak_mass'\" (detection.py AnomalyDetector.__init__); fix: raise TypeError('autoencoder must be "
-        "a ConvAutoencoder or the path of its artifact, got ...') unless isinstance(autoencoder, ConvAutoencoder)",
-    ("AnomalyDetector", "in_keys"): _keys("detection.py AnomalyDetector.__init__", "None raises TypeError "
-        "\"'NoneType' object is not iterable\"", f"('', 0) {_UNRAVEL}"),
-    ("DownsampleImages", "in_keys"): _keys("images.py DownsampleImages.__init__", "None raises TypeError "
-        "\"'NoneType' object is not iterable\"", f"('', 0) {_UNRAVEL}"),
-    **{(cls, arg): _keys("detection.py _PeakDetector.__init__ / DifferenceDetector.__init__", "None raises "
-                         "TypeError \"object of type 'NoneType' has no len()\"", f"('', 0) {_UNRAVEL}")
-       for cls, args in (("AnomalyDetector", ("position_keys", "confidence_keys")),
-                         ("DifferenceDetector", ("before_keys", "after_keys", "position_keys", "confidence_keys")))
-       for arg in args},
-    **{(cls, arg): f"nan is accepted (the check 'bandwidth <= 0 or ... reference_mass <= 0' is False for NaN, so the "
-                   f"detector returns NaN positions); 1j raises TypeError \"'<=' not supported between instances of "
-                   f"'complex' and 'int'\", tensor([1., 2.]) RuntimeError 'Boolean value of Tensor with more than "
-                   f"one value is ambiguous' (detection.py _PeakDetector.__init__); {_REAL_FIX} (> 0)"
-       for cls in ("AnomalyDetector", "DifferenceDetector") for arg in ("bandwidth", "reference_mass")},
-    **{(cls, arg): f"nan raises ValueError 'cannot convert float NaN to integer' and inf OverflowError 'cannot "
-                   f"convert float infinity to integer' (int() after the range check), 1j TypeError \"'<' not "
-                   f"supported ...\", tensor([1., 2.]) RuntimeError 'Boolean value of Tensor ... ambiguous' "
-                   f"(detection.py _PeakDetector.__init__); {_INT_FIX}"
-       for cls in ("AnomalyDetector", "DifferenceDetector") for arg in ("iterations", "opening_radius")},
-    ("AnomalyDetector", "channels_last"): "np.zeros((2, 2)) raises ValueError 'The truth value of an array with more "
-        f"than one element is ambiguous' (bool(channels_last) in detection.py _PeakDetector.__init__); {_BOOL_FIX}",
-    ("ContactBacktrack", "enabled"): "np.zeros((2, 2)) raises ValueError 'The truth value of an array with more "
-        f"than one element is ambiguous' (bool(enabled) in backtrack.py ContactBacktrack.__init__); {_BOOL_FIX}",
-    ("CameraSpaceShaping", "q_fix"): "object() raises TypeError 'must be real number, not object' from "
-        "torch.as_tensor (touch_rewards.py CameraSpaceShaping.__init__); fix: catch (TypeError, ValueError, "
-        "RuntimeError) around torch.as_tensor and raise ValueError('q_fix must be 3 finite numbers ...')",
-    **{(cls, arg): f"None raises TypeError \"float() argument must be a string or a real number, not 'NoneType'\", "
-                   f"'' ValueError \"could not convert string to float: ''\" ({where}); {_REAL_FIX} (< 0)"
-       for cls, arg, where in (("CameraSpaceShaping", "c_cam", "float(value) in touch_rewards.py _check_slope"),
-                               ("CartesianShaping", "c_cart", "float(value) in touch_rewards.py _check_slope"))},
-    **{("FixationReward", arg): f"1j raises TypeError \"'<=' not supported between instances of 'float' and "
-                                f"'complex'\", np.array([0.5, nan]) ValueError 'The truth value of an array with more "
-                                f"than one element is ambiguous', tensor([1., 2.]) RuntimeError 'Boolean value of "
-                                f"Tensor ... ambiguous' (the range check in fixation.py FixationReward.__init__); "
-                                f"{_REAL_FIX}" for arg in ("min_confidence", "fallback")},
-    ("FixationReward", "target"): "np.zeros((2, 2)) raises ValueError 'The truth value of an array with more than "
-        "one element is ambiguous' (`target not in ('object', 'hand')` in fixation.py FixationReward.__init__); fix: "
-        "`if not (isinstance(target, str) and target in ('object', 'hand')): raise ValueError(...)`",
-    ("SparsePenalty", "penalty"): "None raises TypeError \"float() argument must be a string or a real number, not "
-        "'NoneType'\", '' ValueError \"could not convert string to float: ''\" (float(penalty) in touch_rewards.py "
-        f"SparsePenalty.__init__); {_REAL_FIX} (<= 0)",
-}
-
-
-# The minimal failing value of each defect, run first (Phase.explicit), so an xfail case fails whatever
-# the number of generated examples, and passes (XPASS: remove the mark) once the defect is fixed.
+# Found by these tests and fixed since (kept as regressions), each case's minimal failing value, run first
+# (Phase.explicit) whatever the number of generated examples: a None, 0 or [] key or key list raised
+# tensordict's 'key should be a Sequence<NestedKey>' or "'int' object is not iterable" (now
+# transforms/_checks.py check_key / check_keys); a NaN bandwidth or reference_mass was accepted (NaN
+# positions) and a NaN iterations or opening_radius raised 'cannot convert float NaN to integer' (check_real /
+# check_int); an array as channels_last / enabled / target 'The truth value of an array ... is ambiguous'
+# (check_bool); object() as q_fix torch's 'must be real number'; 1j as min_confidence / fallback a '<='
+# TypeError; None as image_size "'NoneType' object is not iterable", as autoencoder an AttributeError.
 _ARRAY = np.zeros((2, 2))
 DEFECT_EXAMPLES: dict[tuple[str, str], Any] = {
-    **{case: None for case in DEFECTS},
+    **{(cls, arg): None for cls, (_, args) in CONSTRUCTORS.items() for arg in args},
     ("FixationReward", "position_keys"): 0, ("FixationReward", "confidence_keys"): 0,
     ("CameraSpaceShaping", "q_fix_key"): [], ("CartesianShaping", "target_key"): [],
     **{(cls, arg): float("nan") for cls in ("AnomalyDetector", "DifferenceDetector")
@@ -534,32 +466,14 @@ INPUTS = [
                 ["palm_pos", "object_pos", "palm_touch"], tensors()),
     _input_case("HandEyeLookup", lambda: HandEyeLookup(HandEyeMLP()), ["q_robot"], tensors()),
 ]
-_SHAPE_FIX = ("fix: check the inputs' shapes where the transform reads them (_write / reward) against what it "
-              "needs and raise ValueError naming the key, its shape and the expected one (the env path is checked "
-              "already, by transform_observation_spec; a replay batch is not)")
-INPUT_DEFECTS = {
-    "DifferenceDetector": "images of shape (2, 0) raise IndexError 'Dimension out of range' (movedim in "
-        "models/autoencoder.py to_float_image); before/after images of different shapes RuntimeError 'The size of "
-        f"tensor a ... must match the size of tensor b' (detection.py DifferenceDetector.error_maps); {_SHAPE_FIX}: "
-        "(*batch, H, W, 3) with H, W >= 1, before and after alike, in _PeakDetector._write",
-    "AnomalyDetector": "images of shape (2, 0) raise IndexError 'Dimension out of range' and cameras of different "
-        "shapes RuntimeError 'stack expects each tensor to be equal size' (torch.stack in detection.py "
-        f"AnomalyDetector.error_maps); {_SHAPE_FIX}: (*batch, H, W, 3), both cameras alike",
-    "FixationReward": "a position of shape (2, 0) raises RuntimeError 'The size of tensor a (0) must match the size "
-        "of tensor b (2)' (fixation.py fixation_reward), a confidence of shape (2, 0) the same from torch.where "
-        f"(fixation.py FixationReward.reward); {_SHAPE_FIX}: positions (*batch, 2), confidences (*batch, 1)",
-    "DownsampleImages": "an image of shape (2, 0) raises ValueError 'not enough values to unpack' (images.py:40) and "
-        "(2, 0, 0) RuntimeError 'cannot reshape tensor of 0 elements' (images.py _apply_transform); "
-        f"{_SHAPE_FIX}: (..., H, W, C) with H, W, C >= 1",
-    "CameraSpaceShaping": "q_virt of shape (2,) raises RuntimeError 'The size of tensor a (3) must match the size of "
-        "tensor b (2)' (touch_rewards.py _DistanceShaping.distance), palm_touch of shape (2, 0) the same (reward); "
-        f"{_SHAPE_FIX}: the point (*batch, D) with the target's D, palm_touch (*batch, 1)",
-    "CartesianShaping": "palm_pos (2,) with object_pos (2, 0) raises RuntimeError 'The size of tensor a (0) must "
-        f"match the size of tensor b (2)' (touch_rewards.py _DistanceShaping.distance); {_SHAPE_FIX}",
-    "HandEyeLookup": "q_robot of shape (2,) raises torch's RuntimeError 'mat1 and mat2 shapes cannot be multiplied "
-        "(1x2 and 7x10)' from f_eta (HandEyeLookup.lookup via _write); fix: in _write, turn the RuntimeError into "
-        "the ValueError naming in_key and its shape that transform_observation_spec already raises",
-}
+# name -> a defect found in the transform's inputs and not fixed yet (xfail strict until fixed). None open now.
+# Found and fixed since (kept as regressions, INPUT_EXAMPLES below, run first): a replay batch's wrong shapes
+# failed deep inside without naming the key (images of shape (2, 0): IndexError in movedim; before/after or
+# the two cameras of different sizes: a broadcast or torch.stack RuntimeError; positions, confidences,
+# q_virt or palm_touch of the wrong size: 'The size of tensor a must match'; q_robot of shape (2,): 'mat1 and
+# mat2 shapes cannot be multiplied'); each transform now checks them where it reads them
+# (transforms/_offline.py require_shape), naming the key, its shape and the expected one.
+INPUT_DEFECTS: dict[str, str] = {}
 
 
 _U8, _F32 = torch.uint8, torch.float32
@@ -581,7 +495,7 @@ INPUT_EXAMPLES = {
                  if p.id in INPUT_DEFECTS else [], id=p.id) for p in INPUTS])
 def test_transform_inputs(name, make, keys, values):
     transform = make()
-    if name in INPUT_EXAMPLES:  # the defect's minimal example first (see DEFECT_EXAMPLES)
+    if name in INPUT_EXAMPLES:  # the fixed defect's minimal example first (see DEFECT_EXAMPLES)
         td = TensorDict({k: torch.zeros(2, *shape, dtype=dtype) for k, (shape, dtype) in INPUT_EXAMPLES[name].items()},
                         batch_size=[2])
         with empty_workdir():
@@ -744,8 +658,8 @@ for _recipe, _info in RECIPE_INFO.items():
 for _module, _names in LIBRARY_SCHEMAS.items():
     for _schema in (_names,) if isinstance(_names, str) else _names:
         PARSE_CONFIG_SCHEMAS.append(pytest.param(_module, _schema, id=f"{_module.rsplit('.', 1)[-1]}-{_schema}"))
-# (schema, field) with a known defect, left out of the generated draws and tested on its own below
-PARSE_CONFIG_DEFECTS = {("TouchConfig", "ball_xy")}
+# (schema, field) with a known defect, left out of the generated draws and tested on its own. None open now.
+PARSE_CONFIG_DEFECTS: set[tuple[str, str]] = set()
 
 
 def _schema(recipe_modules: dict, where: str, name: str) -> type:
@@ -753,11 +667,9 @@ def _schema(recipe_modules: dict, where: str, name: str) -> type:
     return getattr(module, name)
 
 
-@pytest.mark.xfail(strict=True, reason="DEFECT parse_config(TouchConfig, ['--ball_xy', '5', '5']) raises the "
-                   "ValueError of make_env's check_ball_xy (run by TouchConfig.__post_init__) instead of the "
-                   "SystemExit with the reason that parse_config promises: it turns only ConfigError into "
-                   "parser.error (config.py parse_config); fix: `except (ConfigError, ValueError) as err: "
-                   "parser.error(str(err))`")
+# Found by these tests and fixed since (kept as a regression): parse_config(TouchConfig, ['--ball_xy', '5', '5'])
+# let the ValueError of make_env's check_ball_xy (run by TouchConfig.__post_init__) through instead of the
+# SystemExit with the reason: it turned only ConfigError into parser.error.
 @pytest.mark.parametrize("argv", [["--ball_xy", "5", "5"], ["--ball_xy", "0.2", "0.0"]])
 def test_parse_config_turns_library_checks_into_a_message(argv):
     from stagewise_trl.stages.touch import TouchConfig
@@ -862,11 +774,8 @@ payload_junk = st.one_of(st.none(), st.integers(), st.text(max_size=3), st.lists
                                          max_size=4))
 
 
-@pytest.mark.xfail(strict=True, reason="DEFECT load_artifact(required=...) on an intact artifact whose payload is "
-                   "not a dict (None, an int, a list): 'k not in blob[\"payload\"]' raises a bare TypeError "
-                   "(\"argument of type 'NoneType' is not iterable\", artifacts.py load_artifact); fix: "
-                   "`if required and not isinstance(blob['payload'], dict): raise ArtifactError(f'{kind} artifact "
-                   "{path} holds a {type(payload).__name__}, not a dict with {list(required)}')`")
+# Found by this test and fixed since (kept as a regression): load_artifact(required=...) on an intact artifact
+# whose payload is not a dict (None, an int, a list) raised a bare TypeError from 'k not in payload'.
 @fuzz(25)
 @given(payload=payload_junk)
 @example(payload=None)
@@ -881,12 +790,8 @@ def test_load_artifact_payload_of_the_wrong_shape(payload):
         assert isinstance(payload, dict) and "w" in payload
 
 
-@pytest.mark.xfail(strict=True, reason="DEFECT load_autoencoder on an intact 'autoencoder' artifact with bad "
-                   "values: image_size None raises TypeError \"int() argument must be a string, a bytes-like object "
-                   "or a real number, not 'NoneType'\" and '' ValueError \"invalid literal for int() with base 10: "
-                   "''\", neither naming the file (saved = int(payload['image_size']) outside the try, "
-                   "models/autoencoder.py load_autoencoder); fix: move that line into the try that turns (TypeError, "
-                   "ValueError, RuntimeError) into ArtifactError naming the file")
+# Found by this test and fixed since (kept as a regression): an image_size of None or '' in an intact
+# 'autoencoder' artifact raised int()'s TypeError / ValueError, naming no file (int() ran outside the try).
 @fuzz(25)
 @given(payload=st.fixed_dictionaries({"state_dict": st.one_of(st.none(), st.integers(), st.just({})),
                                       "model_config": st.one_of(st.none(), st.integers(), st.text(max_size=2),

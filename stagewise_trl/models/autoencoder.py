@@ -109,13 +109,20 @@ def load_autoencoder(path: str | Path, image_size: int | None = None) -> ConvAut
     """
     blob = load_artifact(path, kind=ARTIFACT_KIND, required=("state_dict", "model_config", "image_size"))
     payload = blob["payload"]
-    saved = int(payload["image_size"])
+    saved = payload["image_size"]
+    # int(saved) would turn None or '' into a bare TypeError/ValueError that names no file, 16.7 into 16
+    if isinstance(saved, bool) or not isinstance(saved, int):
+        raise ArtifactError(f"autoencoder artifact {path} does not hold a valid ConvAutoencoder "
+                            f"(image_size {saved!r} is not an int)")
     if image_size is not None and int(image_size) != saved:
         raise ArtifactError(f"autoencoder artifact {path} was trained on {saved}x{saved} images, "
                             f"but the env renders {image_size}x{image_size}: retrain it with "
                             f"--image_size {image_size} or use a matching artifact")
     try:
         model = ConvAutoencoder(**payload["model_config"])
+        if model.image_size != saved:
+            raise ValueError(f"its model_config is for {model.image_size}x{model.image_size} images, "
+                             f"its image_size says {saved}")
         state = dict(payload["state_dict"])
         # artifacts written before the calibration buffer existed load as uncalibrated
         state.setdefault("object_free_peak_mass", model.object_free_peak_mass)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Callable, Sequence
 
+import torch
 from tensordict import TensorDictBase
 
 
@@ -27,6 +28,33 @@ def require_keys(tensordict: TensorDictBase, keys: Sequence, what: str) -> None:
     missing = [k for k in keys if k not in present]
     if missing:
         raise KeyError(f"{what}: missing input key(s) {missing}; the tensordict holds {present_keys(tensordict)}")
+
+
+def require_shape(tensordict: TensorDictBase, key, tail: Sequence[int | str], what: str, *,
+                  lead: Sequence[int] | None = None, like=None) -> torch.Tensor:
+    """``tensordict[key]``, checked to be (*batch, *tail), or (*lead, *tail) when ``lead`` is given
+    (the leading dims of ``like``, an input read before, e.g. the other camera's image).
+
+    An int in ``tail`` is that size, a name (``"H"``) any size >= 1. An env's inputs are checked
+    once, against its spec; a replay batch's are not, and a wrong shape would otherwise fail deep
+    inside (a broadcast, a matmul, an ``IndexError``) without naming the key.
+    """
+    value = tensordict.get(key)
+    shape, batch, tail = tuple(value.shape), tuple(tensordict.batch_size), tuple(tail)
+    if lead is None:
+        ok = len(shape) >= len(batch) + len(tail)
+        expected = f"(*batch, {', '.join(map(str, tail))}) with batch {batch}"
+    else:
+        lead = tuple(lead)
+        ok = len(shape) == len(lead) + len(tail) and shape[:len(lead)] == lead
+        expected = f"({', '.join(map(str, lead + tail))})" + (f", as {like!r}" if like is not None else "")
+    trailing = shape[len(shape) - len(tail):]
+    if not ok or any(size != want if isinstance(want, int) else size < 1
+                     for size, want in zip(trailing, tail, strict=True)):
+        names = [n for n in tail if isinstance(n, str)]
+        raise ValueError(f"{what}: {key!r} has shape {shape}; expected {expected}"
+                         + (f" and {', '.join(names)} >= 1" if names else ""))
+    return value
 
 
 def require_spec_keys(spec, keys: Sequence, what: str) -> None:

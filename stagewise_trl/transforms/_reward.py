@@ -10,6 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from stagewise_trl.transforms._checks import check_key
 from stagewise_trl.transforms._offline import require_keys, require_spec_keys, write_root_and_next
 
 __all__ = ["RewardTransform"]
@@ -39,7 +40,8 @@ class RewardTransform(Transform):
     input_hint: str = ""
 
     def __init__(self, in_keys: Sequence[NestedKey], out_key: NestedKey = "reward"):
-        super().__init__(in_keys=list(in_keys), out_keys=[out_key])
+        # subclasses check their input keys by argument name; every one of them has an out_key
+        super().__init__(in_keys=list(in_keys), out_keys=[check_key("out_key", out_key)])
         self.out_key = self.out_keys[0]
 
     # -- what subclasses say ----------------------------------------------------------------------

@@ -15,6 +15,7 @@ from torchrl.data import Categorical, Composite
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from stagewise_trl.transforms._checks import check_bool, check_int, check_key
 from stagewise_trl.transforms._offline import require_keys, require_spec_keys
 
 __all__ = ["DEFAULT_BUFFER_SIZE", "ContactBacktrack"]
@@ -68,14 +69,16 @@ class ContactBacktrack(Transform):
     def __init__(self, buffer_size: int = DEFAULT_BUFFER_SIZE, *, enabled: bool = True,
                  q_key: NestedKey = "q_robot", blocked_key: NestedKey = "blocked",
                  action_key: NestedKey = "action", flag_key: NestedKey = "backtracked"):
-        if isinstance(buffer_size, bool) or not isinstance(buffer_size, int) or buffer_size < 1:
-            raise ValueError(f"buffer_size must be an int >= 1, got {buffer_size!r}")
+        buffer_size = check_int("buffer_size", buffer_size, 1)
+        enabled = check_bool("enabled", enabled)
+        q_key, blocked_key = check_key("q_key", q_key), check_key("blocked_key", blocked_key)
+        action_key, flag_key = check_key("action_key", action_key), check_key("flag_key", flag_key)
         super().__init__(in_keys=[q_key, blocked_key], out_keys=[flag_key])
         self.q_key, self.blocked_key = self.in_keys
         self.flag_key = self.out_keys[0]
         self.action_key = unravel_key(action_key)
         self.buffer_size = buffer_size
-        self.enabled = bool(enabled)
+        self.enabled = enabled
         # Per-robot state, allocated at the first reset (the batch shape is known then); buffers
         # so that it follows env.to(device), non-persistent because it is runtime state, not a
         # setting to restore from a checkpoint.

@@ -31,7 +31,13 @@ from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
 from stagewise_trl.models.autoencoder import ConvAutoencoder, load_autoencoder, to_float_image
-from stagewise_trl.transforms._offline import require_keys, require_spec_keys, write_root_and_next
+from stagewise_trl.transforms._checks import check_bool, check_int, check_keys, check_real
+from stagewise_trl.transforms._offline import (
+    require_keys,
+    require_shape,
+    require_spec_keys,
+    write_root_and_next,
+)
 
 __all__ = ["Peak", "opening", "kde_density", "locate_peak", "AnomalyDetector", "DifferenceDetector"]
 
@@ -80,6 +86,12 @@ def opening(error_map: torch.Tensor, radius: int) -> torch.Tensor:
     return x.reshape(error_map.shape)
 
 
+def _check_peak_options(bandwidth: float, iterations: int, reference_mass: float) -> tuple[float, int, float]:
+    # a NaN passes `bandwidth <= 0` (False) and gives NaN positions: check type and finiteness too
+    return (check_real("bandwidth", bandwidth, gt=0.0, note="; the kernel std in pixels"), check_int("iterations", iterations, 0),
+            check_real("reference_mass", reference_mass, gt=0.0))
+
+
 def locate_peak(error_map: torch.Tensor, bandwidth: float = 2.0, iterations: int = 20,
                 reference_mass: float = 4.0) -> Peak:
     """Mode of the error-weighted Gaussian KDE, with sub-pixel precision, and a confidence.
@@ -94,9 +106,7 @@ def locate_peak(error_map: torch.Tensor, bandwidth: float = 2.0, iterations: int
 
     ``error_map``: (..., H, W), non-negative. Returns :class:`Peak` with leading dims kept.
     """
-    if bandwidth <= 0 or iterations < 0 or reference_mass <= 0:
-        raise ValueError(f"bandwidth ({bandwidth}) and reference_mass ({reference_mass}) must be > 0, "
-                         f"iterations ({iterations}) >= 0")
+    bandwidth, iterations, reference_mass = _check_peak_options(bandwidth, iterations, reference_mass)
     e = error_map if error_map.is_floating_point() else error_map.float()
     lead, (h, w) = e.shape[:-2], e.shape[-2:]
     e = e.reshape(-1, h, w).clamp_min(0)
@@ -140,25 +150,24 @@ class _PeakDetector(Transform):
     def __init__(self, camera_inputs: Sequence[Sequence[str]], position_keys: Sequence[str],
                  confidence_keys: Sequence[str], *, bandwidth: float, iterations: int,
                  reference_mass: float, opening_radius: int, channels_last: bool):
+        # the subclasses check their input keys (by their argument names) before they pair them up
         camera_inputs = [tuple(c) for c in camera_inputs]
+        position_keys = check_keys("position_keys", position_keys)
+        confidence_keys = check_keys("confidence_keys", confidence_keys)
         if not (len(camera_inputs) == len(position_keys) == len(confidence_keys)) or not camera_inputs:
             raise ValueError(f"one position and one confidence key per camera: got {len(camera_inputs)} cameras, "
                              f"{len(position_keys)} position keys, {len(confidence_keys)} confidence keys")
-        if bandwidth <= 0 or iterations < 0 or reference_mass <= 0:
-            raise ValueError(f"bandwidth ({bandwidth}) and reference_mass ({reference_mass}) must be > 0, "
-                             f"iterations ({iterations}) >= 0")
+        options = _check_peak_options(bandwidth, iterations, reference_mass)
+        opening_radius = check_int("opening_radius", opening_radius, 0)
+        channels_last = check_bool("channels_last", channels_last)
         in_keys = [k for cam in camera_inputs for k in cam]
-        super().__init__(in_keys=in_keys, out_keys=list(position_keys) + list(confidence_keys))
+        super().__init__(in_keys=in_keys, out_keys=position_keys + confidence_keys)
         self.camera_inputs = camera_inputs
-        self.position_keys = list(position_keys)
-        self.confidence_keys = list(confidence_keys)
-        self.bandwidth = float(bandwidth)
-        self.iterations = int(iterations)
-        self.reference_mass = float(reference_mass)
-        if opening_radius < 0:
-            raise ValueError(f"opening_radius must be >= 0, got {opening_radius}")
-        self.opening_radius = int(opening_radius)
-        self.channels_last = bool(channels_last)
+        self.position_keys = position_keys
+        self.confidence_keys = confidence_keys
+        self.bandwidth, self.iterations, self.reference_mass = options
+        self.opening_radius = opening_radius
+        self.channels_last = channels_last
 
     # -- subclass hook -------------------------------------------------------------------------
     def error_maps(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -196,8 +205,24 @@ class _PeakDetector(Transform):
         if spec is not None:
             self.transform_observation_spec(spec)
 
+    #: the channels an image must have (None: any number)
+    image_channels: int | None = 3
+
+    def _check_images(self, tensordict: TensorDictBase) -> None:
+        """(*batch, H, W, C) images (channels first: (*batch, C, H, W)), all cameras' inputs alike.
+
+        A replay batch's shapes are not checked by the spec; a wrong one would fail deep inside
+        (an ``IndexError`` in ``movedim``, a broadcast between before and after) without naming the key.
+        """
+        c = "C" if self.image_channels is None else self.image_channels
+        first = require_shape(tensordict, self.in_keys[0], ("H", "W", c) if self.channels_last else (c, "H", "W"),
+                              self._what)
+        for key in self.in_keys[1:]:
+            require_shape(tensordict, key, (), self._what, lead=first.shape, like=self.in_keys[0])
+
     def _write(self, tensordict: TensorDictBase) -> TensorDictBase:
         require_keys(tensordict, self.in_keys, self._what)
+        self._check_images(tensordict)
         peak = self.detect(tensordict)
         for cam, (pk, ck) in enumerate(zip(self.position_keys, self.confidence_keys, strict=True)):
             tensordict.set(pk, peak.position[..., cam, :].float())
@@ -280,6 +305,10 @@ class AnomalyDetector(_PeakDetector):
                  opening_radius: int = 1, channels_last: bool = True):
         if isinstance(autoencoder, (str, Path)):
             autoencoder = load_autoencoder(autoencoder)
+        elif not isinstance(autoencoder, ConvAutoencoder):
+            raise TypeError(f"autoencoder must be a ConvAutoencoder or the path of its artifact, "
+                            f"got {type(autoencoder).__name__}")
+        in_keys = check_keys("in_keys", in_keys)
         if reference_mass is None:
             calibrated = float(autoencoder.object_free_peak_mass)
             reference_mass = calibrated if math.isfinite(calibrated) else UNCALIBRATED_REFERENCE_MASS
@@ -341,6 +370,7 @@ class DifferenceDetector(_PeakDetector):
     """
 
     input_hint = "images before and after the finger move: the hand_fixation env renders them"
+    image_channels = None  # |before - after| is summed over whatever channels there are
 
     def __init__(self, before_keys: Sequence[str] = ("pixels_left", "pixels_right"),
                  after_keys: Sequence[str] = ("pixels_left_after", "pixels_right_after"),
@@ -348,6 +378,7 @@ class DifferenceDetector(_PeakDetector):
                  confidence_keys: Sequence[str] = ("hand_conf_left", "hand_conf_right"), *,
                  bandwidth: float = 6.0, iterations: int = 20, reference_mass: float = 1.0,
                  opening_radius: int = 0, channels_last: bool = True):
+        before_keys, after_keys = check_keys("before_keys", before_keys), check_keys("after_keys", after_keys)
         if len(before_keys) != len(after_keys):
             raise ValueError(f"one 'after' key per 'before' key: {before_keys} vs {after_keys}")
         super().__init__(list(zip(before_keys, after_keys, strict=True)), position_keys, confidence_keys,

@@ -17,17 +17,33 @@ from typing import Sequence
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.utils import unravel_key
 
+from stagewise_trl.transforms._checks import check_int, check_keys, check_real
+from stagewise_trl.transforms._offline import require_shape
 from stagewise_trl.transforms._reward import RewardTransform
 
 __all__ = ["fixation_reward", "FixationReward"]
 
 
 def _hw(image_size: int | Sequence[int]) -> tuple[int, int]:
-    if isinstance(image_size, int):
-        return image_size, image_size
-    h, w = (int(s) for s in image_size)
+    """(H, W) from an int (square) or a pair; a ValueError naming ``image_size`` for anything else."""
+    pair = tuple(image_size) if isinstance(image_size, (tuple, list)) else (image_size, image_size)
+    try:
+        if len(pair) != 2:
+            raise ValueError
+        h, w = (check_int("image_size", s, 1) for s in pair)
+    except ValueError:
+        raise ValueError(f"image_size must be an int >= 1 or a pair (H, W) of them, got {image_size!r}") from None
+    if h == w == 1:  # d_max, the centre-to-corner distance, would be 0
+        raise ValueError(f"image_size {image_size!r} has a single pixel: the reward needs at least 2")
     return h, w
+
+
+def _confidence_key(position_key):
+    """The detector's confidence key beside a position key: ``*_px_*`` -> ``*_conf_*`` (nested: the last part)."""
+    key = unravel_key(position_key)
+    return key.replace("_px_", "_conf_") if isinstance(key, str) else (*key[:-1], _confidence_key(key[-1]))
 
 
 def fixation_reward(position: torch.Tensor, image_size: int | Sequence[int]) -> torch.Tensor:
@@ -37,9 +53,7 @@ def fixation_reward(position: torch.Tensor, image_size: int | Sequence[int]) -> 
     """
     h, w = _hw(image_size)
     centre = position.new_tensor([(w - 1) / 2.0, (h - 1) / 2.0])
-    d_max = math.hypot((w - 1) / 2.0, (h - 1) / 2.0)
-    if d_max == 0:
-        raise ValueError(f"image size {image_size} has a single pixel: d_max is 0")
+    d_max = math.hypot((w - 1) / 2.0, (h - 1) / 2.0)  # > 0: _hw refuses a single pixel
     dist = torch.linalg.vector_norm(position - centre, dim=-1, keepdim=True)
     return 2.0 * (d_max / 2.0 - dist) / d_max
 
@@ -66,32 +80,38 @@ class FixationReward(RewardTransform):
     def __init__(self, image_size: int | Sequence[int], position_keys: Sequence[str] | None = None,
                  confidence_keys: Sequence[str] | None | str = "auto", *, target: str = "object",
                  out_key: str = "reward", min_confidence: float = 0.5, fallback: float = -1.0):
-        if target not in ("object", "hand"):
+        # every argument is checked first: a bad one otherwise fails later, in a comparison or in tensordict
+        if not (isinstance(target, str) and target in ("object", "hand")):
             raise ValueError(f"unknown target {target!r}; valid: 'object', 'hand'")
-        if position_keys is None:
-            position_keys = (f"{target}_px_left", f"{target}_px_right")
-        if confidence_keys == "auto":
-            confidence_keys = tuple(k.replace("_px_", "_conf_") for k in position_keys)
+        image_size = _hw(image_size)
+        position_keys = (f"{target}_px_left", f"{target}_px_right") if position_keys is None \
+            else check_keys("position_keys", position_keys)
+        if isinstance(confidence_keys, str) and confidence_keys == "auto":
+            confidence_keys = [_confidence_key(k) for k in position_keys]
+        elif confidence_keys is not None:
+            confidence_keys = check_keys("confidence_keys", confidence_keys)
         if confidence_keys is not None and len(confidence_keys) != len(position_keys):
             raise ValueError(f"one confidence key per position key: {position_keys} vs {confidence_keys}")
-        if not -1.0 <= fallback <= 1.0:
-            raise ValueError(f"fallback {fallback} must lie in [-1, 1] (the range of one camera's reward)")
-        if not 0.0 <= min_confidence <= 1.0:
-            raise ValueError(f"min_confidence {min_confidence} must lie in [0, 1]")
+        fallback = check_real("fallback", fallback, ge=-1.0, le=1.0, note="; the range of one camera's reward")
+        min_confidence = check_real("min_confidence", min_confidence, ge=0.0, le=1.0)
         super().__init__(list(position_keys) + list(confidence_keys or ()), out_key)
-        self.image_size = _hw(image_size)
+        self.image_size = image_size
         self.position_keys = list(position_keys)
         self.confidence_keys = None if confidence_keys is None else list(confidence_keys)
-        self.min_confidence = float(min_confidence)
-        self.fallback = float(fallback)
+        self.min_confidence = min_confidence
+        self.fallback = fallback
 
     def reward(self, tensordict: TensorDictBase) -> torch.Tensor:
         """(*batch, 1) float32 reward from the detector outputs at ``tensordict``'s root."""
-        total = 0.0
+        total, lead = 0.0, None
         for cam, pk in enumerate(self.position_keys):
-            r = fixation_reward(tensordict.get(pk).float(), self.image_size)
+            # a replay batch's shapes are not checked by the spec: (*batch, 2) positions, all alike
+            position = require_shape(tensordict, pk, (2,), self._what, lead=lead, like=self.position_keys[0])
+            lead = position.shape[:-1]
+            r = fixation_reward(position.float(), self.image_size)
             if self.confidence_keys is not None:
-                seen = tensordict.get(self.confidence_keys[cam]) >= self.min_confidence
+                ck = self.confidence_keys[cam]
+                seen = require_shape(tensordict, ck, (1,), self._what, lead=lead, like=pk) >= self.min_confidence
                 r = torch.where(seen, r, torch.full_like(r, self.fallback))
             total = total + r
         return total.float()

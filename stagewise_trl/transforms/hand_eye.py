@@ -9,7 +9,13 @@ from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from stagewise_trl.transforms._offline import require_keys, require_spec_keys, write_root_and_next
+from stagewise_trl.transforms._checks import check_key
+from stagewise_trl.transforms._offline import (
+    require_keys,
+    require_shape,
+    require_spec_keys,
+    write_root_and_next,
+)
 
 __all__ = ["HandEyeLookup"]
 
@@ -37,7 +43,7 @@ class HandEyeLookup(Transform):
     def __init__(self, hand_eye: nn.Module, in_key: NestedKey = "q_robot", out_key: NestedKey = "q_virt"):
         if not isinstance(hand_eye, nn.Module):
             raise TypeError(f"hand_eye must be an nn.Module mapping (..., 7) -> (..., 3), got {type(hand_eye).__name__}")
-        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        super().__init__(in_keys=[check_key("in_key", in_key)], out_keys=[check_key("out_key", out_key)])
         self.in_key, self.out_key = self.in_keys[0], self.out_keys[0]
         self.hand_eye = hand_eye.eval().requires_grad_(False)
 
@@ -55,9 +61,18 @@ class HandEyeLookup(Transform):
         x = q_robot if param is None else q_robot.to(device=param.device, dtype=param.dtype)
         return self.hand_eye(x).to(device=q_robot.device, dtype=torch.float32)
 
+    def _refused(self, shape: tuple, err: RuntimeError) -> ValueError:
+        return ValueError(f"HandEyeLookup: f_eta does not accept {self.in_key!r} of shape {tuple(shape)}: {err}")
+
     def _write(self, tensordict: TensorDictBase) -> TensorDictBase:
         require_keys(tensordict, self.in_keys, type(self).__name__)
-        tensordict.set(self.out_key, self.lookup(tensordict.get(self.in_key)))
+        # a replay batch's shapes are not checked by the spec: (*batch, D) joints, D what f_eta takes
+        q_robot = require_shape(tensordict, self.in_key, ("D",), type(self).__name__)
+        try:
+            q_virt = self.lookup(q_robot)
+        except RuntimeError as err:  # torch's 'mat1 and mat2 shapes cannot be multiplied' names no key
+            raise self._refused(q_robot.shape, err) from err
+        tensordict.set(self.out_key, q_virt)
         return tensordict
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -78,8 +93,7 @@ class HandEyeLookup(Transform):
         try:
             probe = self.lookup(src.zero())
         except RuntimeError as err:
-            raise ValueError(f"HandEyeLookup: f_eta does not accept {self.in_key!r} of shape "
-                             f"{tuple(src.shape)}: {err}") from err
+            raise self._refused(src.shape, err) from err
         if probe.shape[:-1] != src.shape[:-1]:
             raise ValueError(f"HandEyeLookup: f_eta maps {self.in_key!r} of shape {tuple(src.shape)} to "
                              f"{tuple(probe.shape)}; it must keep the leading dims and map the last one")

@@ -15,7 +15,8 @@ import torch.nn.functional as F
 from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
-from stagewise_trl.transforms._offline import write_root_and_next
+from stagewise_trl.transforms._checks import check_int, check_keys
+from stagewise_trl.transforms._offline import require_shape, write_root_and_next
 
 __all__ = ["DownsampleImages"]
 
@@ -29,10 +30,18 @@ class DownsampleImages(Transform):
     """
 
     def __init__(self, in_keys: Sequence[str] = ("pixels_left", "pixels_right"), factor: int = 2) -> None:
-        if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
-            raise ValueError(f"factor must be an int >= 1, got {factor!r}")
-        super().__init__(in_keys=list(in_keys), out_keys=list(in_keys))
+        factor = check_int("factor", factor, 1)
+        in_keys = check_keys("in_keys", in_keys)
+        super().__init__(in_keys=in_keys, out_keys=list(in_keys))
         self.factor = factor
+
+    def _call(self, next_tensordict):
+        # a replay batch's shapes are not checked by the spec: (*batch, H, W, C) images
+        present = next_tensordict.keys(include_nested=True)
+        for key in self.in_keys:
+            if key in present:
+                require_shape(next_tensordict, key, ("H", "W", "C"), "DownsampleImages")
+        return super()._call(next_tensordict)
 
     def _apply_transform(self, image: torch.Tensor) -> torch.Tensor:
         if self.factor == 1:

@@ -15,7 +15,6 @@ the reward at ``("next", "reward")`` exactly as the env gave it.
 
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import torch
@@ -23,6 +22,8 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite
 
+from stagewise_trl.transforms._checks import check_key, check_real
+from stagewise_trl.transforms._offline import require_shape
 from stagewise_trl.transforms._reward import RewardTransform
 
 __all__ = ["SPARSE_SUCCESS", "SPARSE_PENALTY", "C_CAM", "C_CART", "sparse_reward",
@@ -40,10 +41,7 @@ def sparse_reward(touch: torch.Tensor) -> torch.Tensor:
 
 
 def _check_slope(value: float, name: str, paper: float) -> float:
-    value = float(value)
-    if not (math.isfinite(value) and value < 0):
-        raise ValueError(f"{name} must be finite and < 0 (paper: {name} < 0, Table I: {paper:.6g}), got {value}")
-    return value
+    return check_real(name, value, lt=0.0, note=f"; paper: {name} < 0, Table I: {paper:.6g}")
 
 
 class SparsePenalty(RewardTransform):
@@ -62,15 +60,13 @@ class SparsePenalty(RewardTransform):
 
     def __init__(self, touch_key: NestedKey = "palm_touch", *, penalty: float = SPARSE_PENALTY,
                  out_key: NestedKey = "reward"):
-        penalty = float(penalty)
-        if not (math.isfinite(penalty) and penalty <= 0):
-            raise ValueError(f"penalty must be finite and <= 0 (paper: {SPARSE_PENALTY}), got {penalty}")
-        super().__init__([touch_key], out_key)
+        penalty = check_real("penalty", penalty, le=0.0, note=f"; paper: {SPARSE_PENALTY}")
+        super().__init__([check_key("touch_key", touch_key)], out_key)
         self.touch_key = self.in_keys[0]
         self.penalty = penalty
 
     def reward(self, tensordict: TensorDictBase) -> torch.Tensor:
-        touch = tensordict.get(self.touch_key)
+        touch = require_shape(tensordict, self.touch_key, (1,), self._what)
         return torch.where(touch.bool(), SPARSE_SUCCESS, self.penalty).to(torch.float32)
 
     def reward_range(self) -> tuple[float, float]:
@@ -88,14 +84,19 @@ class _DistanceShaping(RewardTransform):
     slope_name = "slope"
     paper_slope = float("nan")
 
+    #: the subclass's argument names of point_key and target_key, for the error messages
+    key_names = ("point_key", "target_key")
+
     def __init__(self, point_key: NestedKey, target_key: NestedKey | None, *, slope: float,
                  touch_key: NestedKey, out_key: NestedKey):
-        keys = [point_key] + ([] if target_key is None else [target_key]) + [touch_key]
-        super().__init__(keys, out_key)
+        slope = _check_slope(slope, self.slope_name, self.paper_slope)
+        keys = [check_key(self.key_names[0], point_key)]
+        keys += [] if target_key is None else [check_key(self.key_names[1], target_key)]
+        super().__init__(keys + [check_key("touch_key", touch_key)], out_key)
         self.point_key = self.in_keys[0]
         self.target_key = None if target_key is None else self.in_keys[1]
         self.touch_key = self.in_keys[-1]
-        self.slope = _check_slope(slope, self.slope_name, self.paper_slope)
+        self.slope = slope
 
     def target(self, tensordict: TensorDictBase) -> torch.Tensor:
         """(..., D) target the point is drawn to."""
@@ -104,14 +105,26 @@ class _DistanceShaping(RewardTransform):
     def _target_dim(self, observation_spec: Composite) -> int:
         return int(observation_spec[self.target_key].shape[-1])
 
+    def _point(self, tensordict: TensorDictBase) -> torch.Tensor:
+        # a replay batch's shapes are not checked by the spec: the point (*batch, D) with the target's D
+        if self.target_key is None:
+            return require_shape(tensordict, self.point_key, (int(self.target(tensordict).shape[-1]),), self._what)
+        point = require_shape(tensordict, self.point_key, ("D",), self._what)
+        require_shape(tensordict, self.target_key, (point.shape[-1],), self._what, lead=point.shape[:-1],
+                      like=self.point_key)
+        return point
+
     def distance(self, tensordict: TensorDictBase) -> torch.Tensor:
         """(*batch, 1) Euclidean distance between the point and the target (not squared)."""
-        point = tensordict.get(self.point_key).to(torch.float32)
+        point = self._point(tensordict).to(torch.float32)
         target = self.target(tensordict).to(device=point.device, dtype=torch.float32)
         return torch.linalg.vector_norm(target - point, dim=-1, keepdim=True)
 
     def reward(self, tensordict: TensorDictBase) -> torch.Tensor:
-        return self.slope * self.distance(tensordict) + sparse_reward(tensordict.get(self.touch_key))
+        distance = self.distance(tensordict)
+        touch = require_shape(tensordict, self.touch_key, (1,), self._what, lead=distance.shape[:-1],
+                              like=self.point_key)
+        return self.slope * distance + sparse_reward(touch)
 
     def reward_range(self) -> tuple[None, float]:
         return None, SPARSE_SUCCESS
@@ -153,6 +166,7 @@ class CameraSpaceShaping(_DistanceShaping):
 
     slope_name = "c_cam"
     paper_slope = C_CAM
+    key_names = ("q_virt_key", "q_fix_key")
     input_hint = "put HandEyeLookup before it for 'q_virt'"
 
     def __init__(self, q_fix: torch.Tensor | Sequence[float] | None = None, *, q_fix_key: NestedKey | None = None,
@@ -163,7 +177,11 @@ class CameraSpaceShaping(_DistanceShaping):
                              f"got q_fix={q_fix!r}, q_fix_key={q_fix_key!r}")
         super().__init__(q_virt_key, q_fix_key, slope=c_cam, touch_key=touch_key, out_key=out_key)
         if q_fix is not None:
-            q = torch.as_tensor(q_fix, dtype=torch.float32).detach().clone()
+            try:
+                q = torch.as_tensor(q_fix, dtype=torch.float32).detach().clone()
+            except (TypeError, ValueError, RuntimeError) as err:  # torch's message names no argument
+                raise ValueError(f"q_fix must be 3 finite numbers (rad: tilt, pan_left, pan_right), got {q_fix!r} "
+                                 f"({type(err).__name__}: {err})") from err
             if q.shape != (3,):
                 raise ValueError(f"q_fix must have shape (3,) (tilt, pan_left, pan_right), got {tuple(q.shape)}; "
                                  "for a per-robot or per-episode target give q_fix_key instead")
@@ -206,6 +224,7 @@ class CartesianShaping(_DistanceShaping):
 
     slope_name = "c_cart"
     paper_slope = C_CART
+    key_names = ("palm_key", "target_key")
     input_hint = "the touch env emits them under 'privileged'"
 
     def __init__(self, palm_key: NestedKey = ("privileged", "palm_pos"),
