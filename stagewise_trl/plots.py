@@ -65,8 +65,8 @@ def plot_touch_curve(results: dict, path: str | Path) -> Path | None:
     ax.plot(range(1, len(curve) + 1), curve, label="training touching frequency (sliding window)")
     history = results.get("eval_history") or []
     if history:
-        per_episode = results["train_episodes"] / max(results["frames"], 1)
-        ax.plot([h["frames"] * per_episode for h in history], [h["success_rate"] for h in history], "o",
+        per_episode = results["train_episodes"] / max(results["frames"], 1)  # histories without an episode count
+        ax.plot([h.get("episodes", h["frames"] * per_episode) for h in history], [h["success_rate"] for h in history], "o",
                 ms=3, label="noise-free evaluation")
     ax.axhline(results["random_policy_touch_rate"], color="grey", ls=":", label="random policy")
     ax.set_xlabel("episodes")

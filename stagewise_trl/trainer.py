@@ -75,6 +75,8 @@ class TrainerConfig:
     """
 
     total_frames: int = param(40_000, "env steps in all, across resumes (our choice; paper P1: 4000 episodes x 100)")
+    total_episodes: int = param(0, "also stop once this many training episodes have ended, checked after each batch "
+                                   "(0: no limit; our choice: the paper counts episodes, and a touch ends early)")
     frames_per_batch: int = param(100, "frames collected between update phases (our choice: one episode)")
     init_random_frames: int = param(1_000, "uniformly random warm-up frames before the policy acts (our choice)")
     updates_per_frame: float = param(1.0, "gradient updates per collected frame, UTD (our choice, as DDPG)")
@@ -82,6 +84,8 @@ class TrainerConfig:
     buffer_size: int = param(1_000_000, "capacity of the default replay buffer, in transitions (our choice, as "
                                         "Lillicrap et al.; pixel stages pass a smaller buffer)")
     eval_every_frames: int = param(5_000, "frames between noise-free evaluations (our choice)")
+    eval_every_episodes: int = param(0, "if > 0: training episodes between evaluations instead of eval_every_frames "
+                                        "(our choice: per-episode curves, as the paper's)")
     eval_episodes: int = param(10, "episodes per evaluation (our choice; paper test: 300 P1 / 1000 P2)")
     checkpoint_every_frames: int = param(10_000, "frames between checkpoints (our choice)")
     checkpoint_replay: bool = param(True, "store the replay buffer in checkpoints (our choice; for pixel stages it is "
@@ -104,6 +108,9 @@ class TrainerConfig:
         require(self.init_random_frames >= 0, "init_random_frames must be >= 0")
         require(self.num_threads >= 0, "num_threads must be >= 0")
         require(self.eval_episodes >= 0, "eval_episodes must be >= 0")
+        require(self.total_episodes >= 0 and self.eval_every_episodes >= 0,
+                f"total_episodes and eval_every_episodes must be >= 0, got {self.total_episodes}, "
+                f"{self.eval_every_episodes}")
         for name in ("total_frames", "init_random_frames", "checkpoint_every_frames", "eval_every_frames"):
             require(getattr(self, name) % self.frames_per_batch == 0,
                     f"{name}={getattr(self, name)} must be a multiple of frames_per_batch={self.frames_per_batch}")
@@ -357,7 +364,7 @@ class OffPolicyTrainer:
         self.episodes = 0
         self.eval_history: list[dict] = []
         self.best_score = -math.inf
-        self.next_eval = config.eval_every_frames
+        self.next_eval = config.eval_every_episodes or config.eval_every_frames  # episodes or frames (config)
         self.next_checkpoint = config.checkpoint_every_frames
         self.resumed_from: int | None = None
         self.loggers: list[Any] = []
@@ -452,7 +459,7 @@ class OffPolicyTrainer:
                                                   "score_name": name, "frames": self.frames},
                           kind="policy", config=self.full_config)
         drop = self.best_score - score
-        self.eval_history.append({"frames": self.frames, **{k: float(v) for k, v in res.items()},
+        self.eval_history.append({"frames": self.frames, "episodes": self.episodes, **{k: float(v) for k, v in res.items()},
                                   "best": self.best_score})
         if drop >= self.evaluation.collapse_drop:
             msg = (f"eval {name} collapsed at frame {self.frames}: {score:.3g} vs best {self.best_score:.3g} "
@@ -493,13 +500,16 @@ class OffPolicyTrainer:
             metrics["train/q_mean"] = float(out["pred_value"].mean())
         return metrics
 
+    def _episodes_done(self) -> bool:
+        return 0 < self.config.total_episodes <= self.episodes
+
     def train(self) -> dict:
-        """Run (or resume) to ``config.total_frames``; returns a summary (also written to summary.json)."""
+        """Run (or resume) to ``config.total_frames`` (or ``total_episodes``); returns a summary (also in summary.json)."""
         cfg = self.config
         if self.checkpoint_path.exists():
             self.load_checkpoint()
             log.info("resumed from %s at frame %d", self.checkpoint_path, self.frames)
-        remaining = cfg.total_frames - self.frames
+        remaining = 0 if self._episodes_done() else cfg.total_frames - self.frames
         self._open_loggers()
         self.env.set_seed(cfg.seed + self.frames)
         collector = None
@@ -555,10 +565,12 @@ class OffPolicyTrainer:
                     self._log(metrics, self.frames)
                     metrics = {}
                     last_log = self.frames
-                if self.evaluation is not None and self.frames >= self.next_eval and cfg.eval_episodes > 0:
+                clock = self.episodes if cfg.eval_every_episodes else self.frames
+                if self.evaluation is not None and clock >= self.next_eval and cfg.eval_episodes > 0:
                     self._run_eval()
-                    self.next_eval += cfg.eval_every_frames
-                if self.frames >= self.next_checkpoint or self.frames >= cfg.total_frames:
+                    self.next_eval += cfg.eval_every_episodes or cfg.eval_every_frames
+                finished = self.frames >= cfg.total_frames or self._episodes_done()
+                if self.frames >= self.next_checkpoint or finished:
                     self.save_checkpoint()
                     self.next_checkpoint += cfg.checkpoint_every_frames
                 if bar is not None:
@@ -566,6 +578,8 @@ class OffPolicyTrainer:
                     if self.eval_history:
                         bar.set_postfix(eval=f"{self.eval_history[-1][self.score_name]:.3g}",
                                         best=f"{self.best_score:.3g}")
+                if finished:
+                    break
                 t0 = time.perf_counter()
         finally:
             if bar is not None:

@@ -75,6 +75,19 @@ def test_training_reaches_success_a_random_policy_does_not(tmp_path):
         assert (scalars / f"{name}.csv").is_file(), name
 
 
+def test_training_stops_at_total_episodes_and_evaluates_per_episode(tmp_path):
+    cfg = _config(tmp_path, total_frames=100_000, total_episodes=12, eval_every_episodes=4, checkpoint_every_frames=10_000)
+    trainer = make_toy_trainer(cfg)
+    summary = trainer.train()
+    per_batch = cfg.frames_per_batch  # at most this many episodes end within one batch
+    assert 12 <= summary["episodes"] < 12 + per_batch and summary["frames"] < 100_000
+    marks = [h["episodes"] for h in summary["eval_history"]]
+    assert len(marks) >= 3 and all(b - a >= 4 for a, b in zip(marks, marks[1:]))  # every 4 episodes, not 500 frames
+    # the final checkpoint holds the stop: the same command resumes to no further training
+    again = make_toy_trainer(cfg).train()
+    assert (again["frames"], again["episodes"]) == (summary["frames"], summary["episodes"])
+
+
 def test_collapse_is_logged_and_warned(tmp_path):
     trainer = make_toy_trainer(_config(tmp_path))
     trainer.best_score = 1.0  # as if an earlier evaluation had been perfect

@@ -145,10 +145,12 @@ class TouchConfig:
         return -(-f // self.frames_per_batch) * self.frames_per_batch
 
     def trainer_config(self) -> TrainerConfig:
+        # episodes are counted (paper); the frames bound them as if every episode ran to its time limit
         total = self._frames(self.train_episodes)
         every = self._frames(self.eval_every_episodes)
         return TrainerConfig(
-            total_frames=total, frames_per_batch=self.frames_per_batch,
+            total_frames=total, total_episodes=self.train_episodes, eval_every_episodes=self.eval_every_episodes,
+            frames_per_batch=self.frames_per_batch,
             init_random_frames=self._frames(self.init_random_episodes) if self.init_random_episodes else 0,
             updates_per_frame=self.updates_per_frame, batch_size=self.batch_size, buffer_size=self.buffer_size,
             eval_every_frames=every, eval_episodes=self.eval_episodes, checkpoint_every_frames=min(total, 5 * every),
