@@ -63,7 +63,7 @@ def test_overrides_reach_the_library_dataclasses_of_every_stage(touch):
         "runs/x/seed1/stages/stage1", "runs/x/seed1/stages/stage2", "runs/x/seed1/r_cart_P2_ddpg")
     assert list(cfg.touch.ball_xy) == [0.6, 0.1]
     # the laptop budget, and the fixation schedule that follows total_frames (1/8 evals, 1/4 checkpoints)
-    assert (cfg.stage0.num_images, cfg.stage1.total_frames, cfg.touch.train_episodes) == (2400, 24_000, 600)
+    assert (cfg.stage0.num_images, cfg.stage1.total_frames, cfg.touch.train_episodes) == (12_000, 24_000, 600)
     assert (cfg.stage1.eval_every_frames, cfg.stage1.checkpoint_every_frames) == (3000, 6000)
     longer = compose("touch", ["stage1.total_frames=48000"])
     assert (longer.stage1.eval_every_frames, longer.stage2.eval_every_frames) == (6000, 3000)
