@@ -255,32 +255,25 @@ def test_make_env_unknown_options(task, option, value):
         assert not ok, f"make_env({task!r}) accepted the unknown option {option!r}"
 
 
-@pytest.mark.xfail(strict=True, reason="DEFECT make_env device: not validated; device='x' raises torch's "
-                   "RuntimeError ('Expected one of cpu, cuda, ...'), device=1.5 a TypeError, 'cuda:7' on a CPU build "
-                   "an AssertionError, -1 a RuntimeError, from DMControlBatchEnv/EnvBase.__init__; fix in "
-                   "tasks/suite.py make_env: try torch.device(device) and raise ValueError(f'device must be a torch "
-                   "device ...: got {device!r}') before building, and refuse a CUDA device when not available")
 @fuzz(10)
-@given(device=st.sampled_from(["x", 1.5, -1, "cuda:7", object(), "cpu:x"]))
+@given(device=st.sampled_from(["x", 1.5, -1, "cuda:7", object(), "cpu:x", True, "cpu"]))
 @example(device="x")
 def test_make_env_device(device):
+    """make_env checks ``device`` before building (checks.check_device): a ValueError naming it and what is valid."""
     with empty_workdir():
         ok, env = named(lambda: make_env("touch", device=device), ("device",), f"make_env('touch', device={device!r})")
         if ok:
+            assert device == "cpu" or torch.cuda.is_available(), f"make_env accepted device={device!r} without CUDA"
             env.close()
 
 
-@pytest.mark.xfail(strict=True, reason="DEFECT make_env action bounds above float32's range: action_bound=1e39 "
-                   "(fixation tasks) and action_bound_deg=1e41 (touch) pass check_real (finite, > 0) and overflow to "
-                   "an infinite Bounded action spec (dm_env specs.py 'overflow encountered in cast'); fix: an upper "
-                   "bound in tasks/fixation.py FixationOptions (action_bound <= pi rad) and tasks/touch.py "
-                   "TouchOptions (action_bound_deg <= 180), e.g. a `high=` argument to common.check_real")
 @fuzz(6)
 @given(case=st.sampled_from([("object_fixation", "action_bound"), ("hand_fixation", "action_bound"),
                              ("touch", "action_bound_deg")]),
        value=st.floats(min_value=3.5e38, allow_infinity=False))
 @example(case=("object_fixation", "action_bound"), value=1e39)
 def test_make_env_action_bounds_fit_the_action_spec(case, value):
+    """A bound whose float32 cast (touch: of its radians) is infinite is refused (checks.check_float32)."""
     task, option = case
     with empty_workdir():
         ok, env = named(lambda: make_env(task, **_make_kwargs(task, option, value)), (option,),

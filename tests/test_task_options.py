@@ -70,6 +70,13 @@ BAD_OPTIONS = [
     (dict(name="touch", ball_pool=((0.6, 0.1), (0.55, 0.0)), camera_pool=((0.5, -0.3, -0.2),)),
      "camera_pool needs one gaze per ball_pool position: 2 positions, 1 gazes"),
     (dict(name="touch", ball_pool=0.6, camera_pool=()), r"ball_pool must be a sequence of positions, got 0.6"),
+    (dict(name="hand_fixation", action_bound=1e39),
+     r"action_bound=1e\+39 rad overflows float32, the dtype of the action spec: valid \|action_bound\| ≤ 3.40282e\+38 rad"),
+    (dict(name="touch", action_bound_deg=1e41),
+     r"action_bound_deg=1e\+41 degrees \(1.74533e\+39 rad\) overflows float32, the dtype of the action spec: "
+     r"valid \|action_bound_deg\| ≤ 1.94967e\+40 degrees"),
+    (dict(name="touch", device="x"), r"device must be a torch device of this machine: 'cpu'.*; got 'x'"),
+    (dict(name="object_fixation", device=1.5), r"device must be a torch device of this machine: 'cpu'.*; got 1.5"),
 ]
 
 
@@ -83,7 +90,7 @@ def test_bad_options_fail_in_make_env_before_anything_is_built(kwargs, match):
     assert not any(str(entry.path).endswith("tasks/env.py") for entry in caught.traceback)  # DMControlBatchEnv
 
 
-@pytest.mark.parametrize("kwargs, match", [kw for kw in BAD_OPTIONS if "num_envs" not in kw[0] and "seed" not in kw[0]])
+@pytest.mark.parametrize("kwargs, match", [kw for kw in BAD_OPTIONS if not {"num_envs", "seed", "device"} & set(kw[0])])
 def test_the_same_checks_guard_make_task_and_load(kwargs, match):
     kwargs = dict(kwargs)
     name = kwargs.pop("name")

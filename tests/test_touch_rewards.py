@@ -181,7 +181,7 @@ def test_cartesian_shaping_values():
 
 
 def test_validation_errors_name_the_value():
-    with pytest.raises(ValueError, match=r"c_cam must be finite and < 0.*got 0.1"):
+    with pytest.raises(ValueError, match=r"c_cam must be a finite number < 0 \(paper: c_cam < 0, Table I: .*\), got 0.1"):
         CameraSpaceShaping(Q_FIX, c_cam=0.1)
     with pytest.raises(ValueError, match="c_cam"):
         CameraSpaceShaping(Q_FIX, c_cam=0.0)

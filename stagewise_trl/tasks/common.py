@@ -30,6 +30,9 @@ from dm_control.rl import control
 from dm_control.suite import base
 from dm_env import specs
 
+# The option checks live in stagewise_trl.checks (shared with the transforms, which must not import the
+# simulator); check_bool, check_choice and check_real stay importable from here.
+from stagewise_trl.checks import check_bool, check_choice, check_int, check_real, check_vector  # noqa: F401
 from stagewise_trl.tasks import scene
 
 MAX_IMAGE_SIZE = 1024  # offscreen buffers above this fail on common GL drivers
@@ -54,50 +57,6 @@ def image(size: int) -> specs.BoundedArray:
 def privileged(**entries) -> collections.OrderedDict:
     """``entries`` with their names under the ``privileged/`` prefix."""
     return collections.OrderedDict((PRIVILEGED + k, v) for k, v in entries.items())
-
-
-# -- option checks (each returns the normalised value or raises a ValueError naming what is valid) --
-def _is_bool(value) -> bool:
-    return isinstance(value, (bool, np.bool_))
-
-
-def check_int(name: str, value, low: int, high: int | None = None) -> int:
-    # bool is an int subclass in Python; True as a size or a count is a mistake, not 1.
-    if isinstance(value, (int, np.integer)) and not _is_bool(value) and low <= value and (high is None or value <= high):
-        return int(value)
-    valid = f"an int in {low}..{high}" if high is not None else f"an int ≥ {low}"
-    raise ValueError(f"{name} must be {valid}, got {value!r}")
-
-
-def check_real(name: str, value, unit: str, low: float = 0.0, inclusive: bool = False) -> float:
-    ok = (isinstance(value, (int, float, np.integer, np.floating)) and not _is_bool(value)
-          and math.isfinite(value) and (value >= low if inclusive else value > low))
-    if not ok:
-        raise ValueError(f"{name} must be a finite number {'≥' if inclusive else '>'} {low:g} ({unit}), got {value!r}")
-    return float(value)
-
-
-def check_choice(name: str, value, choices: tuple[str, ...]) -> str:
-    if isinstance(value, str) and value in choices:
-        return value
-    raise ValueError(f"unknown {name} {value!r}; valid: {', '.join(choices)}")
-
-
-def check_bool(name: str, value) -> bool:
-    if not _is_bool(value):
-        raise ValueError(f"{name} must be True or False, got {value!r}")
-    return bool(value)
-
-
-def check_vector(name: str, value, n: int, unit: str) -> tuple[float, ...]:
-    """``n`` finite numbers (a sequence, a numpy array or a tensor) as a tuple of floats."""
-    try:
-        raw = np.asarray(value)
-    except (TypeError, ValueError, RuntimeError):
-        raw = None
-    if raw is None or raw.shape != (n,) or raw.dtype.kind not in "iuf" or not np.all(np.isfinite(raw)):
-        raise ValueError(f"{name} must be {n} finite numbers ({unit}), got {value!r}")
-    return tuple(float(v) for v in raw)
 
 
 # Where the palm reaches the ball from above (DESIGN §4; tests/test_tasks.py touches each corner).

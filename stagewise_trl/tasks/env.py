@@ -31,7 +31,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from stagewise_trl.tasks.common import check_int
+from stagewise_trl.checks import check_int
 
 logger = logging.getLogger(__name__)
 

@@ -15,19 +15,9 @@ import dataclasses
 import numpy as np
 from dm_env import specs
 
+from stagewise_trl.checks import check_bool, check_choice, check_float32, check_real
 from stagewise_trl.tasks import scene
-from stagewise_trl.tasks.common import (
-    SceneTask,
-    TaskOptions,
-    check_ball_xy,
-    check_bool,
-    check_choice,
-    check_real,
-    flag,
-    image,
-    privileged,
-    vector,
-)
+from stagewise_trl.tasks.common import SceneTask, TaskOptions, check_ball_xy, flag, image, privileged, vector
 
 # Our choice: at most ≈5.7° per step per head joint, so a fixation takes a few to ~15 steps.
 CAMERA_ACTION_BOUND = 0.1
@@ -45,7 +35,8 @@ class FixationOptions(TaskOptions):
 
     def __post_init__(self):
         super().__post_init__()
-        self._set("action_bound", check_real("action_bound", self.action_bound, "rad"))
+        bound = check_real("action_bound", self.action_bound, "rad", gt=0.0)
+        self._set("action_bound", check_float32("action_bound", bound, "rad"))  # the action spec is float32
         self._set("initial_gaze", check_choice("initial_gaze", self.initial_gaze, GAZES))
 
 

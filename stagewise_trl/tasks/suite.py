@@ -11,8 +11,10 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
 
-from stagewise_trl.tasks.common import SceneEnvironment, SceneTask, check_bool, check_int, make_environment
+from stagewise_trl.checks import check_bool, check_device, check_int
+from stagewise_trl.tasks.common import SceneEnvironment, SceneTask, make_environment
 from stagewise_trl.tasks.env import DMControlBatchEnv
 from stagewise_trl.tasks.fixation import BallFixationTask, HandFixationTask, ObjectFixationTask
 from stagewise_trl.tasks.touch import TouchTask
@@ -45,12 +47,13 @@ def load(name: str, seed: int | None = None, environment_kwargs: dict[str, Any] 
     return make_environment(make_task(name, seed=seed, **options), **(environment_kwargs or {}))
 
 
-def make_env(name: str, num_envs: int = 1, seed: int | None = None, device: str = "cpu",
+def make_env(name: str, num_envs: int = 1, seed: int | None = None, device: str | torch.device = "cpu",
              vectorized: bool = False, **options) -> DMControlBatchEnv | VectorTouchEnv:
     """A TorchRL env of task ``name`` ∈ ``TASKS``.
 
     ``num_envs`` robots are stepped per call (``batch_size=[num_envs]``, or ``[]`` for one).
     Options per task and their defaults: ``TASK_OPTIONS``. Robot ``i`` is seeded ``seed + i``.
+    ``device``: ``"cpu"``, or a CUDA device where CUDA is available.
     ``vectorized=True`` (touch only, without ``render``) steps all robots in one MuJoCo batch
     (``VectorTouchEnv``): the same observations and episodes, bit for bit, at close to the raw
     physics rate. It is not the default (our decision, for now): the default env exposes each
@@ -62,6 +65,7 @@ def make_env(name: str, num_envs: int = 1, seed: int | None = None, device: str 
     num_envs = check_int("num_envs", num_envs, 1)
     if seed is not None:
         check_int("seed", seed, 0, MAX_SEED - (num_envs - 1))  # robot i gets seed + i
+    device = check_device("device", device)
     if check_bool("vectorized", vectorized):
         if name not in VECTORIZED_TASKS:
             raise ValueError(f"vectorized=True is available for the task(s) {', '.join(VECTORIZED_TASKS)}, "

@@ -21,16 +21,14 @@ import mujoco
 import numpy as np
 from dm_env import specs
 
+from stagewise_trl.checks import check_bool, check_choice, check_float32, check_real
 from stagewise_trl.tasks import scene
 from stagewise_trl.tasks.common import (
     SceneTask,
     TaskOptions,
     check_ball_xy,
-    check_bool,
-    check_choice,
     check_head_pose,
     check_pool,
-    check_real,
     flag,
     image,
     privileged,
@@ -74,9 +72,12 @@ class TouchOptions(TaskOptions):
         self._set("touch_event", check_choice("touch_event", self.touch_event, TOUCH_EVENTS))
         self._set("ball_xy", check_ball_xy(self.ball_xy))
         self._set("camera_pose", check_head_pose("camera_pose", self.camera_pose))
-        self._set("action_bound_deg", check_real("action_bound_deg", self.action_bound_deg, "degrees"))
+        bound = check_real("action_bound_deg", self.action_bound_deg, "degrees", gt=0.0)
+        # the action spec holds it in radians, as float32
+        self._set("action_bound_deg", check_float32("action_bound_deg", bound, "degrees", scale=float(np.deg2rad(1.0)),
+                                                    stored_unit="rad"))
         self._set("p1_perturbation_deg", check_real("p1_perturbation_deg", self.p1_perturbation_deg, "degrees",
-                                                    inclusive=True))
+                                                    ge=0.0))
         self._set("render", check_bool("render", self.render))
         self._set("ball_pool", check_pool("ball_pool", self.ball_pool, lambda _, xy: check_ball_xy(xy)))
         self._set("camera_pool", check_pool("camera_pool", self.camera_pool, check_head_pose))

@@ -39,8 +39,8 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from stagewise_trl.checks import check_int
 from stagewise_trl.tasks import scene
-from stagewise_trl.tasks.common import check_int
 from stagewise_trl.tasks.env import BatchEnvBase
 from stagewise_trl.tasks.touch import COS_STRICT, MAX_INITIAL_TRIES, TouchTask, derive_geometry
 

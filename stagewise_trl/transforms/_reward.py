@@ -10,7 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from stagewise_trl.transforms._checks import check_key
+from stagewise_trl.checks import check_key
 from stagewise_trl.transforms._offline import require_keys, require_spec_keys, write_root_and_next
 
 __all__ = ["RewardTransform"]

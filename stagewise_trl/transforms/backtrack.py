@@ -15,7 +15,7 @@ from torchrl.data import Categorical, Composite
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from stagewise_trl.transforms._checks import check_bool, check_int, check_key
+from stagewise_trl.checks import check_bool, check_int, check_key
 from stagewise_trl.transforms._offline import require_keys, require_spec_keys
 
 __all__ = ["DEFAULT_BUFFER_SIZE", "ContactBacktrack"]

@@ -30,8 +30,8 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
+from stagewise_trl.checks import check_bool, check_int, check_keys, check_real
 from stagewise_trl.models.autoencoder import ConvAutoencoder, load_autoencoder, to_float_image
-from stagewise_trl.transforms._checks import check_bool, check_int, check_keys, check_real
 from stagewise_trl.transforms._offline import (
     require_keys,
     require_shape,
@@ -88,7 +88,7 @@ def opening(error_map: torch.Tensor, radius: int) -> torch.Tensor:
 
 def _check_peak_options(bandwidth: float, iterations: int, reference_mass: float) -> tuple[float, int, float]:
     # a NaN passes `bandwidth <= 0` (False) and gives NaN positions: check type and finiteness too
-    return (check_real("bandwidth", bandwidth, gt=0.0, note="; the kernel std in pixels"), check_int("iterations", iterations, 0),
+    return (check_real("bandwidth", bandwidth, gt=0.0, note="the kernel std in pixels"), check_int("iterations", iterations, 0),
             check_real("reference_mass", reference_mass, gt=0.0))
 
 

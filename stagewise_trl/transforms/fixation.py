@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import unravel_key
 
-from stagewise_trl.transforms._checks import check_int, check_keys, check_real
+from stagewise_trl.checks import check_int, check_keys, check_real
 from stagewise_trl.transforms._offline import require_shape
 from stagewise_trl.transforms._reward import RewardTransform
 
@@ -34,7 +34,7 @@ def _hw(image_size: int | Sequence[int]) -> tuple[int, int]:
             raise ValueError
         h, w = (check_int("image_size", s, 1) for s in pair)
     except ValueError:
-        raise ValueError(f"image_size must be an int >= 1 or a pair (H, W) of them, got {image_size!r}") from None
+        raise ValueError(f"image_size must be an int ≥ 1 or a pair (H, W) of them, got {image_size!r}") from None
     if h == w == 1:  # d_max, the centre-to-corner distance, would be 0
         raise ValueError(f"image_size {image_size!r} has a single pixel: the reward needs at least 2")
     return h, w
@@ -92,7 +92,7 @@ class FixationReward(RewardTransform):
             confidence_keys = check_keys("confidence_keys", confidence_keys)
         if confidence_keys is not None and len(confidence_keys) != len(position_keys):
             raise ValueError(f"one confidence key per position key: {position_keys} vs {confidence_keys}")
-        fallback = check_real("fallback", fallback, ge=-1.0, le=1.0, note="; the range of one camera's reward")
+        fallback = check_real("fallback", fallback, ge=-1.0, le=1.0, note="the range of one camera's reward")
         min_confidence = check_real("min_confidence", min_confidence, ge=0.0, le=1.0)
         super().__init__(list(position_keys) + list(confidence_keys or ()), out_key)
         self.image_size = image_size

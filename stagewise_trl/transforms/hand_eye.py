@@ -9,7 +9,7 @@ from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from stagewise_trl.transforms._checks import check_key
+from stagewise_trl.checks import check_key
 from stagewise_trl.transforms._offline import (
     require_keys,
     require_shape,

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
-from stagewise_trl.transforms._checks import check_int, check_keys
+from stagewise_trl.checks import check_int, check_keys
 from stagewise_trl.transforms._offline import require_shape, write_root_and_next
 
 __all__ = ["DownsampleImages"]

@@ -22,7 +22,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite
 
-from stagewise_trl.transforms._checks import check_key, check_real
+from stagewise_trl.checks import check_key, check_real
 from stagewise_trl.transforms._offline import require_shape
 from stagewise_trl.transforms._reward import RewardTransform
 
@@ -41,7 +41,7 @@ def sparse_reward(touch: torch.Tensor) -> torch.Tensor:
 
 
 def _check_slope(value: float, name: str, paper: float) -> float:
-    return check_real(name, value, lt=0.0, note=f"; paper: {name} < 0, Table I: {paper:.6g}")
+    return check_real(name, value, lt=0.0, note=f"paper: {name} < 0, Table I: {paper:.6g}")
 
 
 class SparsePenalty(RewardTransform):
@@ -60,7 +60,7 @@ class SparsePenalty(RewardTransform):
 
     def __init__(self, touch_key: NestedKey = "palm_touch", *, penalty: float = SPARSE_PENALTY,
                  out_key: NestedKey = "reward"):
-        penalty = check_real("penalty", penalty, le=0.0, note=f"; paper: {SPARSE_PENALTY}")
+        penalty = check_real("penalty", penalty, le=0.0, note=f"paper: {SPARSE_PENALTY}")
         super().__init__([check_key("touch_key", touch_key)], out_key)
         self.touch_key = self.in_keys[0]
         self.penalty = penalty
