@@ -348,13 +348,29 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
                       f"renders, {cfg['stage0']['epochs']} epoch(s), {cfg['image_size']}×{cfg['image_size']} images; "
                       f"stages 1 and 2 {cfg['stage1']['total_frames']} and {cfg['stage2']['total_frames']} env steps "
                       "(the paper: 200 000 iterations on a GPU)."]
-    lines += ["", "## Wall times", "",
-              "| protocol | reward | stage 3 (mean over seeds) | stages 0-2 (per seed, the run that built them) | "
-              "seeds |", "|---|---|---|---|---|"]
+    lines += ["", "## Wall times, and the paper's budget projected from them", "",
+              "| protocol | reward | stage 3 (mean over seeds) | per 1000 training episodes | at the paper's "
+              "episodes (linear) | stages 0-2 (per seed, the run that built them) | seeds |",
+              "|---|---|---|---|---|---|---|"]
+    grid_s = 0.0
     for p in protocols:
-        for e in summary[p].values():
-            lines.append(f"| {p} | `{e['reward']}` | {_minutes(e['wall_s'])} | {_minutes(e['stages_wall_s'])} | "
-                         f"{', '.join(map(str, e['seeds']))} |")
+        paper_episodes = PAPER_EPISODES.get(p, (None,))[0]
+        for key, e in summary[p].items():
+            per_1000 = _mean([w / n * 1000 for w, n in zip(e["wall_s"], e["train_episodes"]) if w and n])
+            projected = per_1000 * paper_episodes / 1000 if per_1000 is not None and paper_episodes else None
+            if projected is not None:  # the paper's grid: 3 seeds per reward, r_sparsePen once per protocol
+                grid_s += projected * (1 if key == "sparse_pen" else 3)
+            lines.append(f"| {p} | `{e['reward']}` | {_minutes(e['wall_s'])} | {_minutes([per_1000])} | "
+                         f"{_minutes([projected])} | {_minutes(e['stages_wall_s'])} | {', '.join(map(str, e['seeds']))} |")
+    stages_s = _mean([w for p in protocols for e in summary[p].values() for w in e["stages_wall_s"]])
+    if grid_s:
+        grid_s += 3 * (stages_s or 0.0)  # stages 0-2 once per seed
+        lines += ["", f"Projected wall time of the paper's grid (the rewards above × P1/P2 × 3 seeds, r_sparsePen "
+                      f"once per protocol, stages 0-2 once per seed) on this machine, one run at a time: "
+                      f"{grid_s / 3600:.1f} h; on N machines of this kind under the launcher ≈ {grid_s / 3600:.1f} h / N "
+                      "(runs are independent once a seed's stages exist). Linear in episodes: a learned policy "
+                      "touches within a few steps, so its later episodes are cheaper than the early ones measured "
+                      "here, and one that never touches runs every episode to its 100-step limit."]
     machines = []
     for r in runs:
         m = r["summary"].get("machine")
