@@ -272,37 +272,43 @@ class TrainSuccessCounter:
 
 
 @torch.no_grad()
-def touch_test(policy, env_fn: Callable[[], EnvBase], *, episodes: int, seed: int, max_steps: int = 100
-               ) -> dict[str, float]:
+def touch_test(policy, env_fn: Callable[[], EnvBase], *, episodes: int, seed: int, max_steps: int = 100,
+               success_key: str = "palm_touch") -> dict[str, float]:
     """Test episodes of a touch policy (run as given; wrap in DETERMINISTIC for noise-free tests).
 
-    Per episode (the first of each robot in a rollout): success = a palm touch at some step; of the
-    touches, the share with the palm facing the ball (``privileged/palm_facing_object`` at the touch
-    step); and the share of episodes in which another link touched the ball.
+    Per episode (the first of each robot in a rollout): success = ``success_key`` (the palm touch, or
+    ``palm_touch_strict`` for the strict event) at some step; of the touches, the share with the palm
+    facing the ball (``privileged/palm_facing_object`` at the touch step) and the share that were
+    strict touches (pad contact normal within 45° of the pad's); and the share of episodes in which
+    another link touched the ball.
     """
     env = env_fn()
     env.set_seed(seed)
-    succ, facing, other, lengths = [], [], [], []
+    succ, facing, strict, other, lengths = [], [], [], [], []
     while len(succ) < episodes:
         roll, before_end = first_episodes(env.rollout(max_steps, policy, break_when_any_done=False))
         nxt = roll["next"]
-        touch = nxt["palm_touch"].reshape(before_end.shape) & before_end
+        touch = nxt[success_key].reshape(before_end.shape) & before_end
         face = nxt["privileged", "palm_facing_object"].reshape(before_end.shape)
+        true_palm = nxt["palm_touch_strict"].reshape(before_end.shape)
         contact = nxt["privileged", "other_contact_object"].reshape(before_end.shape) & before_end
         succ += touch.any(-1).tolist()
         facing += [bool(f[t].any()) if t.any() else None for f, t in zip(face, touch)]
+        strict += [bool(f[t].any()) if t.any() else None for f, t in zip(true_palm, touch)]
         other += contact.any(-1).tolist()
         lengths += before_end.sum(-1).tolist()
     env.close()
     succ, other, lengths = succ[:episodes], other[:episodes], lengths[:episodes]
     facing = [f for f in facing[:episodes] if f is not None]
+    strict = [f for f in strict[:episodes] if f is not None]
     return {"episodes": episodes, "success_rate": float(np.mean(succ)),
             "palm_facing_share": float(np.mean(facing)) if facing else float("nan"),
+            "strict_touch_share": float(np.mean(strict)) if strict else float("nan"),
             "other_link_contact_rate": float(np.mean(other)), "episode_length": float(np.mean(lengths))}
 
 
 def random_touch_rate(protocol: str, episodes: int = 200, num_envs: int = 20, seed: int = 1,
-                      **env_options: Any) -> dict[str, float]:
+                      success_key: str = "palm_touch", **env_options: Any) -> dict[str, float]:
     """How often a uniformly random policy touches the ball: the floor drawn under every touch curve.
 
     Actions are uniform over the action bounds (DESIGN: the random rate from the P1 pose makes
@@ -323,7 +329,7 @@ def random_touch_rate(protocol: str, episodes: int = 200, num_envs: int = 20, se
         td["action"] = low + (high - low) * torch.rand(low.shape, generator=gen)
         step, td = env.step_and_maybe_reset(td)
         nxt = step["next"]
-        episode_touch |= nxt["palm_touch"].reshape(-1)
+        episode_touch |= nxt[success_key].reshape(-1)
         episode_block |= nxt["blocked"].reshape(-1)
         done = nxt["done"].reshape(-1)
         done_episodes += int(done.sum())

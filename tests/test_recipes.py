@@ -76,6 +76,19 @@ def test_touch_recipe_baselines_need_no_learned_stage(tmp_path):
     assert (tmp_path / "seed0" / "r_cart_P1_ddpg" / "results.json").is_file()
 
 
+def test_strict_touch_event_is_the_terminal_event_the_sparse_reward_and_the_success(tmp_path):
+    from stagewise_trl.stages.touch import make_reward
+
+    shaping = make_reward("r_cart", touch_key="palm_touch_strict")[-1]
+    assert "palm_touch_strict" in shaping.in_keys
+    touch = _load("touch")
+    touch.main(compose("touch", [f"out_dir={tmp_path}", "reward=r_sparsePen", "touch.touch_event=strict",
+                                 *TINY_CHAIN]))
+    results = json.loads((tmp_path / "seed0" / "r_sparsePen_P1_ddpg" / "results.json").read_text())
+    assert results["touch_event"] == "strict" and results["config"]["touch_event"] == "strict"
+    assert all("strict_touch_share" in t for t in results["test"]["last"].values())
+
+
 def test_random_ball_baseline_holds_the_head_at_the_analytic_gaze_of_each_ball(tmp_path):
     import numpy as np
 

@@ -41,6 +41,7 @@ from stagewise_trl.exploration import touch_sigma
 from stagewise_trl.models import HandEyeMLP, make_touch_actor, make_touch_critic
 from stagewise_trl.stages.fixation import privileged_leaves
 from stagewise_trl.tasks import PROTOCOLS, make_env, scene
+from stagewise_trl.tasks.touch import TOUCH_EVENTS
 from stagewise_trl.trainer import (
     DDPGConfig,
     OffPolicyTrainer,
@@ -65,6 +66,7 @@ __all__ = ["REWARDS", "ALGORITHMS", "BALLS", "BALL_REGION", "TouchConfig", "ball
 REWARDS = ("r_cam", "r_cam_oracle", "r_cart", "r_sparsePen")
 ALGORITHMS = ("ddpg", "td3")
 BALLS = ("fixed", "random")
+TOUCH_KEYS = {"palm": "palm_touch", "strict": "palm_touch_strict"}  # touch_event -> the flag that is success
 # ball=random (ours, beyond the paper): x and y ranges (m) of the ball positions, a 20 cm square around
 # the default ball (0.6, 0.1) inside the palm's reach (tasks.common.check_ball_xy).
 BALL_REGION = ((0.5, 0.7), (0.0, 0.2))
@@ -92,6 +94,9 @@ class TouchConfig:
     ball: str = param("fixed", "fixed: the ball at ball_xy (paper) | random: a new ball each episode from a pool of "
                                "positions in BALL_REGION, the head at stage 1's q_fix of it; tested on held-out "
                                "positions (ours)")
+    touch_event: str = param("palm", "what ends an episode and earns r_sparse, and what success counts: palm (paper: "
+                                     "palm-pad contact) | strict (ours: a pad contact whose normal is within 45° of "
+                                     "the pad's, a true palm touch)")
     ball_pool_size: int = param(64, "ball=random: training positions, each with its own q_fix (our choice)")
     test_ball_positions: int = param(16, "ball=random: held-out test positions (our choice)")
     backtrack: bool = param(True, "the paper's training-time contact trick (ContactBacktrack)")
@@ -122,6 +127,7 @@ class TouchConfig:
         choice("protocol", self.protocol, PROTOCOLS)
         choice("algorithm", self.algorithm, ALGORITHMS)
         choice("ball", self.ball, BALLS)
+        choice("touch_event", self.touch_event, TOUCH_EVENTS)
         choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
         for name in ("train_episodes", "num_envs", "episode_length", "backtrack_buffer", "eval_every_episodes",
                      "eval_episodes", "window", "threads", "ball_pool_size", "test_ball_positions"):
@@ -186,24 +192,26 @@ def ball_positions(cfg: TouchConfig) -> dict[str, np.ndarray] | None:
 
 
 def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEyeMLP | None = None,
-                q_fix_key: str | None = None) -> list:
+                q_fix_key: str | None = None, touch_key: str = "palm_touch") -> list:
     """The reward transforms of ``reward`` (see the module docstring).
 
     r_cam reads q_fix from ``q_fix_key`` when given (ball=random: the head is held at each episode's
-    q_fix, so ``"q_camera"``), else holds the tensor ``q_fix``.
+    q_fix, so ``"q_camera"``), else holds the tensor ``q_fix``. ``touch_key``: the flag that earns
+    r_sparse (``palm_touch_strict`` with the strict touch event).
     """
     choice("reward", reward, REWARDS)
     if reward == "r_cam":
         if (q_fix is None and q_fix_key is None) or f_eta is None:
             raise ValueError("r_cam needs q_fix (stage 1 on the ball) and f_eta (stage 2): run stages 0-2 first")
-        shaping = CameraSpaceShaping(q_fix_key=q_fix_key) if q_fix_key is not None else CameraSpaceShaping(q_fix)
+        shaping = (CameraSpaceShaping(q_fix_key=q_fix_key, touch_key=touch_key) if q_fix_key is not None
+                   else CameraSpaceShaping(q_fix, touch_key=touch_key))
         return [HandEyeLookup(f_eta), shaping]
     if reward == "r_cam_oracle":
         return [CameraSpaceShaping(q_fix_key=("privileged", "object_fixation_q_camera"),
-                                   q_virt_key=("privileged", "hand_fixation_q_camera"))]
+                                   q_virt_key=("privileged", "hand_fixation_q_camera"), touch_key=touch_key)]
     if reward == "r_cart":
-        return [CartesianShaping()]
-    return [SparsePenalty()]
+        return [CartesianShaping(touch_key=touch_key)]
+    return [SparsePenalty(touch_key)]
 
 
 def _ball_options(cfg: TouchConfig, q_fix) -> tuple[dict, dict, dict]:
@@ -240,11 +248,13 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_e
     ball=random (``ball_positions``); only r_cam reads it.
     """
     torch.set_num_threads(cfg.threads)
-    base = dict(protocol=cfg.protocol, episode_length=cfg.episode_length)
+    base = dict(protocol=cfg.protocol, episode_length=cfg.episode_length, touch_event=cfg.touch_event)
+    success_key = TOUCH_KEYS[cfg.touch_event]
     train_balls, test_balls, ball_record = _ball_options(cfg, q_fix)
     env_opts, test_opts = dict(base, **train_balls), dict(base, **test_balls)
     reward = make_reward(cfg.reward, q_fix=q_fix if cfg.ball == "fixed" else None, f_eta=f_eta,
-                         q_fix_key="q_camera" if cfg.ball == "random" else None)  # fails before any training
+                         q_fix_key="q_camera" if cfg.ball == "random" else None,
+                         touch_key=success_key)  # fails before any training
 
     def train_env():
         env = make_env("touch", num_envs=cfg.num_envs, seed=cfg.seed, **env_opts)
@@ -264,7 +274,7 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_e
     actor, critic = make_touch_actor(spec), make_touch_critic(spec)
     build = make_td3_update if cfg.algorithm == "td3" else make_ddpg_update
     update = build(actor, critic, spec, cfg.ddpg_config())
-    counter = TrainSuccessCounter("palm_touch", window=cfg.window)
+    counter = TrainSuccessCounter(success_key, window=cfg.window)
     periodic = P1_TEST_PERTURBATION_DEG if cfg.protocol == "P1" else 0.0
     run_config = {"stage": "touch", **{k: v for k, v in to_dict(cfg).items()
                                        if k not in ("out_dir", "threads", "progress", "wandb_mode", "wandb_group")},
@@ -274,7 +284,7 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_e
         exploration=make_exploration(spec, touch_sigma(sigma_trans=cfg.sigma_trans, sigma_rot=cfg.sigma_rot),
                                      seed=cfg.seed + 1),
         replay_buffer=make_replay_buffer(cfg.buffer_size),
-        evaluation=EpisodeSuccess(eval_env(periodic, num_envs=min(cfg.eval_episodes, 10)),
+        evaluation=EpisodeSuccess(eval_env(periodic, num_envs=min(cfg.eval_episodes, 10)), success_key=success_key,
                                   max_steps=cfg.episode_length),
         on_batch=[counter], run_config=run_config)
     t0 = time.perf_counter()
@@ -286,7 +296,7 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_e
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         def test_all(policy) -> dict[str, dict]:
             return {name: touch_test(policy, eval_env(pert, num_envs=50, seed=cfg.seed + 20_000 + i, held_out=True),
-                                     episodes=n,
+                                     episodes=n, success_key=success_key,
                                      seed=cfg.seed + 20_000 + i, max_steps=cfg.episode_length)
                     for i, (name, (n, pert)) in enumerate(cfg.test_plan().items())}
 
@@ -296,8 +306,10 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_e
             load_policy(summary["best_policy"], best_actor)
             tests["best"] = test_all(best_actor)
     random_rate = random_rate or random_touch_rate(cfg.protocol, episodes=200, num_envs=20, seed=cfg.seed + 7,
+                                                   success_key=success_key, touch_event=cfg.touch_event,
                                                    **test_balls)
     results = {"reward": cfg.reward, "protocol": cfg.protocol, "algorithm": cfg.algorithm, "seed": cfg.seed,
+               "touch_event": cfg.touch_event,
                "train_episodes": summary["episodes"], "frames": summary["frames"], "updates": summary["updates"],
                "wall_s": wall, "ball": cfg.ball, **ball_record, "test": tests,
                "random_policy_touch_rate": random_rate["touch_rate"],
