@@ -239,6 +239,7 @@ def summarise(runs: Sequence[dict]) -> dict:
         entry: dict[str, Any] = {"reward": members[0]["results"]["reward"],
                                  "algorithm": members[0]["results"].get("algorithm", "ddpg"),
                                  "seeds": [], "test_success": [], "test_success_last": [], "palm_facing_share": [],
+                                 "strict_touch_share": [],
                                  "other_link_contact_rate": [], "random_policy_touch_rate": [], "wall_s": [],
                                  "stages_wall_s": [], "run_wall_s": [], "train_episodes": [], "runs": []}
         if protocol == "P1":
@@ -253,6 +254,7 @@ def summarise(runs: Sequence[dict]) -> dict:
             last = res["test"]["last"]
             entry["test_success_last"].append(last[_primary(last)]["success_rate"])
             entry["palm_facing_share"].append(main.get("palm_facing_share"))
+            entry["strict_touch_share"].append(main.get("strict_touch_share"))
             entry["other_link_contact_rate"].append(main.get("other_link_contact_rate"))
             if protocol == "P1":
                 entry["test_success_perturbed"].append(tests.get("perturbed", {}).get("success_rate"))
@@ -324,16 +326,21 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
               "`test_success_perturbed` holds the test from U(±3°) perturbed initial joints); P2: uniform "
               "initial joints. The paper gives no test number for r_sparsePen: its training touching "
               "frequency stays ≈ 0 (Figs. 4-5). r_cam_oracle is our ablation (r_cam with analytic stages 1-2).", ""]
-    lines += ["### Palm facing the ball, and other-link contacts (share of test touches / episodes)", "",
-              "| reward | " + " | ".join(f"{p} palm facing | {p} other-link contact" for p in protocols) + " |",
-              "|---|" + "---|---|" * len(protocols)]
+    lines += ["### Palm facing the ball, strict touches, other-link contacts (share of test touches / episodes)", "",
+              "| reward | " + " | ".join(f"{p} palm facing | {p} strict touch | {p} other-link contact"
+                                       for p in protocols) + " |",
+              "|---|" + "---|---|---|" * len(protocols)]
     for key in keys:
         row = [f"`{rewards.get(key, key)}`"]
         for p in protocols:
             e = summary[p].get(key)
             row += [_pct(_mean(e["palm_facing_share"])) if e else "—",
+                    _pct(_mean(e.get("strict_touch_share", []))) if e else "—",
                     _pct(_mean(e["other_link_contact_rate"])) if e else "—"]
         lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Palm facing: the palm's normal within 45° of the direction to the ball at the touch step; "
+              "strict touch: the pad's contact normal within 45° of the pad's normal (`touch_event=strict`'s "
+              "event); other-link contact: the share of test episodes in which another link touched the ball."]
     lines += ["", "## Budgets", "",
               "| protocol | training episodes (ours) | paper | test episodes (ours) | paper |", "|---|---|---|---|---|"]
     for p in protocols:
