@@ -274,6 +274,14 @@ def summarise(runs: Sequence[dict]) -> dict:
     return out
 
 
+def _label(key: str, rewards: dict[str, str]) -> str:
+    """A table's reward cell: `r_cam`, or `r_cam` (td3) for another algorithm's runs (key cam_td3)."""
+    base, _, algorithm = key.rpartition("_")
+    if key not in rewards and base in rewards and algorithm in ALGORITHMS:
+        return f"`{rewards[base]}` ({algorithm})"
+    return f"`{rewards.get(key, key)}`"
+
+
 def _pct(x: float | None) -> str:
     return "—" if x is None else f"{100 * x:.1f} %"
 
@@ -314,7 +322,7 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
              "| reward | " + " | ".join(f"{p} ours (mean ± sd) | {p} per seed (%) | {p} paper" for p in protocols) + " |",
              "|---|" + "---|---|---|" * len(protocols)]
     for key in keys:
-        row = [f"`{rewards.get(key, key)}`"]
+        row = [_label(key, rewards)]
         for p in protocols:
             mean, seeds = _cell(summary[p].get(key))
             row += [mean, seeds, PAPER.get(p, {}).get(key, "—")]
@@ -331,7 +339,7 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
                                        for p in protocols) + " |",
               "|---|" + "---|---|---|" * len(protocols)]
     for key in keys:
-        row = [f"`{rewards.get(key, key)}`"]
+        row = [_label(key, rewards)]
         for p in protocols:
             e = summary[p].get(key)
             row += [_pct(_mean(e["palm_facing_share"])) if e else "—",
@@ -356,7 +364,7 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
                       f"stages 1 and 2 {cfg['stage1']['total_frames']} and {cfg['stage2']['total_frames']} env steps "
                       "(the paper: 200 000 iterations on a GPU)."]
     lines += ["", "## Wall times, and the paper's budget projected from them", "",
-              "| protocol | reward | stage 3 (mean over seeds) | per 1000 training episodes | at the paper's "
+              "| protocol | reward, algorithm | stage 3 (mean over seeds) | per 1000 training episodes | at the paper's "
               "episodes (linear) | stages 0-2 (per seed, the run that built them) | seeds |",
               "|---|---|---|---|---|---|---|"]
     grid_s = 0.0
@@ -365,14 +373,14 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
         for key, e in summary[p].items():
             per_1000 = _mean([w / n * 1000 for w, n in zip(e["wall_s"], e["train_episodes"]) if w and n])
             projected = per_1000 * paper_episodes / 1000 if per_1000 is not None and paper_episodes else None
-            if projected is not None:  # the paper's grid: 3 seeds per reward, r_sparsePen once per protocol
-                grid_s += projected * (1 if key == "sparse_pen" else 3)
-            lines.append(f"| {p} | `{e['reward']}` | {_minutes(e['wall_s'])} | {_minutes([per_1000])} | "
+            if projected is not None and key in KEYS.values():  # the paper's grid (its algorithm, DDPG): 3 seeds
+                grid_s += projected * (1 if key == "sparse_pen" else 3)  # per reward, r_sparsePen once per protocol
+            lines.append(f"| {p} | `{e['reward']}` {e['algorithm']} | {_minutes(e['wall_s'])} | {_minutes([per_1000])} | "
                          f"{_minutes([projected])} | {_minutes(e['stages_wall_s'])} | {', '.join(map(str, e['seeds']))} |")
     stages_s = _mean([w for p in protocols for e in summary[p].values() for w in e["stages_wall_s"]])
     if grid_s:
         grid_s += 3 * (stages_s or 0.0)  # stages 0-2 once per seed
-        lines += ["", f"Projected wall time of the paper's grid (the rewards above × P1/P2 × 3 seeds, r_sparsePen "
+        lines += ["", f"Projected wall time of the paper's grid (the DDPG rewards above × P1/P2 × 3 seeds, r_sparsePen "
                       f"once per protocol, stages 0-2 once per seed) on this machine, one run at a time: "
                       f"{grid_s / 3600:.1f} h; on N machines of this kind under the launcher ≈ {grid_s / 3600:.1f} h / N "
                       "(runs are independent once a seed's stages exist). Linear in episodes: a learned policy "
