@@ -41,7 +41,7 @@ from stagewise_trl.exploration import touch_sigma
 from stagewise_trl.models import HandEyeMLP, make_touch_actor, make_touch_critic
 from stagewise_trl.stages.fixation import privileged_leaves
 from stagewise_trl.tasks import PROTOCOLS, make_env, scene
-from stagewise_trl.tasks.touch import TOUCH_EVENTS
+from stagewise_trl.tasks.touch import EVENT_FLAGS, TOUCH_EVENTS
 from stagewise_trl.trainer import (
     DDPGConfig,
     OffPolicyTrainer,
@@ -66,7 +66,6 @@ __all__ = ["REWARDS", "ALGORITHMS", "BALLS", "BALL_REGION", "TouchConfig", "ball
 REWARDS = ("r_cam", "r_cam_oracle", "r_cart", "r_sparsePen")
 ALGORITHMS = ("ddpg", "td3")
 BALLS = ("fixed", "random")
-TOUCH_KEYS = {"palm": "palm_touch", "strict": "palm_touch_strict"}  # touch_event -> the flag that is success
 # ball=random (ours, beyond the paper): x and y ranges (m) of the ball positions, a 20 cm square around
 # the default ball (0.6, 0.1) inside the palm's reach (tasks.common.check_ball_xy).
 BALL_REGION = ((0.5, 0.7), (0.0, 0.2))
@@ -249,7 +248,7 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_e
     """
     torch.set_num_threads(cfg.threads)
     base = dict(protocol=cfg.protocol, episode_length=cfg.episode_length, touch_event=cfg.touch_event)
-    success_key = TOUCH_KEYS[cfg.touch_event]
+    success_key = EVENT_FLAGS[cfg.touch_event]  # the terminal event is what success counts
     train_balls, test_balls, ball_record = _ball_options(cfg, q_fix)
     env_opts, test_opts = dict(base, **train_balls), dict(base, **test_balls)
     reward = make_reward(cfg.reward, q_fix=q_fix if cfg.ball == "fixed" else None, f_eta=f_eta,

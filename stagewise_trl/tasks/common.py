@@ -30,9 +30,8 @@ from dm_control.rl import control
 from dm_control.suite import base
 from dm_env import specs
 
-# The option checks live in stagewise_trl.checks (shared with the transforms, which must not import the
-# simulator); check_bool, check_choice and check_real stay importable from here.
-from stagewise_trl.checks import check_bool, check_choice, check_int, check_real, check_vector  # noqa: F401
+# The option checks live in stagewise_trl.checks (shared with the transforms, which must not import the simulator).
+from stagewise_trl.checks import check_int, check_vector
 from stagewise_trl.tasks import scene
 
 MAX_IMAGE_SIZE = 1024  # offscreen buffers above this fail on common GL drivers

@@ -36,7 +36,9 @@ from stagewise_trl.tasks.common import (
 )
 
 PROTOCOLS = ("P1", "P2")
-TOUCH_EVENTS = ("palm", "strict")  # what ends an episode as terminated (see the module docstring)
+# touch_event -> the observed flag that is that event (it ends an episode as terminated; module docstring)
+EVENT_FLAGS = {"palm": "palm_touch", "strict": "palm_touch_strict"}
+TOUCH_EVENTS = tuple(EVENT_FLAGS)
 ACTION_BOUND_DEG = 5.0  # our choice (DESIGN §4: Δ up to ~5° a step)
 CONTROL_SUBSTEPS = 10  # our choice: 0.05 s control period (10 × 5 ms)
 DEFAULT_BALL_XY = scene.DEFAULT_BALL_XY

@@ -42,7 +42,7 @@ from tensordict import TensorDictBase
 from stagewise_trl.checks import check_int
 from stagewise_trl.tasks import scene
 from stagewise_trl.tasks.env import BatchEnvBase
-from stagewise_trl.tasks.touch import COS_STRICT, MAX_INITIAL_TRIES, TouchTask, derive_geometry
+from stagewise_trl.tasks.touch import COS_STRICT, EVENT_FLAGS, MAX_INITIAL_TRIES, TouchTask, derive_geometry
 
 # Our choice: at most this many palm_pad ↔ ball contacts are read per step. MuJoCo's sphere–box
 # collider makes one, so the flags equal the task's, which reads them all.
@@ -141,7 +141,7 @@ class VectorTouchEnv(BatchEnvBase):
         self._cam_pos = np.zeros((len(scene.CAMERAS), n, 3))
         self._cam_mat = np.zeros((len(scene.CAMERAS), n, 9))
         self._steps = np.zeros(n, dtype=np.int64)
-        self._event_key = "palm_touch_strict" if task.touch_event == "strict" else "palm_touch"
+        self._event_key = EVENT_FLAGS[task.touch_event]
         self._obs: dict[str, np.ndarray] | None = None  # last observation of every robot (flat names)
         # As DMControlBatchEnv's robots without a last observation: reset by the next reset call
         # whatever its "_reset" mask (at construction, and after set_seed until stepped).
