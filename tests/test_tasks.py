@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from dm_control import suite
+from palm_control import jacobian_step
 from torchrl.envs import SerialEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -112,17 +113,6 @@ def test_touch_actions_clipped_and_joint_limits_respected():
             td = env.reset()
 
 
-def _jacobian_step(physics, target_velocity, bound):
-    """Joint step (rad) moving the palm at ``target_velocity`` (m/step) without rotating it."""
-    model, data = physics.model.ptr, physics.data.ptr
-    idx = physics.index
-    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
-    mujoco.mj_jacSite(model, data, jacp, jacr, idx.palm_site)
-    jac = np.vstack([jacp[:, idx.arm_dof], jacr[:, idx.arm_dof]])
-    dq = np.linalg.lstsq(jac, np.concatenate([target_velocity, np.zeros(3)]), rcond=None)[0]
-    return np.clip(dq, -bound, bound)
-
-
 def _lower_palm_onto_ball(episode_length: int = 100):
     """Put the ball under the palm of the P1 pose (privileged data), then lower the palm onto it.
 
@@ -135,7 +125,7 @@ def _lower_palm_onto_ball(episode_length: int = 100):
     physics = env.dm_envs[0].physics
     bound = float(env.action_spec.space.high[0])
     for step in range(100):  # noqa: B007  (read after the loop)
-        td["action"] = torch.as_tensor(_jacobian_step(physics, np.array([0.0, 0.0, -0.01]), bound),
+        td["action"] = torch.as_tensor(jacobian_step(physics, np.array([0.0, 0.0, -0.01]), bound),
                                        dtype=torch.float32)
         td = env.step(td)["next"]
         if td["done"].item():
@@ -182,7 +172,7 @@ def test_the_palm_touches_the_ball_from_above_at_every_corner_of_the_valid_regio
         offset = ball[:2] - td["privileged", "palm_pos"].numpy()[:2]
         distance = float(np.linalg.norm(offset))
         velocity = np.array([*offset, 0.0]) * min(1.0, 0.01 / distance) if distance > 0.01 else np.array([*offset, -0.01])
-        td["action"] = torch.as_tensor(_jacobian_step(physics, velocity, bound), dtype=torch.float32)
+        td["action"] = torch.as_tensor(jacobian_step(physics, velocity, bound), dtype=torch.float32)
         td = env.step(td)["next"]
         if td["done"].item():
             break
@@ -526,7 +516,7 @@ def _swipe_into_ball(elevation_deg: float, **options):
         palm = td["privileged", "palm_pos"].numpy().astype(np.float64)
         dz = float(np.clip(height - palm[2], -0.01, 0.01))
         sideways = 0.004 if abs(height - palm[2]) < 0.002 else 0.0  # level first, then swipe
-        td["action"] = torch.as_tensor(_jacobian_step(physics, np.array([sideways, -0.5 * palm[1], dz]), bound),
+        td["action"] = torch.as_tensor(jacobian_step(physics, np.array([sideways, -0.5 * palm[1], dz]), bound),
                                        dtype=torch.float32)
         td = env.step(td)["next"]
         if td["palm_touch"].item() or td["blocked"].item():
@@ -564,7 +554,7 @@ def test_touch_event_strict_ends_episodes_on_strict_touches_only():
     physics = env.dm_envs[0].physics
     bound = float(env.action_spec.space.high[0])
     for _ in range(100):
-        td["action"] = torch.as_tensor(_jacobian_step(physics, np.array([0.0, 0.0, -0.01]), bound), dtype=torch.float32)
+        td["action"] = torch.as_tensor(jacobian_step(physics, np.array([0.0, 0.0, -0.01]), bound), dtype=torch.float32)
         td = env.step(td)["next"]
         if td["done"].item():
             break

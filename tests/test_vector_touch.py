@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import warnings
 
-import mujoco
 import numpy as np
 import pytest
 import torch
+from palm_control import jacobian_step
 from torchrl.envs import SerialEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
@@ -40,15 +40,19 @@ def assert_same(reference, vectorized, where: str) -> None:
             raise AssertionError(f"{where}: {key} differs (robots {rows}):\n{a}\n{b}")
 
 
-def _jacobian_step(physics, target_velocity, bound):
-    """Joint step (rad) moving the palm at ``target_velocity`` (m/step) without rotating it."""
-    model, data = physics.model.ptr, physics.data.ptr
-    idx = physics.index
-    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
-    mujoco.mj_jacSite(model, data, jacp, jacr, idx.palm_site)
-    jac = np.vstack([jacp[:, idx.arm_dof], jacr[:, idx.arm_dof]])
-    dq = np.linalg.lstsq(jac, np.concatenate([target_velocity, np.zeros(3)]), rcond=None)[0]
-    return np.clip(dq, -bound, bound)
+def assert_same_random_episodes(a, b, *, steps: int, seed: int) -> None:
+    """The same uniform random actions on both envs, with automatic resets: every step's output and
+    the next step's input equal."""
+    td_a, td_b = a.reset(), b.reset()
+    generator = torch.Generator().manual_seed(seed)
+    low, high = a.action_spec.space.low, a.action_spec.space.high
+    for step in range(steps):
+        action = low + (high - low) * torch.rand(low.shape, generator=generator)
+        td_a["action"], td_b["action"] = action, action.clone()
+        out_a, td_a = a.step_and_maybe_reset(td_a)
+        out_b, td_b = b.step_and_maybe_reset(td_b)
+        assert_same(out_a, out_b, f"step {step}")
+        assert_same(td_a, td_b, f"after step {step}")
 
 
 @pytest.mark.parametrize("touch_event", ["palm", "strict"])
@@ -64,7 +68,7 @@ def test_same_episodes_step_by_step(touch_event):
     assert_same(td_ref, td_vec, "first reset")
     bound = float(ref.action_spec.space.high.max())
     # A joint step that lowers the palm from P1 (so that robots 0-3 come down onto the ball or the table).
-    down = torch.as_tensor(_jacobian_step(ref.dm_envs[0].physics, np.array([0.0, 0.0, -0.012]), bound),
+    down = torch.as_tensor(jacobian_step(ref.dm_envs[0].physics, np.array([0.0, 0.0, -0.012]), bound),
                            dtype=torch.float32)
     generator = torch.Generator().manual_seed(5)
     seen = dict.fromkeys(["palm_touch", "palm_touch_strict", "blocked", "other_contact_object",
@@ -128,7 +132,7 @@ def test_scripted_strict_touch_and_edge_swipe_are_equal_in_both_paths(mode, touc
         else:
             dz = float(np.clip(height - palm[2], -0.01, 0.01))
             velocity = np.array([0.004 if abs(height - palm[2]) < 0.002 else 0.0, -0.5 * palm[1], dz])
-        action = torch.as_tensor(_jacobian_step(physics, velocity, bound), dtype=torch.float32)
+        action = torch.as_tensor(jacobian_step(physics, velocity, bound), dtype=torch.float32)
         td_ref["action"], td_vec["action"] = action, action.clone()
         out_ref, out_vec = ref.step(td_ref)["next"], vec.step(td_vec)["next"]
         assert_same(out_ref, out_vec, f"{mode} step {step}")
@@ -153,16 +157,7 @@ POOL = dict(ball_pool=((0.55, 0.05), (0.65, 0.15), (0.6, 0.0)),
 def test_single_robot_and_p2_episodes_are_equal(num_envs, options):
     ref, vec = _pair(num_envs, seed=4, protocol="P2", episode_length=12, **options)
     assert ref.batch_size == vec.batch_size == (torch.Size([]) if num_envs == 1 else torch.Size([num_envs]))
-    td_ref, td_vec = ref.reset(), vec.reset()
-    generator = torch.Generator().manual_seed(1)
-    low, high = ref.action_spec.space.low, ref.action_spec.space.high
-    for step in range(40):
-        action = low + (high - low) * torch.rand(low.shape, generator=generator)
-        td_ref["action"], td_vec["action"] = action, action.clone()
-        out_ref, td_ref = ref.step_and_maybe_reset(td_ref)
-        out_vec, td_vec = vec.step_and_maybe_reset(td_vec)
-        assert_same(out_ref, out_vec, f"step {step}")
-        assert_same(td_ref, td_vec, f"after step {step}")
+    assert_same_random_episodes(ref, vec, steps=40, seed=1)
 
 
 def test_p2_resets_redraw_contact_poses_alike():
@@ -188,15 +183,7 @@ def test_threads_give_the_same_episodes():
     # mujoco.batch: bit-identical results at any thread count.
     one = VectorTouchEnv(num_envs=4, seed=3, protocol="P2", episode_length=15)
     two = VectorTouchEnv(num_envs=4, seed=3, protocol="P2", episode_length=15, num_threads=2)
-    td_one, td_two = one.reset(), two.reset()
-    generator = torch.Generator().manual_seed(2)
-    low, high = one.action_spec.space.low, one.action_spec.space.high
-    for step in range(35):
-        action = low + (high - low) * torch.rand(low.shape, generator=generator)
-        td_one["action"], td_two["action"] = action, action.clone()
-        out_one, td_one = one.step_and_maybe_reset(td_one)
-        out_two, td_two = two.step_and_maybe_reset(td_two)
-        assert_same(out_one, out_two, f"step {step}")
+    assert_same_random_episodes(one, two, steps=35, seed=2)
 
 
 @pytest.mark.parametrize("num_envs", [1, 3])
