@@ -146,9 +146,8 @@ WIRING = {
 BUDGETS = {
     # laptop: stage 0 at the recipe's defaults, since stage 1 needs a good detector (2400 x 40 and
     # 6000 x 20 renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed)
-    # test_scenes 100 (of 200): a stage's final evaluation took as long as its training (9 and 14 min)
-    "laptop": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 24_000, "test_scenes": 100},
-               "stage2": {"total_frames": 24_000, "test_scenes": 100}, "touch": {"train_episodes": 600}},
+    "laptop": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 24_000},
+               "stage2": {"total_frames": 24_000}, "touch": {"train_episodes": 600}},
     "paper": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 48_000},
               "stage2": {"total_frames": 48_000},
               "touch": {"train_episodes": {"by": "protocol", "P1": 4000, "P2": 40_000}}},
@@ -161,8 +160,8 @@ BUDGETS = {
              "touch": {"train_episodes": 4, "test_episodes": 4, "eval_episodes": 4, "buffer_size": 10_000,
                        "video_episodes": 0}},
 }
-BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 50 epochs, stages 1-2 24 000 steps and 100 test "
-               "scenes, 600 touch episodes; ≈1 h on 2 cores) | paper (stage 0 12 000 x 50, stages 1-2 48 000, touch P1 4000 / "
+BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 50 epochs, stages 1-2 24 000 steps, 600 touch "
+               "episodes; ≈1 h on 2 cores) | paper (stage 0 12 000 x 50, stages 1-2 48 000, touch P1 4000 / "
                "P2 40 000 episodes: paper Table II) | tiny (a smoke run of seconds: CI)")
 
 

@@ -166,10 +166,12 @@ class FixationError:
         first: dict[str, list] = {c: [] for c in CAMERAS}
         last: dict[str, list] = {c: [] for c in CAMERAS}
         size = None
+        done_episodes = 0  # each rollout adds one episode per sub-env, not one
         with torch.no_grad():
-            while len(last[CAMERAS[0]]) < episodes:
+            while done_episodes < episodes:
                 roll = env.rollout(self.max_steps, policy, break_when_any_done=False)
                 roll = roll.reshape(-1, roll.shape[-1])
+                done_episodes += roll.shape[0]
                 size = ((self.image_size, self.image_size) if self.image_size is not None
                         else roll["pixels_left"].shape[-3:-1])
                 for c in CAMERAS:

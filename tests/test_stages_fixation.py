@@ -130,3 +130,22 @@ def test_hand_eye_learner_keeps_only_pairs_above_the_threshold_and_fits_online()
     assert torch.equal(clone.q_camera, learner.q_camera) and clone.updates == learner.updates
     with pytest.raises(KeyError, match="no \\('next', 'q_robot'\\)"):
         learner(TensorDict({"next": {"reward": torch.zeros(2, 1)}}, [2]))
+
+
+def test_fixation_error_runs_as_many_episodes_as_asked_not_one_rollout_per_episode():
+    # a batched env gives one episode per sub-env per rollout: 5 episodes on 2 robots are 3 rollouts
+    # (the loop once counted rollouts as episodes and ran 10x the final evaluation's episodes)
+    from stagewise_trl.evaluation import FixationError
+    from stagewise_trl.tasks import make_env
+
+    env = make_env("object_fixation", num_envs=2, image_size=16, episode_length=3, seed=5)
+    rollouts = []
+    rollout = env.rollout
+    env.rollout = lambda *a, **k: rollouts.append(1) or rollout(*a, **k)
+    evaluation = FixationError(lambda: env, max_steps=3)
+    errors = evaluation.final_errors(None, episodes=5, seed=7)
+    assert len(rollouts) == 3
+    assert all(v.shape == (5,) for v in errors.values())
+    summary = evaluation(None, episodes=2, seed=7)
+    assert len(rollouts) == 4 and 0 <= summary["final_median_px_left"]
+    evaluation.close()

@@ -87,7 +87,7 @@ class ObjectFixationConfig:
     keypoints: int = param(8, "soft-argmax keypoints of the encoder (our choice)")
     channels: int = param(8, "conv channels of the encoder (our choice: 16 costs 3x the FLOPs, no gain seen)")
     eval_every_frames: int = param(6_000, "frames between noise-free evaluations (our choice)")
-    eval_episodes: int = param(20, "episodes per periodic evaluation (our choice)")
+    eval_episodes: int = param(40, "episodes per periodic evaluation (our choice: picks the best policy)")
     test_scenes: int = param(200, "held-out scenes of the final evaluation (issue: 200)")
     checkpoint_every_frames: int = param(6_000, "frames between checkpoints (our choice)")
     seed: int = param(0, "seed of the envs, networks and noise")
