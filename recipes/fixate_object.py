@@ -40,8 +40,10 @@ class FixateObjectRecipe(ObjectFixationConfig):
         self.stage0_config()
 
     def stage0_config(self) -> stage0.PretrainAutoencoderConfig:
+        # one seed for the chain, as in recipes/touch.py: seed 0 here reuses touch.py's seed-0 stage 0
         return stage0.PretrainAutoencoderConfig(image_size=self.image_size, num_images=self.ae_num_images,
-                                                epochs=self.ae_epochs, threads=self.threads, out=self.autoencoder,
+                                                epochs=self.ae_epochs, seed=self.seed, threads=self.threads,
+                                                out=self.autoencoder,
                                                 log_dir=f"{self.out_dir}/stage0", progress=self.progress)
 
 

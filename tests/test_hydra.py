@@ -180,6 +180,8 @@ def test_single_stage_recipes_keep_their_flat_keys():
     _load("fixate_object")
     cfg = compose("fixate_object", ["total_frames=2400", "ae_epochs=3", "image_size=32"])
     assert (cfg.total_frames, cfg.stage0_config().epochs, cfg.stage0_config().image_size) == (2400, 3, 32)
+    # the chain's one seed, as in touch.py (stage 0 alone defaults to another)
+    assert compose("fixate_object", ["seed=4"]).stage0_config().seed == 4
     _load("pretrain_autoencoder")
     assert compose("pretrain_autoencoder", ["num_images=800"]).num_images == 800
 
