@@ -129,6 +129,8 @@ class DDPGConfig:
     critic_weight_decay: float = param(0.0, "critic L2 weight decay (our choice)")
     loss_function: str = param("l2", "critic TD loss: l2 | smooth_l1 | l1 (our choice)")
     fast_loss: bool = param(True, "lean tensor path in the loss (same numbers, ~1.5x faster updates; our choice)")
+    compile: bool = param(False, "torch.compile the lean loss, forward and backward (our choice: off; see the "
+                                 "README's ddpg_speed for what it gains and costs); DDPG only")
 
     def __post_init__(self) -> None:
         require(0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}")
@@ -136,6 +138,7 @@ class DDPGConfig:
         require(self.actor_lr > 0 and self.critic_lr > 0, "learning rates must be > 0")
         require(self.critic_weight_decay >= 0, "critic_weight_decay must be >= 0")
         choice("loss_function", self.loss_function, ("l2", "smooth_l1", "l1"))
+        require(self.fast_loss or not self.compile, "compile=True compiles the lean loss: it needs fast_loss=True")
 
 
 def find_nonfinite(td: TensorDictBase) -> list[Any]:
@@ -234,7 +237,7 @@ def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_s
     """DDPG + inverting gradients (bounds from ``action_spec``), TD(0) targets, as the paper trains."""
     config = config or DDPGConfig()
     loss = InvertingGradientDDPGLoss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
-                                     fast=config.fast_loss, **loss_kwargs)
+                                     fast=config.fast_loss, compile=config.compile, **loss_kwargs)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
     return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
                       critic_weight_decay=config.critic_weight_decay,
@@ -246,6 +249,8 @@ def make_td3_update(actor: TensorDictModule, critic: TensorDictModule, action_sp
     """TD3 (Fujimoto et al. 2018) with inverting gradients: twin critics, target-policy smoothing,
     the actor and targets updated every ``policy_delay`` steps (TD3's 2); same optimizer settings as DDPG."""
     config = config or DDPGConfig()
+    if config.compile:
+        raise ValueError("compile=True is implemented for DDPG's lean loss only; TD3 runs eagerly: set compile=False")
     loss = InvertingGradientTD3Loss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
                                     **loss_kwargs)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)

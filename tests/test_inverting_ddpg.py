@@ -258,3 +258,74 @@ def test_td3_actor_gradient_is_inverted_like_ddpg():
     # target smoothing in action units: 0.2 / 0.5 of the mean half-range
     half = float(((HIGH - LOW) / 2).mean())
     assert loss.policy_noise == pytest.approx(0.2 * half) and loss.noise_clip == pytest.approx(0.5 * half)
+
+
+# -- torch.compile: the same numbers, and a failed compilation falls back to eager ---------------------
+def _update_pair(compile_second: bool):
+    import copy
+
+    from stagewise_trl.trainer import DDPGConfig, make_ddpg_update
+
+    torch.manual_seed(5)
+    nets = (make_touch_actor(SPEC), make_touch_critic(SPEC))
+    twins = copy.deepcopy(nets)
+    return (make_ddpg_update(*nets, SPEC, DDPGConfig()),
+            make_ddpg_update(*twins, SPEC, DDPGConfig(compile=compile_second)))
+
+
+def _assert_same_training(eager, other, steps=3):
+    for i in range(steps):
+        a, b = eager(_batch(10 + i)), other(_batch(10 + i))
+        for key in ("loss_actor", "loss_value", "pred_value", "target_value", "td_error"):
+            assert torch.allclose(a[key], b[key], atol=1e-5, rtol=1e-4), (i, key)
+    pa, pb = list(eager.loss.parameters()), list(other.loss.parameters())
+    assert len(pa) == len(pb) > 0
+    assert all(torch.allclose(x, y, atol=1e-5) for x, y in zip(pa, pb, strict=True))
+
+
+@pytest.mark.slow  # compiles forward and backward: about a minute on 2 cores
+def test_compiled_update_trains_like_the_eager_one():
+    eager, compiled = _update_pair(True)
+    _assert_same_training(eager, compiled)
+    assert compiled.loss.compiled and compiled.loss.compile_seconds > 0
+    assert not eager.loss.compiled and eager.loss.compile_seconds is None
+
+
+_FAILING_COMPILER = """
+import sys, warnings
+sys.path.insert(0, {tests!r})
+import torch._inductor.config as inductor_config
+inductor_config.cpp.cxx = ("/nonexistent/c++",)  # a machine without a working C++ compiler
+from test_inverting_ddpg import _assert_same_training, _update_pair
+eager, fallback = _update_pair(True)
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    _assert_same_training(eager, fallback)
+print("WARNINGS", sum("torch.compile of the DDPG update failed" in str(w.message) for w in caught))
+print("COMPILED", fallback.loss.compiled)
+"""
+
+
+@pytest.mark.slow
+def test_a_failed_compilation_warns_once_and_runs_eagerly():
+    # a fresh process: in this one, kernels compiled by other tests would be reused without a compiler
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = _FAILING_COMPILER.format(tests=str(Path(__file__).parent))
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "WARNINGS 1" in run.stdout and "COMPILED False" in run.stdout, run.stdout + run.stderr[-2000:]
+
+
+def test_compile_is_refused_where_it_does_not_apply():
+    from stagewise_trl.stages.touch import TouchConfig
+    from stagewise_trl.trainer import DDPGConfig, make_td3_update
+
+    with pytest.raises(ValueError, match="fast_loss"):
+        DDPGConfig(compile=True, fast_loss=False)
+    with pytest.raises(ValueError, match="DDPG's lean loss only"):
+        make_td3_update(make_touch_actor(SPEC), make_touch_critic(SPEC), SPEC, DDPGConfig(compile=True))
+    with pytest.raises(Exception, match="algorithm=ddpg only"):
+        TouchConfig(compile=True, algorithm="td3")

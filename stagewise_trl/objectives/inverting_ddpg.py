@@ -20,11 +20,16 @@ Two code paths compute the same numbers (``tests/test_inverting_ddpg.py`` checks
   TensorDictParams (``to_module`` set once, not per call), so no parameter swapping happens per
   update. It removes most of the ~1.4 ms TensorDict/functional overhead per update that matters
   for the paper's small networks on a CPU (see ``benchmarks/ddpg_speed.py``).
+
+With ``compile=True`` the lean path's tensor work (both losses, forward and backward) runs through
+``torch.compile``; a compile failure falls back to the eager path with one warning.
 """
 
 from __future__ import annotations
 
 import copy
+import logging
+import warnings
 from typing import Any
 
 import torch
@@ -36,6 +41,8 @@ from torchrl.objectives.utils import ValueEstimators
 from torchrl.objectives.value import TD0Estimator
 
 from stagewise_trl.models.cache import feature_scope
+
+log = logging.getLogger("stagewise_trl.objectives")
 
 __all__ = ["InvertGradientFn", "invert_gradients", "invert_action_in", "InvertingGradientDDPGLoss",
            "InvertingGradientTD3Loss", "FastSoftUpdate", "action_bounds"]
@@ -142,18 +149,25 @@ class InvertingGradientDDPGLoss(DDPGLoss):
         low, high: explicit bounds, overriding the spec.
         delay_actor: target actor network, as in Lillicrap et al. (our choice; DDPGLoss's default is False).
         fast: use the lean tensor path when the modules allow it (same numbers, fewer TensorDict ops).
+        compile: run the lean path's tensor work through ``torch.compile`` (same numbers up to float
+            rounding; the first update pays the compilation). Needs ``fast``; where compilation
+            fails, one ``RuntimeWarning`` and the eager lean path.
         Other keyword arguments go to ``DDPGLoss``.
     """
 
     def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
                  action_spec: Any = None, low: torch.Tensor | None = None, high: torch.Tensor | None = None,
                  action_key: Any = "action", delay_actor: bool = True, delay_value: bool = True,
-                 fast: bool = True, **kwargs: Any) -> None:
+                 fast: bool = True, compile: bool = False, **kwargs: Any) -> None:
         super().__init__(actor_network, value_network, delay_actor=delay_actor, delay_value=delay_value, **kwargs)
         self.action_key = action_key
         register_bounds(self, actor_network, action_spec, low, high, action_key)
         self.__dict__["_lean"] = None  # built lazily (value estimator / keys may change after __init__)
         self.fast = fast
+        if compile and not fast:
+            raise ValueError("compile=True compiles the lean path: it needs fast=True")
+        self.__dict__["_compile"] = bool(compile)
+        self.__dict__["compile_seconds"] = None  # wall time of the first (compiling) call, once measured
 
     @property
     def fast(self) -> bool:
@@ -210,8 +224,68 @@ class InvertingGradientDDPGLoss(DDPGLoss):
             "critic_obs": [k for k in self.value_network.in_keys if k != self.action_key],
             "action_pos": list(self.value_network.in_keys).index(self.action_key),
         }
+        lean["core"] = self._lean_core(lean)
+        lean["compiled"] = self.__dict__["_compile"]
+        if lean["compiled"]:
+            lean["eager_core"] = lean["core"]
+            lean["core"] = torch.compile(lean["core"], dynamic=False)
         self.__dict__["_lean"] = lean
         return lean
+
+    def _lean_core(self, lean: dict):
+        """Both losses from tensors: the part ``compile=True`` hands to ``torch.compile``."""
+        actor, critic, target_actor = lean["actor"], lean["critic"], lean["target_actor"]
+        target_critic, detached_critic = lean["target_critic"], lean["detached_critic"]
+        action_pos, low, high, distance = lean["action_pos"], self.action_low, self.action_high, self._distance
+
+        def with_action(obs, action):
+            args = list(obs)
+            args.insert(action_pos, action)
+            return args
+
+        def core(actor_in, critic_obs, action, next_actor_in, next_critic_obs, reward, terminated, gamma):
+            # Critic: Q(s, a) against r + gamma * (1 - terminated) * Q'(s', pi'(s')).
+            pred = critic(*with_action(critic_obs, action)).squeeze(-1)
+            with torch.no_grad():
+                next_q = target_critic(*with_action(next_critic_obs, target_actor(*next_actor_in)))
+                target = (reward + gamma * (~terminated).to(next_q.dtype) * next_q).squeeze(-1)
+            loss_value = distance(pred, target).mean()
+            # Actor: -Q(s, pi(s)) with the critic's tensors detached, gradient inverted at the bounds.
+            pi = invert_gradients(actor(*actor_in), low, high)
+            loss_actor = -detached_critic(*with_action(critic_obs, pi)).mean()
+            return loss_value, loss_actor, pred.detach(), target
+
+        return core
+
+    def _run_core(self, lean: dict, args: tuple) -> tuple:
+        if not lean["compiled"] or self.__dict__["compile_seconds"] is not None:
+            return lean["core"](*args)
+        # first compiled call: compile forward and backward now (a gradient that accumulates
+        # nowhere), so a failure of either falls back here, not inside the caller's backward
+        import time
+
+        t0 = time.perf_counter()
+        try:
+            out = lean["core"](*args)
+            params = [p for p in (*lean["actor"].parameters(), *lean["critic"].parameters()) if p.requires_grad]
+            torch.autograd.grad(out[0] + out[1], params, allow_unused=True)
+            out = lean["core"](*args)  # the graph above was consumed by autograd.grad
+        except Exception as err:  # noqa: BLE001 - any compiler failure: the eager path computes the same
+            msg = f"torch.compile of the DDPG update failed ({type(err).__name__}: {err}); running it eagerly"
+            log.warning(msg)
+            warnings.warn(msg, RuntimeWarning, stacklevel=3)
+            lean["core"], lean["compiled"] = lean["eager_core"], False
+            self.__dict__["_compile"] = False
+            return lean["core"](*args)
+        self.__dict__["compile_seconds"] = time.perf_counter() - t0
+        log.info("compiled the DDPG update in %.1f s", self.__dict__["compile_seconds"])
+        return out
+
+    @property
+    def compiled(self) -> bool:
+        """Whether updates run compiled (False when asked for but the compilation failed)."""
+        lean = self.__dict__["_lean"]
+        return self.__dict__["_compile"] if lean is None else lean["compiled"]
 
     def _load_from_state_dict(self, *args, **kwargs):
         super()._load_from_state_dict(*args, **kwargs)
@@ -250,29 +324,13 @@ class InvertingGradientDDPGLoss(DDPGLoss):
             return super().forward(tensordict)  # PRB weights: the TorchRL path handles them
         keys = self.tensor_keys
         nxt = tensordict.get("next")
-        critic_obs, action_pos = lean["critic_obs"], lean["action_pos"]
-
-        def critic_args(source, action):
-            args = [source.get(k) for k in critic_obs]
-            args.insert(action_pos, action)
-            return args
-
-        # Critic: Q(s, a) against r + gamma * (1 - terminated) * Q'(s', pi'(s')).
-        pred = lean["critic"](*critic_args(tensordict, tensordict.get(self.action_key))).squeeze(-1)
+        critic_obs, actor_in = lean["critic_obs"], lean["actor_in"]
+        gamma = self._value_estimator.gamma  # read per call: a user may change it after the first update
+        args = ([tensordict.get(k) for k in actor_in], [tensordict.get(k) for k in critic_obs],
+                tensordict.get(self.action_key), [nxt.get(k) for k in actor_in], [nxt.get(k) for k in critic_obs],
+                nxt.get(keys.reward), nxt.get(keys.terminated), gamma)
+        loss_value, loss_actor, pred, target = self._run_core(lean, args)
         with torch.no_grad():
-            next_action = lean["target_actor"](*[nxt.get(k) for k in lean["actor_in"]])
-            next_q = lean["target_critic"](*critic_args(nxt, next_action))
-            not_term = (~nxt.get(keys.terminated)).to(next_q.dtype)
-            # gamma read per call, not frozen when the lean path was built: a user may change it later
-            gamma = self._value_estimator.gamma
-            target = (nxt.get(keys.reward) + gamma * not_term * next_q).squeeze(-1)
-        loss_value = self._distance(pred, target).mean()
-        # Actor: -Q(s, pi(s)) with the critic's tensors detached, gradient inverted at the bounds.
-        action = lean["actor"](*[tensordict.get(k) for k in lean["actor_in"]])
-        action = invert_gradients(action, self.action_low, self.action_high)
-        loss_actor = -lean["detached_critic"](*critic_args(tensordict, action)).mean()
-        with torch.no_grad():
-            pred = pred.detach()
             td_error = (pred - target).pow(2)
         tensordict.set(keys.priority, td_error)
         return TensorDict({"loss_actor": loss_actor, "loss_value": loss_value, "td_error": td_error,

@@ -106,6 +106,8 @@ class TouchConfig:
     tau: float = param(0.001, "soft target update rate (our choice, as Lillicrap et al.)")
     actor_lr: float = param(1e-4, "actor Adam learning rate (our choice, as Lillicrap et al.)")
     critic_lr: float = param(1e-3, "critic Adam learning rate (our choice, as Lillicrap et al.)")
+    compile: bool = param(False, "torch.compile the DDPG update (our choice: off, its compilation repays only in "
+                                 "long runs; README, ddpg_speed); algorithm=ddpg only")
     sigma_trans: float = param(0.01, "exploration std of the translating joints, rad (paper)")
     sigma_rot: float = param(0.04, "exploration std of the wrist joints, rad (paper; wrist = last 3: our choice)")
     init_random_episodes: int = param(10, "uniformly random warm-up episodes (our choice)")
@@ -125,6 +127,8 @@ class TouchConfig:
         choice("reward", self.reward, REWARDS)
         choice("protocol", self.protocol, PROTOCOLS)
         choice("algorithm", self.algorithm, ALGORITHMS)
+        require(not (self.compile and self.algorithm != "ddpg"),
+                f"compile=true is implemented for algorithm=ddpg only, got algorithm={self.algorithm}")
         choice("ball", self.ball, BALLS)
         choice("touch_event", self.touch_event, TOUCH_EVENTS)
         choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
@@ -164,7 +168,8 @@ class TouchConfig:
             wandb_group=self.wandb_group, seed=self.seed, num_threads=self.threads, progress=self.progress)
 
     def ddpg_config(self) -> DDPGConfig:
-        return DDPGConfig(gamma=self.gamma, tau=self.tau, actor_lr=self.actor_lr, critic_lr=self.critic_lr)
+        return DDPGConfig(gamma=self.gamma, tau=self.tau, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
+                          compile=self.compile)
 
     def test_plan(self) -> dict[str, tuple[int, float]]:
         """Test name -> (episodes, P1 perturbation in degrees)."""
