@@ -16,8 +16,13 @@
     N robots per step (TorchRL batched env / SB3 DummyVecEnv of direct adapters), one update per
     transition. ``nan`` when stable-baselines3 is not installed.
 
+(c) The same update with ``compile=True`` (``torch.compile`` of the lean loss, forward and backward),
+    its compilation time measured at the first call, and stage 1's pixel update against its
+    plain-PyTorch twin.
+
 Usage: ``python benchmarks/ddpg_speed.py [--quick]``. The last line is
-``ddpg_speed: update_ratio_vs_plain=<f> loop_steps_per_s=<f> loop_ratio_vs_sb3=<f or nan>``.
+``ddpg_speed: update_ratio_vs_plain=<f> loop_steps_per_s=<f> loop_ratio_vs_sb3=<f or nan> ...`` (then the
+pixel update's and the compiled update's ratios and the compilation seconds).
 """
 
 from __future__ import annotations
@@ -152,7 +157,14 @@ def bench_update(rounds: int, n: int, warmup: int = 50) -> dict:
     loss_torchrl = InvertingGradientDDPGLoss(copy.deepcopy(actor), copy.deepcopy(critic), fast=False)
     loss_torchrl.make_value_estimator(gamma=0.99)
     ours_torchrl_path = DDPGUpdate(loss_torchrl, actor_lr=1e-4, critic_lr=1e-3, tau=0.001)
-    fns = {"ours": lambda: ours(td), "ours_torchrl_path": lambda: ours_torchrl_path(td),
+    loss_compiled = InvertingGradientDDPGLoss(copy.deepcopy(actor), copy.deepcopy(critic), compile=True)
+    loss_compiled.make_value_estimator(gamma=0.99)
+    ours_compiled = DDPGUpdate(loss_compiled, actor_lr=1e-4, critic_lr=1e-3, tau=0.001)
+    t = time.perf_counter()
+    ours_compiled(td)  # compiles forward and backward (or falls back to eager with a warning)
+    compile_s = time.perf_counter() - t
+    fns = {"ours": lambda: ours(td), "ours_compiled": lambda: ours_compiled(td),
+           "ours_torchrl_path": lambda: ours_torchrl_path(td),
            **{k: (lambda p=p: p(*args)) for k, p in plains.items()}}
     rates = _interleaved_rates(fns, rounds, n, warmup)
     ratio = {k: statistics.median(o / p for o, p in zip(rates["ours"], rates[k], strict=True))
@@ -160,7 +172,10 @@ def bench_update(rounds: int, n: int, warmup: int = 50) -> dict:
     # headline: against the fastest plain variant of each round (the strictest comparison)
     best_plain = [max(rates[k][i] for k in plains) for i in range(rounds)]
     ratio["best_plain"] = statistics.median(o / p for o, p in zip(rates["ours"], best_plain, strict=True))
-    return {"rates": {k: statistics.median(v) for k, v in rates.items()}, "ratios": ratio}
+    ratio["compiled_vs_best_plain"] = statistics.median(
+        o / p for o, p in zip(rates["ours_compiled"], best_plain, strict=True))
+    return {"rates": {k: statistics.median(v) for k, v in rates.items()}, "ratios": ratio,
+            "compile_s": compile_s, "compiled": loss_compiled.compiled}
 
 
 # -- (b) the whole loop on the touch env ---------------------------------------------------------
@@ -355,6 +370,8 @@ def main() -> None:
         print(f"update {k:18s} {v:8.1f} updates/s (median of {rounds} rounds x {n})")
     for k, v in res["ratios"].items():
         print(f"ratio ours / {k:18s} {v:.3f}")
+    print(f"compiled update: first call (compilation) {res['compile_s']:.1f} s; "
+          f"{'compiled' if res['compiled'] else 'compilation FAILED, eager fallback'}")
     pixel = bench_pixel_update(3 if args.quick else 7, 30 if args.quick else 100)
     for k, v in pixel["rates"].items():
         print(f"pixel update {k:12s} {v:8.1f} updates/s (stage 1: batch {B}, two 32x32 images, keypoint encoder)")
@@ -377,7 +394,8 @@ def main() -> None:
     print(f"load avg after {os.getloadavg()}")
     print(f"ddpg_speed: update_ratio_vs_plain={res['ratios']['best_plain']:.3f} loop_steps_per_s={loop:.1f} "
           f"loop_ratio_vs_sb3={loop / sb3 if sb3 == sb3 else float('nan'):.3f} "
-          f"pixel_update_ratio_vs_plain={pixel['ratio']:.3f} pixel_updates_per_s={pixel['rates']['ours']:.1f}")
+          f"pixel_update_ratio_vs_plain={pixel['ratio']:.3f} pixel_updates_per_s={pixel['rates']['ours']:.1f} "
+          f"compiled_update_ratio_vs_plain={res['ratios']['compiled_vs_best_plain']:.3f} compile_s={res['compile_s']:.1f}")
 
 
 if __name__ == "__main__":

@@ -38,7 +38,9 @@ def cached(module: nn.Module, inputs: Sequence[torch.Tensor], compute: Callable[
     gets features with their graph (recomputed if only a detached version was cached).
     """
     scope = _SCOPE.get()
-    if scope is None:
+    if scope is None or torch.compiler.is_compiling():
+        # under torch.compile the memo's id()/data_ptr() keys would recompile every call; the
+        # compiled graph is traced whole instead
         return compute()
     params = list(module.parameters())
     key = (tuple(id(x) for x in inputs), tuple(p.data_ptr() for p in params))
