@@ -17,6 +17,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
+from stagewise_trl.checks import check_choice
 from stagewise_trl.tasks.scene import CAMERAS
 from stagewise_trl.transforms import DifferenceDetector
 
@@ -123,6 +124,9 @@ class EpisodeSuccess:
         self._env = None
 
 
+SCORE_STATISTICS = ("median", "mean")
+
+
 class FixationError:
     """Noise-free fixation episodes scored by the final pixel error of the target, per camera.
 
@@ -131,7 +135,9 @@ class FixationError:
     largest distance in the image (d_max, the centre-to-corner distance). Score: minus the median
     over episodes of the two cameras' mean error (higher is better), so the trainer keeps the
     policy that fixates best. Also reported: median and p90 per camera, and the share of episodes
-    ending with both cameras within ``within_px`` (our choice: 2 px).
+    ending with both cameras within ``within_px`` (our choice: 2 px), and the mean error.
+    ``statistic="mean"`` scores by the mean over episodes instead: a policy that loses the target
+    in a few scenes (each counted as d_max) then scores worse, which the median ignores.
 
     Args:
         env_fn: builds the evaluation env (a fixation task: head actions, privileged projections).
@@ -140,14 +146,17 @@ class FixationError:
         collapse_drop: warn when the score falls this many pixels below the best (our choice: 5).
         image_size: the rendered camera size the privileged projections refer to (default: the
             size of the ``pixels_left`` the policy sees).
+        statistic: ``"median"`` or ``"mean"`` over episodes, for the score.
     """
 
     score_name = "neg_fixation_error_px"
 
     def __init__(self, env_fn: Callable[[], EnvBase], target: str = "object", max_steps: int = 30,
-                 within_px: float = 2.0, collapse_drop: float = 5.0, image_size: int | None = None) -> None:
+                 within_px: float = 2.0, collapse_drop: float = 5.0, image_size: int | None = None,
+                 statistic: str = "median") -> None:
         if target not in ("object", "hand"):
             raise ValueError(f"unknown target {target!r}; valid: 'object', 'hand'")
+        self.statistic = check_choice("statistic", statistic, SCORE_STATISTICS)
         if max_steps < 1 or within_px <= 0 or collapse_drop <= 0:
             raise ValueError("max_steps must be >= 1, within_px and collapse_drop > 0")
         self.env_fn, self.target = env_fn, target
@@ -184,7 +193,7 @@ class FixationError:
 
     def __call__(self, policy, *, episodes: int, seed: int) -> dict[str, float]:
         errors = self.final_errors(policy, episodes=episodes, seed=seed)
-        return fixation_summary(errors, self.within_px)
+        return fixation_summary(errors, self.within_px, self.statistic)
 
     def close(self) -> None:
         if self._env is not None and not self._env.is_closed:
@@ -202,8 +211,10 @@ def _error_px(privileged: TensorDictBase, target: str, camera: str, size) -> tor
     return torch.where(inside, err, torch.full_like(err, d_max))
 
 
-def fixation_summary(errors: dict[str, torch.Tensor], within_px: float = 2.0) -> dict[str, float]:
-    """Median/p90 per camera (final and initial), the share within ``within_px`` in both, and the score."""
+def fixation_summary(errors: dict[str, torch.Tensor], within_px: float = 2.0,
+                     statistic: str = "median") -> dict[str, float]:
+    """Median/p90 per camera (final and initial), the share within ``within_px`` in both, the mean
+    final error, and the score: minus the ``statistic`` (median | mean) over episodes of the cameras' mean."""
     out: dict[str, float] = {}
     for when in ("final", "initial"):
         for c in CAMERAS:
@@ -213,7 +224,10 @@ def fixation_summary(errors: dict[str, torch.Tensor], within_px: float = 2.0) ->
     both = torch.stack([errors[f"final_{c}"] for c in CAMERAS])
     out["within_2px_both" if within_px == 2.0 else f"within_{within_px:g}px_both"] = float(
         (both <= within_px).all(0).float().mean())
-    out["neg_fixation_error_px"] = -float(both.mean(0).median())
+    per_episode = both.mean(0)  # the two cameras' mean error of each episode
+    out["final_mean_px"] = float(per_episode.mean())
+    median = check_choice("statistic", statistic, SCORE_STATISTICS) == "median"
+    out["neg_fixation_error_px"] = -float(per_episode.median() if median else per_episode.mean())
     return out
 
 

@@ -149,3 +149,18 @@ def test_fixation_error_runs_as_many_episodes_as_asked_not_one_rollout_per_episo
     summary = evaluation(None, episodes=2, seed=7)
     assert len(rollouts) == 4 and 0 <= summary["final_median_px_left"]
     evaluation.close()
+
+
+def test_the_mean_score_counts_a_lost_target_which_the_median_ignores():
+    from stagewise_trl.evaluation import fixation_summary
+
+    # 4 scenes: three fixated within 1 px, one where the target left the image (d_max = 44.5 px)
+    errors = {f"{when}_{c}": torch.tensor([1.0, 1.0, 1.0, 44.5]) for when in ("final", "initial")
+              for c in ("left", "right")}
+    median, mean = fixation_summary(errors), fixation_summary(errors, statistic="mean")
+    assert median["neg_fixation_error_px"] == -1.0
+    assert mean["neg_fixation_error_px"] == pytest.approx(-(3 + 44.5) / 4) == -mean["final_mean_px"]
+    with pytest.raises(ValueError, match="valid: median, mean"):
+        fixation_summary(errors, statistic="p90")
+    with pytest.raises(ConfigError, match="eval_statistic"):
+        ObjectFixationConfig(eval_statistic="p90")

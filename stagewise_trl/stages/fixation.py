@@ -32,7 +32,7 @@ from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
 
 from stagewise_trl.artifacts import ArtifactError, load_artifact
 from stagewise_trl.config import choice, param, require, to_dict
-from stagewise_trl.evaluation import FixationError, fixation_summary
+from stagewise_trl.evaluation import SCORE_STATISTICS, FixationError, fixation_summary
 from stagewise_trl.hand_eye import HandEyeLearner, hand_eye_error_deg
 from stagewise_trl.models import load_autoencoder
 from stagewise_trl.models.fixation import make_target_fixation_actor_critic
@@ -88,6 +88,8 @@ class ObjectFixationConfig:
     channels: int = param(8, "conv channels of the encoder (our choice: 16 costs 3x the FLOPs, no gain seen)")
     eval_every_frames: int = param(6_000, "frames between noise-free evaluations (our choice)")
     eval_episodes: int = param(40, "episodes per periodic evaluation (our choice: picks the best policy)")
+    eval_statistic: str = param("median", "best-policy score over the evaluation's episodes: median | mean "
+                                          "(mean also counts the scenes where the target was lost; our choice)")
     test_scenes: int = param(200, "held-out scenes of the final evaluation (issue: 200)")
     checkpoint_every_frames: int = param(6_000, "frames between checkpoints (our choice)")
     seed: int = param(0, "seed of the envs, networks and noise")
@@ -110,6 +112,7 @@ class ObjectFixationConfig:
         require(self.action_bound > 0 and self.noise_sigma >= 0 and self.aux_lr > 0,
                 "action_bound and aux_lr must be > 0, noise_sigma >= 0")
         choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
+        choice("eval_statistic", self.eval_statistic, SCORE_STATISTICS)
         self.trainer_config()  # validates the schedule (multiples of frames_per_batch, ...)
         self.ddpg_config()
 
@@ -242,7 +245,8 @@ def _train(cfg: ObjectFixationConfig, detector, on_batch=(), run_config=None):
                              DetectorRegression(encoder, position_keys=fixes[0], confidence_keys=fixes[1],
                                                 detector_image_size=cfg.image_size), lr=cfg.aux_lr)
     evaluation = FixationError(lambda: make_policy_env(cfg, seed=cfg.seed + 777, keep_privileged=True),
-                               target=cfg.target, max_steps=cfg.episode_length, image_size=cfg.image_size)
+                               target=cfg.target, max_steps=cfg.episode_length, image_size=cfg.image_size,
+                               statistic=cfg.eval_statistic)
     trainer = OffPolicyTrainer(
         cfg.trainer_config(), lambda: make_policy_env(cfg, seed=cfg.seed, detector=detector), actor, update,
         exploration=make_exploration(spec, cfg.noise_sigma, seed=cfg.seed + 1),
