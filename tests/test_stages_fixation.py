@@ -164,3 +164,11 @@ def test_the_mean_score_counts_a_lost_target_which_the_median_ignores():
         fixation_summary(errors, statistic="p90")
     with pytest.raises(ConfigError, match="eval_statistic"):
         ObjectFixationConfig(eval_statistic="p90")
+
+
+def test_a_field_added_later_keeps_older_artifacts_at_its_default():
+    # an artifact made before eval_statistic existed must still be reused at the default (median)
+    from stagewise_trl.stages.fixation import _stage_config
+
+    assert "eval_statistic" not in _stage_config(ObjectFixationConfig())
+    assert _stage_config(ObjectFixationConfig(eval_statistic="mean"))["eval_statistic"] == "mean"

@@ -261,9 +261,15 @@ def _train(cfg: ObjectFixationConfig, detector, on_batch=(), run_config=None):
     return actor, summary
 
 
+# fields added after artifacts of these stages existed, with the value that reproduces the older
+# behaviour: left out of the cache key at that value, so an earlier artifact still matches
+ADDED_FIELDS = {"eval_statistic": "median"}
+
+
 def _stage_config(cfg: ObjectFixationConfig, **extra: Any) -> dict[str, Any]:
     keep = {k: v for k, v in to_dict(cfg).items() if k not in ("out_dir", "threads", "progress", "overwrite",
-                                                                "wandb_mode", "wandb_group")}
+                                                                "wandb_mode", "wandb_group")
+            and not (k in ADDED_FIELDS and v == ADDED_FIELDS[k])}
     return {"stage": cfg.task, **keep, **extra}
 
 
