@@ -281,7 +281,8 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_e
     counter = TrainSuccessCounter(success_key, window=cfg.window)
     periodic = P1_TEST_PERTURBATION_DEG if cfg.protocol == "P1" else 0.0
     run_config = {"stage": "touch", **{k: v for k, v in to_dict(cfg).items()
-                                       if k not in ("out_dir", "threads", "progress", "wandb_mode", "wandb_group")},
+                                       if k not in ("out_dir", "threads", "progress", "wandb_mode", "wandb_group",
+                                                    "compile")},  # how fast, not what: a run resumes either way
                   **ball_record}
     trainer = OffPolicyTrainer(
         cfg.trainer_config(), train_env, actor, update,
