@@ -204,7 +204,7 @@ def main(cfg: TouchRecipeConfig) -> dict:
         summary["stages"]["2"] = {"artifact": s2["artifact"], "reused": s2["reused"], "test": s2["test"]["policy"],
                                   "hand_eye": hand_eye, "wall_s": time.perf_counter() - t}
         print("[q_fix] stage-1 policy fixating the ball on the touch scene")
-        f_eta = HandEyeMLP()
+        f_eta = HandEyeMLP(activation=s2["hand_eye"].get("activation", "relu"))  # artifacts without it: ReLU
         f_eta.load_state_dict(s2["hand_eye"]["model"])
         positions = ball_positions(cfg.touch)
         if positions is None:

@@ -31,12 +31,14 @@ class HandEyeLearner:
         batch_size: N_bf, the f_η minibatch (paper: 32).
         lr: f_η's Adam learning rate (our choice: 1e-3).
         capacity: the largest D kept, oldest pairs dropped first (our choice: 200 000).
-        seed: the generator that draws f_η's minibatches.
+        seed: the generator that draws f_η's minibatches (and f_η's initial weights).
+        model: f_η to fit (default a new ``HandEyeMLP(activation=activation)``).
+        activation: the default f_η's hidden activation (``HandEyeMLP``: tanh | relu).
         reward_key / q_robot_key / q_camera_key: where the transitions hold them (under ``next``).
     """
 
     def __init__(self, threshold: float = 1.8, *, batch_size: int = 32, lr: float = 1e-3, capacity: int = 200_000,
-                 seed: int = 0, model: HandEyeMLP | None = None, reward_key: str = "reward",
+                 seed: int = 0, model: HandEyeMLP | None = None, activation: str = "tanh", reward_key: str = "reward",
                  q_robot_key: str = "q_robot", q_camera_key: str = "q_camera") -> None:
         if not -2.0 <= threshold < 2.0:
             raise ValueError(f"threshold {threshold} must lie in [-2, 2), the fixation reward's range "
@@ -46,7 +48,7 @@ class HandEyeLearner:
         self.threshold, self.batch_size, self.lr, self.capacity = float(threshold), int(batch_size), float(lr), capacity
         self.keys = (reward_key, q_robot_key, q_camera_key)
         torch.manual_seed(seed)  # f_η's initial weights follow the stage's seed
-        self.model = model or HandEyeMLP()
+        self.model = model or HandEyeMLP(activation=activation)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=lr)
         self.generator = torch.Generator().manual_seed(seed)
         self.q_robot = torch.empty(0, 7)

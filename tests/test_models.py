@@ -1,5 +1,6 @@
 """Network sizes, key wiring and the fixation actor's shared (detached) encoder."""
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
@@ -30,6 +31,11 @@ def test_touch_networks_have_paper_sizes_and_linear_output():
     assert td["action"].shape == (5, 7) and td["state_action_value"].shape == (5, 1)
     assert _linear_sizes(HandEyeMLP()) == [(7, 10), (10, 5), (5, 3)]
     assert HandEyeMLP()(torch.randn(4, 7)).shape == (4, 3)
+    # tanh by default (ReLU's 5-unit layer died in a seed); relu rebuilds older artifacts' f_η
+    assert any(isinstance(m, torch.nn.Tanh) for m in HandEyeMLP().modules())
+    assert any(isinstance(m, torch.nn.ReLU) for m in HandEyeMLP(activation="relu").modules())
+    with pytest.raises(ValueError, match="valid: tanh, relu"):
+        HandEyeMLP(activation="gelu")
 
 
 def _pixel_batch(b, size=32):

@@ -77,6 +77,7 @@ def test_stage_2_grows_D_and_fits_f_eta(tmp_path):
     assert hand_eye["candidates"] == 64 and hand_eye["dataset_size"] + hand_eye["rejected"] == 64
     assert _finite({k: v for k, v in hand_eye.items() if k not in ("model", "dataset")})
     assert hand_eye["error"]["poses"] == 10 and len(hand_eye["error"]["median_deg_per_joint"]) == 3
+    assert hand_eye["activation"] == "tanh"  # so f_η is rebuilt as it was trained (recipes/touch.py)
 
 
 def test_missing_stage_0_names_the_stage_the_file_and_the_command(tmp_path):
@@ -171,4 +172,6 @@ def test_a_field_added_later_keeps_older_artifacts_at_its_default():
     from stagewise_trl.stages.fixation import _stage_config
 
     assert "eval_statistic" not in _stage_config(ObjectFixationConfig())
+    assert "hand_eye_activation" not in _stage_config(HandFixationConfig(hand_eye_activation="relu"))
+    assert _stage_config(HandFixationConfig())["hand_eye_activation"] == "tanh"  # the new default retrains
     assert _stage_config(ObjectFixationConfig(eval_statistic="mean"))["eval_statistic"] == "mean"

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 from torchrl.modules import Actor, ValueOperator
 
-__all__ = ["MLP", "TouchActorNet", "TouchCriticNet", "HandEyeMLP", "make_touch_actor", "make_touch_critic"]
+__all__ = ["MLP", "TouchActorNet", "TouchCriticNet", "HandEyeMLP", "HAND_EYE_ACTIVATIONS", "make_touch_actor", "make_touch_critic"]
 
 
 class MLP(nn.Sequential):
@@ -59,12 +59,25 @@ class TouchCriticNet(nn.Module):
         return self.net(torch.cat(inputs, -1))
 
 
-class HandEyeMLP(nn.Module):
-    """f_eta: q_robot (7) -> q_camera (3), hidden 10 and 5 (paper), ReLU (our choice; the paper names none)."""
+HAND_EYE_ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}
 
-    def __init__(self, in_features: int = 7, hidden: Sequence[int] = (10, 5), out_features: int = 3) -> None:
+
+class HandEyeMLP(nn.Module):
+    """f_eta: q_robot (7) -> q_camera (3), hidden 10 and 5 (paper), tanh (our choice; the paper names none).
+
+    With ReLU, the 5-unit layer lost 4 units for good (dead: zero for every pose of D) in one of
+    three seeds and f_eta stalled at an 11° error; tanh has no dead units and, refitted on two
+    seeds' D, a lower error in every one of 3 initialisations. ``activation="relu"`` rebuilds the
+    f_eta of artifacts made before (they carry no activation name).
+    """
+
+    def __init__(self, in_features: int = 7, hidden: Sequence[int] = (10, 5), out_features: int = 3,
+                 activation: str = "tanh") -> None:
         super().__init__()
-        self.net = MLP(in_features, hidden, out_features)
+        if activation not in HAND_EYE_ACTIVATIONS:
+            raise ValueError(f"unknown activation {activation!r}; valid: {', '.join(HAND_EYE_ACTIVATIONS)}")
+        self.activation = activation
+        self.net = MLP(in_features, hidden, out_features, activation=HAND_EYE_ACTIVATIONS[activation])
 
     def forward(self, q_robot: torch.Tensor) -> torch.Tensor:
         return self.net(q_robot)

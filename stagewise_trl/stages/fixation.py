@@ -36,6 +36,7 @@ from stagewise_trl.evaluation import SCORE_STATISTICS, FixationError, fixation_s
 from stagewise_trl.hand_eye import HandEyeLearner, hand_eye_error_deg
 from stagewise_trl.models import load_autoencoder
 from stagewise_trl.models.fixation import make_target_fixation_actor_critic
+from stagewise_trl.models.mlp import HAND_EYE_ACTIVATIONS
 from stagewise_trl.objectives.auxiliary import AuxiliaryUpdate, DetectorRegression
 from stagewise_trl.stages.cache import StageArtifactError, cached_stage
 from stagewise_trl.tasks import make_env
@@ -152,6 +153,8 @@ class HandFixationConfig(ObjectFixationConfig):
     hand_eye_lr: float = param(1e-3, "f_η Adam learning rate (our choice)")
     hand_eye_final_steps: int = param(5_000, "extra f_η steps on the final D (our choice; D no longer grows)")
     hand_eye_test_poses: int = param(500, "held-out arm poses scoring f_η against the analytic angles (issue)")
+    hand_eye_activation: str = param("tanh", "f_η's hidden activation: tanh | relu (our choice; the paper names "
+                                             "none; ReLU's 5-unit layer died in 1 of 3 seeds)")
 
     target = "hand"
 
@@ -161,6 +164,7 @@ class HandFixationConfig(ObjectFixationConfig):
                 f"sample_threshold {self.sample_threshold} must lie in [-2, 2), the eq.-7 reward's range")
         require(self.hand_eye_batch >= 1 and self.hand_eye_lr > 0 and self.hand_eye_final_steps >= 0
                 and self.hand_eye_test_poses >= 1, "hand-eye batch, lr, steps and test poses must be positive")
+        choice("hand_eye_activation", self.hand_eye_activation, tuple(HAND_EYE_ACTIVATIONS))
 
 
 # -- envs ----------------------------------------------------------------------------------------------
@@ -263,7 +267,7 @@ def _train(cfg: ObjectFixationConfig, detector, on_batch=(), run_config=None):
 
 # fields added after artifacts of these stages existed, with the value that reproduces the older
 # behaviour: left out of the cache key at that value, so an earlier artifact still matches
-ADDED_FIELDS = {"eval_statistic": "median"}
+ADDED_FIELDS = {"eval_statistic": "median", "hand_eye_activation": "relu"}
 
 
 def _stage_config(cfg: ObjectFixationConfig, **extra: Any) -> dict[str, Any]:
@@ -308,7 +312,7 @@ def run_hand_fixation(cfg: HandFixationConfig) -> dict[str, Any]:
 
     def build() -> dict[str, Any]:
         learner = HandEyeLearner(cfg.sample_threshold, batch_size=cfg.hand_eye_batch, lr=cfg.hand_eye_lr,
-                                 seed=cfg.seed + 3)
+                                 seed=cfg.seed + 3, activation=cfg.hand_eye_activation)
         actor, summary = _train(cfg, DifferenceDetector(), on_batch=[learner], run_config=config)
         online = hand_eye_error_deg(learner.model, poses=cfg.hand_eye_test_poses, seed=cfg.seed + 60_000)
         if len(learner) >= cfg.hand_eye_batch:
@@ -320,7 +324,8 @@ def run_hand_fixation(cfg: HandFixationConfig) -> dict[str, Any]:
         fitted = hand_eye_error_deg(learner.model, poses=cfg.hand_eye_test_poses, seed=cfg.seed + 60_000)
         test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + 50_000)
         payload = _payload(cfg, actor, summary, test)
-        payload.update(hand_eye={"model": learner.model.state_dict(), "dataset": {"q_robot": learner.q_robot,
+        payload.update(hand_eye={"model": learner.model.state_dict(), "activation": cfg.hand_eye_activation,
+                                 "dataset": {"q_robot": learner.q_robot,
                                                                                    "q_camera": learner.q_camera},
                                  **learner.summary(), "final_loss": final_loss,
                                  "error_online": online, "error": fitted})
