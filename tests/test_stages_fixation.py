@@ -168,10 +168,10 @@ def test_the_mean_score_counts_a_lost_target_which_the_median_ignores():
 
 
 def test_a_field_added_later_keeps_older_artifacts_at_its_default():
-    # an artifact made before eval_statistic existed must still be reused at the default (median)
+    # an artifact made before eval_statistic existed must still be reused at the value it had (median)
     from stagewise_trl.stages.fixation import _stage_config
 
-    assert "eval_statistic" not in _stage_config(ObjectFixationConfig())
+    assert "eval_statistic" not in _stage_config(ObjectFixationConfig(eval_statistic="median"))
     assert "hand_eye_activation" not in _stage_config(HandFixationConfig(hand_eye_activation="relu"))
     assert _stage_config(HandFixationConfig())["hand_eye_activation"] == "tanh"  # the new default retrains
     assert _stage_config(ObjectFixationConfig(eval_statistic="mean"))["eval_statistic"] == "mean"

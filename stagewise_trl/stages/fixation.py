@@ -88,9 +88,10 @@ class ObjectFixationConfig:
     keypoints: int = param(8, "soft-argmax keypoints of the encoder (our choice)")
     channels: int = param(8, "conv channels of the encoder (our choice: 16 costs 3x the FLOPs, no gain seen)")
     eval_every_frames: int = param(6_000, "frames between noise-free evaluations (our choice)")
-    eval_episodes: int = param(40, "episodes per periodic evaluation (our choice: picks the best policy)")
-    eval_statistic: str = param("median", "best-policy score over the evaluation's episodes: median | mean "
-                                          "(mean also counts the scenes where the target was lost; our choice)")
+    eval_episodes: int = param(80, "episodes per periodic evaluation (our choice: picks the best policy)")
+    eval_statistic: str = param("mean", "best-policy score over the evaluation's episodes: mean | median (our "
+                                        "choice: the mean counts the scenes where the target was lost; stage 1, "
+                                        "seed 0: p90 8.7 px against 44.5 with the median of 40 episodes)")
     test_scenes: int = param(200, "held-out scenes of the final evaluation (issue: 200)")
     checkpoint_every_frames: int = param(6_000, "frames between checkpoints (our choice)")
     seed: int = param(0, "seed of the envs, networks and noise")
