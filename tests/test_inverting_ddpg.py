@@ -288,6 +288,11 @@ def test_compiled_update_trains_like_the_eager_one():
     eager, compiled = _update_pair(True)
     _assert_same_training(eager, compiled)
     assert compiled.loss.compiled and compiled.loss.compile_seconds > 0
+    # a resume rebuilds the lean path: its new compiled core is checked (compiled) again, same numbers
+    compiled.load_state_dict(compiled.state_dict())
+    assert compiled.loss._lean is None
+    _assert_same_training(eager, compiled, steps=1)
+    assert compiled.loss._lean["checked"] and compiled.loss.compiled
     assert not eager.loss.compiled and eager.loss.compile_seconds is None
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import time
 import warnings
 from typing import Any
 
@@ -167,7 +168,7 @@ class InvertingGradientDDPGLoss(DDPGLoss):
         if compile and not fast:
             raise ValueError("compile=True compiles the lean path: it needs fast=True")
         self.__dict__["_compile"] = bool(compile)
-        self.__dict__["compile_seconds"] = None  # wall time of the first (compiling) call, once measured
+        self.__dict__["compile_seconds"] = None  # wall time of the last compiling call, once measured
 
     @property
     def fast(self) -> bool:
@@ -258,12 +259,11 @@ class InvertingGradientDDPGLoss(DDPGLoss):
         return core
 
     def _run_core(self, lean: dict, args: tuple) -> tuple:
-        if not lean["compiled"] or self.__dict__["compile_seconds"] is not None:
+        if not lean["compiled"] or lean.get("checked"):
             return lean["core"](*args)
-        # first compiled call: compile forward and backward now (a gradient that accumulates
-        # nowhere), so a failure of either falls back here, not inside the caller's backward
-        import time
-
+        # first call of this compiled core (a rebuilt lean path compiles anew): compile forward and
+        # backward now (a gradient that accumulates nowhere), so a failure of either falls back
+        # here, not inside the caller's backward
         t0 = time.perf_counter()
         try:
             out = lean["core"](*args)
@@ -277,6 +277,7 @@ class InvertingGradientDDPGLoss(DDPGLoss):
             lean["core"], lean["compiled"] = lean["eager_core"], False
             self.__dict__["_compile"] = False
             return lean["core"](*args)
+        lean["checked"] = True
         self.__dict__["compile_seconds"] = time.perf_counter() - t0
         log.info("compiled the DDPG update in %.1f s", self.__dict__["compile_seconds"])
         return out
