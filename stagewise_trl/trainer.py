@@ -232,6 +232,11 @@ class DDPGUpdate:
         self.count = int(state["count"])
 
 
+def _hparams(config: DDPGConfig) -> dict:
+    """The config a resumed run must match: compile changes how fast, not what is computed."""
+    return {k: v for k, v in to_dict(config).items() if k != "compile"}
+
+
 def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_spec: Any,
                      config: DDPGConfig | None = None, **loss_kwargs: Any) -> DDPGUpdate:
     """DDPG + inverting gradients (bounds from ``action_spec``), TD(0) targets, as the paper trains."""
@@ -239,10 +244,8 @@ def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_s
     loss = InvertingGradientDDPGLoss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
                                      fast=config.fast_loss, compile=config.compile, **loss_kwargs)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
-    # compile changes how fast, not what is computed: left out of the hparams a resumed run must match
-    hparams = {"algorithm": "ddpg", **{k: v for k, v in to_dict(config).items() if k != "compile"}}
     return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
-                      critic_weight_decay=config.critic_weight_decay, hparams=hparams)
+                      critic_weight_decay=config.critic_weight_decay, hparams={"algorithm": "ddpg", **_hparams(config)})
 
 
 def make_td3_update(actor: TensorDictModule, critic: TensorDictModule, action_spec: Any,
@@ -257,8 +260,7 @@ def make_td3_update(actor: TensorDictModule, critic: TensorDictModule, action_sp
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
     return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
                       critic_weight_decay=config.critic_weight_decay, policy_delay=policy_delay,
-                      hparams={"algorithm": "td3", "policy_delay": policy_delay,
-                               **{k: v for k, v in to_dict(config).items() if k != "compile"}})
+                      hparams={"algorithm": "td3", "policy_delay": policy_delay, **_hparams(config)})
 
 
 def make_exploration(action_spec: Any, sigma: float | Sequence[float], *, seed: int = 0) -> PerDimGaussianNoise:

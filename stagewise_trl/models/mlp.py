@@ -9,7 +9,8 @@ import torch
 from torch import nn
 from torchrl.modules import Actor, ValueOperator
 
-__all__ = ["MLP", "TouchActorNet", "TouchCriticNet", "HandEyeMLP", "HAND_EYE_ACTIVATIONS", "make_touch_actor", "make_touch_critic"]
+__all__ = ["MLP", "TouchActorNet", "TouchCriticNet", "HandEyeMLP", "HAND_EYE_ACTIVATIONS", "make_touch_actor",
+           "make_touch_critic"]
 
 
 class MLP(nn.Sequential):

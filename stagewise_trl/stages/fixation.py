@@ -326,8 +326,7 @@ def run_hand_fixation(cfg: HandFixationConfig) -> dict[str, Any]:
         test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + 50_000)
         payload = _payload(cfg, actor, summary, test)
         payload.update(hand_eye={"model": learner.model.state_dict(), "activation": cfg.hand_eye_activation,
-                                 "dataset": {"q_robot": learner.q_robot,
-                                                                                   "q_camera": learner.q_camera},
+                                 "dataset": {"q_robot": learner.q_robot, "q_camera": learner.q_camera},
                                  **learner.summary(), "final_loss": final_loss,
                                  "error_online": online, "error": fitted})
         return payload
