@@ -365,13 +365,7 @@ def main() -> None:
     rounds, n = (5, 300) if args.quick else (11, 1000)
     frames, warmup, buffer = (3000, 500, 100_000) if args.quick else (20_000, 1000, 100_000)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, load avg {os.getloadavg()}")
-    res = bench_update(rounds, n)
-    for k, v in res["rates"].items():
-        print(f"update {k:18s} {v:8.1f} updates/s (median of {rounds} rounds x {n})")
-    for k, v in res["ratios"].items():
-        print(f"ratio ours / {k:18s} {v:.3f}")
-    print(f"compiled update: first call (compilation) {res['compile_s']:.1f} s; "
-          f"{'compiled' if res['compiled'] else 'compilation FAILED, eager fallback'}")
+    # the update benchmark (it compiles) runs last: inductor's compilation could disturb what follows
     pixel = bench_pixel_update(3 if args.quick else 7, 30 if args.quick else 100)
     for k, v in pixel["rates"].items():
         print(f"pixel update {k:12s} {v:8.1f} updates/s (stage 1: batch {B}, two 32x32 images, keypoint encoder)")
@@ -391,6 +385,15 @@ def main() -> None:
             print(f"loop with {args.vec_envs} robots per step: ours {v_ours:.1f} steps/s (batched TorchRL env), "
                   f"SB3 {v_sb3:.1f} steps/s (DummyVecEnv of direct dm_control adapters, gradient_steps=-1); "
                   f"ratio {v_ours / v_sb3:.3f}")
+    res = bench_update(rounds, n)
+    for k, v in res["rates"].items():
+        print(f"update {k:18s} {v:8.1f} updates/s (median of {rounds} rounds x {n})")
+    for k, v in res["ratios"].items():
+        if k != "compiled_vs_best_plain":
+            print(f"ratio ours / {k:18s} {v:.3f}")
+    print(f"ratio compiled / best_plain      {res['ratios']['compiled_vs_best_plain']:.3f}")
+    print(f"compiled update: first call (compilation) {res['compile_s']:.1f} s; "
+          f"{'compiled' if res['compiled'] else 'compilation FAILED, eager fallback'}")
     print(f"load avg after {os.getloadavg()}")
     print(f"ddpg_speed: update_ratio_vs_plain={res['ratios']['best_plain']:.3f} loop_steps_per_s={loop:.1f} "
           f"loop_ratio_vs_sb3={loop / sb3 if sb3 == sb3 else float('nan'):.3f} "
