@@ -16,13 +16,14 @@
     N robots per step (TorchRL batched env / SB3 DummyVecEnv of direct adapters), one update per
     transition. ``nan`` when stable-baselines3 is not installed.
 
-(c) The same update with ``compile=True`` (``torch.compile`` of the lean loss, forward and backward),
-    its compilation time measured at the first call, and stage 1's pixel update against its
-    plain-PyTorch twin.
+(c) The same update with ``compile=True`` (``torch.compile`` of the whole update: losses,
+    gradients, Adam, soft targets), its compilation time measured at the first call, and stage 1's
+    pixel update against its plain-PyTorch twin.
 
 Usage: ``python benchmarks/ddpg_speed.py [--quick]``. The last line is
 ``ddpg_speed: update_ratio_vs_plain=<f> loop_steps_per_s=<f> loop_ratio_vs_sb3=<f or nan> ...`` (then the
-pixel update's and the compiled update's ratios and the compilation seconds).
+pixel update's and the compiled update's ratios, the compilation seconds, and the loop with the
+compiled update — its compilation inside its wall time — against the same SB3 figure).
 """
 
 from __future__ import annotations
@@ -157,11 +158,11 @@ def bench_update(rounds: int, n: int, warmup: int = 50) -> dict:
     loss_torchrl = InvertingGradientDDPGLoss(copy.deepcopy(actor), copy.deepcopy(critic), fast=False)
     loss_torchrl.make_value_estimator(gamma=0.99)
     ours_torchrl_path = DDPGUpdate(loss_torchrl, actor_lr=1e-4, critic_lr=1e-3, tau=0.001)
-    loss_compiled = InvertingGradientDDPGLoss(copy.deepcopy(actor), copy.deepcopy(critic), compile=True)
+    loss_compiled = InvertingGradientDDPGLoss(copy.deepcopy(actor), copy.deepcopy(critic))
     loss_compiled.make_value_estimator(gamma=0.99)
-    ours_compiled = DDPGUpdate(loss_compiled, actor_lr=1e-4, critic_lr=1e-3, tau=0.001)
+    ours_compiled = DDPGUpdate(loss_compiled, actor_lr=1e-4, critic_lr=1e-3, tau=0.001, compile=True)
     t = time.perf_counter()
-    ours_compiled(td)  # compiles forward and backward (or falls back to eager with a warning)
+    ours_compiled(td)  # compiles the whole update (or falls back to eager with a warning)
     compile_s = time.perf_counter() - t
     fns = {"ours": lambda: ours(td), "ours_compiled": lambda: ours_compiled(td),
            "ours_torchrl_path": lambda: ours_torchrl_path(td),
@@ -175,7 +176,7 @@ def bench_update(rounds: int, n: int, warmup: int = 50) -> dict:
     ratio["compiled_vs_best_plain"] = statistics.median(
         o / p for o, p in zip(rates["ours_compiled"], best_plain, strict=True))
     return {"rates": {k: statistics.median(v) for k, v in rates.items()}, "ratios": ratio,
-            "compile_s": compile_s, "compiled": loss_compiled.compiled}
+            "compile_s": compile_s, "compiled": ours_compiled.compiled}
 
 
 # -- (b) the whole loop on the touch env ---------------------------------------------------------
@@ -185,8 +186,10 @@ def _touch_env_fn(seed=0, num_envs=1):
     return lambda: make_env("touch", num_envs=num_envs, protocol="P1", seed=seed)
 
 
-def bench_loop_ours(frames: int, warmup: int, buffer: int, num_envs: int = 1) -> float:
+def bench_loop_ours(frames: int, warmup: int, buffer: int, num_envs: int = 1, compile: bool = False) -> tuple:
+    """(steps/s of the whole loop, seconds of its update's compilation or None); the wall time includes it."""
     from stagewise_trl.models import make_touch_actor, make_touch_critic
+    from stagewise_trl.trainer import DDPGConfig
 
     env_fn = _touch_env_fn(num_envs=num_envs)
     spec = _touch_env_fn()().action_spec
@@ -196,7 +199,8 @@ def bench_loop_ours(frames: int, warmup: int, buffer: int, num_envs: int = 1) ->
                             updates_per_frame=1.0, buffer_size=buffer, eval_episodes=0,
                             eval_every_frames=frames, checkpoint_every_frames=frames, log_every_frames=frames,
                             out_dir=out, wandb_mode="disabled", progress=False)
-        trainer = OffPolicyTrainer(cfg, env_fn, actor, make_ddpg_update(actor, critic, spec),
+        update = make_ddpg_update(actor, critic, spec, DDPGConfig(compile=compile))
+        trainer = OffPolicyTrainer(cfg, env_fn, actor, update,
                                    exploration=make_exploration(spec, touch_sigma()),
                                    replay_buffer=make_replay_buffer(buffer))
         t = time.perf_counter()
@@ -204,7 +208,7 @@ def bench_loop_ours(frames: int, warmup: int, buffer: int, num_envs: int = 1) ->
         wall = time.perf_counter() - t
         trainer.close()
     assert summary["frames"] == frames
-    return frames / wall
+    return frames / wall, update.compile_seconds
 
 
 def bench_loop_sb3(frames: int, warmup: int, buffer: int, num_envs: int = 1, direct: bool = False) -> float:
@@ -370,17 +374,22 @@ def main() -> None:
     for k, v in pixel["rates"].items():
         print(f"pixel update {k:12s} {v:8.1f} updates/s (stage 1: batch {B}, two 32x32 images, keypoint encoder)")
     print(f"ratio pixel ours / plain       {pixel['ratio']:.3f}")
-    loop, sb3 = float("nan"), float("nan")
+    loop, sb3, loop_compiled, compile_s = float("nan"), float("nan"), float("nan"), None
     if not args.skip_loop:
-        loop = bench_loop_ours(frames, warmup, buffer)
+        loop, _ = bench_loop_ours(frames, warmup, buffer)
         print(f"loop ours (OffPolicyTrainer, touch P1): {loop:.1f} steps/s over {frames} frames ({warmup} warm-up)")
         sb3 = bench_loop_sb3(frames, warmup, buffer)
         print(f"loop SB3 DDPG (gymnasium adapter over the same TorchRL touch env): {sb3:.1f} steps/s")
+        # the first compilation in this process: its seconds are the headline compile_s
+        loop_compiled, compile_s = bench_loop_ours(frames, warmup, buffer, compile=True)
+        steady = frames / (frames / loop_compiled - (compile_s or 0.0))
+        print(f"loop ours, compiled update: {loop_compiled:.1f} steps/s over {frames} frames with its compilation "
+              f"({compile_s or float('nan'):.1f} s), {steady:.1f} without; ours / SB3 {loop_compiled / sb3:.3f}")
         sb3_direct = bench_loop_sb3(frames, warmup, buffer, direct=True)
         print(f"loop SB3 DDPG (adapter stepping the dm_control env directly, no TorchRL): {sb3_direct:.1f} "
               f"steps/s; ours / that {loop / sb3_direct:.3f}")
         if args.vec_envs > 1:
-            v_ours = bench_loop_ours(frames, warmup, buffer, args.vec_envs)
+            v_ours, _ = bench_loop_ours(frames, warmup, buffer, args.vec_envs)
             v_sb3 = bench_loop_sb3(frames, warmup, buffer, args.vec_envs, direct=True)
             print(f"loop with {args.vec_envs} robots per step: ours {v_ours:.1f} steps/s (batched TorchRL env), "
                   f"SB3 {v_sb3:.1f} steps/s (DummyVecEnv of direct dm_control adapters, gradient_steps=-1); "
@@ -392,13 +401,16 @@ def main() -> None:
         if k != "compiled_vs_best_plain":
             print(f"ratio ours / {k:18s} {v:.3f}")
     print(f"ratio compiled / best_plain      {res['ratios']['compiled_vs_best_plain']:.3f}")
-    print(f"compiled update: first call (compilation) {res['compile_s']:.1f} s; "
+    compile_s = res["compile_s"] if compile_s is None else compile_s  # --skip_loop: the update's own
+    print(f"compiled update: first call {res['compile_s']:.1f} s (0 when the loop compiled the same graph); "
           f"{'compiled' if res['compiled'] else 'compilation FAILED, eager fallback'}")
     print(f"load avg after {os.getloadavg()}")
     print(f"ddpg_speed: update_ratio_vs_plain={res['ratios']['best_plain']:.3f} loop_steps_per_s={loop:.1f} "
           f"loop_ratio_vs_sb3={loop / sb3 if sb3 == sb3 else float('nan'):.3f} "
           f"pixel_update_ratio_vs_plain={pixel['ratio']:.3f} pixel_updates_per_s={pixel['rates']['ours']:.1f} "
-          f"compiled_update_ratio_vs_plain={res['ratios']['compiled_vs_best_plain']:.3f} compile_s={res['compile_s']:.1f}")
+          f"compiled_update_ratio_vs_plain={res['ratios']['compiled_vs_best_plain']:.3f} compile_s={compile_s:.1f} "
+          f"compiled_loop_steps_per_s={loop_compiled:.1f} compiled_loop_ratio_vs_sb3="
+          f"{loop_compiled / sb3 if sb3 == sb3 else float('nan'):.3f}")
 
 
 if __name__ == "__main__":

@@ -50,6 +50,7 @@ from stagewise_trl.config import choice, param, require, to_dict
 from stagewise_trl.exploration import NoisyActor, PerDimGaussianNoise
 from stagewise_trl.objectives import FastSoftUpdate, InvertingGradientDDPGLoss, InvertingGradientTD3Loss
 from stagewise_trl.objectives.inverting_ddpg import action_bounds
+from stagewise_trl.objectives.whole_update import WholeDDPGStep
 
 __all__ = ["TrainerConfig", "DDPGConfig", "OffPolicyTrainer", "Update", "DDPGUpdate", "Evaluation", "NonFiniteError",
            "find_nonfinite", "load_policy", "make_ddpg_update", "make_td3_update", "make_exploration",
@@ -129,8 +130,8 @@ class DDPGConfig:
     critic_weight_decay: float = param(0.0, "critic L2 weight decay (our choice)")
     loss_function: str = param("l2", "critic TD loss: l2 | smooth_l1 | l1 (our choice)")
     fast_loss: bool = param(True, "lean tensor path in the loss (same numbers, ~1.5x faster updates; our choice)")
-    compile: bool = param(False, "torch.compile the lean loss, forward and backward (our choice: off; see the "
-                                 "README's ddpg_speed for what it gains and costs); DDPG only")
+    compile: bool = param(False, "torch.compile the whole update: losses, gradients, Adam, soft targets (our "
+                                 "choice: off; README, ddpg_speed: what it gains and costs); DDPG only")
 
     def __post_init__(self) -> None:
         require(0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}")
@@ -138,7 +139,7 @@ class DDPGConfig:
         require(self.actor_lr > 0 and self.critic_lr > 0, "learning rates must be > 0")
         require(self.critic_weight_decay >= 0, "critic_weight_decay must be >= 0")
         choice("loss_function", self.loss_function, ("l2", "smooth_l1", "l1"))
-        require(self.fast_loss or not self.compile, "compile=True compiles the lean loss: it needs fast_loss=True")
+        require(self.fast_loss or not self.compile, "compile=True compiles the lean loss's update: it needs fast_loss=True")
 
 
 def find_nonfinite(td: TensorDictBase) -> list[Any]:
@@ -175,13 +176,23 @@ class DDPGUpdate:
     critic group only. Serves DDPG (``loss_value``) and TD3 (``loss_qvalue``, twin critics held
     stacked in the loss): with ``policy_delay`` k the actor and the targets step every k-th update
     only (TD3's delayed policy updates; an actor gradient left unset is skipped by Adam).
+
+    ``compile=True`` runs the whole update (losses, gradients, Adam, soft targets) as one
+    ``torch.compile`` d function (:class:`~stagewise_trl.objectives.whole_update.WholeDDPGStep`):
+    the same numbers up to float rounding, the same checkpoints; the first update pays the
+    compilation (``compile_seconds``). DDPG's lean loss only. Where compilation fails: one
+    ``RuntimeWarning`` and this eager update from then on (``compiled`` turns False).
     """
 
     def __init__(self, loss: Any, *, actor_lr: float, critic_lr: float, tau: float,
                  critic_weight_decay: float = 0.0, policy_delay: int = 1,
-                 hparams: Mapping[str, Any] | None = None) -> None:
+                 hparams: Mapping[str, Any] | None = None, compile: bool = False) -> None:
         if policy_delay < 1:
             raise ValueError(f"policy_delay must be >= 1, got {policy_delay}")
+        if compile and (policy_delay != 1 or not isinstance(loss, InvertingGradientDDPGLoss) or loss.lean() is None):
+            raise ValueError("compile=True is implemented for DDPG's lean loss (InvertingGradientDDPGLoss with "
+                             "fast=True, TD(0), single-module actor and critic) with policy_delay=1 only; "
+                             "set compile=False")
         self.loss = loss
         if hasattr(loss, "qvalue_network_params"):  # TD3: the trained (stacked) critics live in the loss
             critic_params = list(loss.qvalue_network_params.values(True, True))
@@ -200,10 +211,47 @@ class DDPGUpdate:
         self.target_updater = FastSoftUpdate(loss, tau=tau)
         self.policy_delay = int(policy_delay)
         self.count = 0
+        self.whole_step = WholeDDPGStep(loss, self.optimizer, tau) if compile else None
+        self.compile_seconds: float | None = None  # wall time of the compiling first update, once measured
         self._hparams = dict(hparams or {"actor_lr": actor_lr, "critic_lr": critic_lr, "tau": tau,
                                          "critic_weight_decay": critic_weight_decay, "policy_delay": policy_delay})
 
+    @property
+    def compiled(self) -> bool:
+        """Whether updates run compiled (False when not asked for, or the compilation failed)."""
+        return self.whole_step is not None
+
+    def _compiled_call(self, batch: TensorDictBase, frame: int | None) -> TensorDictBase | None:
+        """One compiled update; None when compilation failed (the caller runs the eager one)."""
+        args = self.loss.lean_args(batch)
+        if self.compile_seconds is None:  # the first call compiles: a failure changes nothing yet
+            t0 = time.perf_counter()
+            try:
+                result = self.whole_step(*args)
+            except Exception as err:  # noqa: BLE001 - any compiler failure: the eager update computes the same
+                msg = f"torch.compile of the DDPG update failed ({type(err).__name__}: {err}); running it eagerly"
+                log.warning(msg)
+                warnings.warn(msg, RuntimeWarning, stacklevel=3)
+                self.whole_step = None
+                return None
+            self.compile_seconds = time.perf_counter() - t0
+            log.info("compiled the DDPG update in %.1f s", self.compile_seconds)
+        else:
+            result = self.whole_step(*args)
+        loss_value, loss_actor, pred, target, finite = result
+        out = self.loss.lean_output(batch, loss_value, loss_actor, pred, target)
+        if not bool(finite):  # the compiled step left every tensor as it was
+            which = [k for k in ("loss_actor", "loss_value") if not bool(torch.isfinite(out[k]))]
+            raise NonFiniteError(f"non-finite loss {which} at update {self.count} (frame {frame}); "
+                                 "stopped before the optimizer step")
+        self.count += 1
+        return out
+
     def __call__(self, batch: TensorDictBase, *, frame: int | None = None) -> TensorDictBase:
+        if self.whole_step is not None:
+            out = self._compiled_call(batch, frame)
+            if out is not None:
+                return out
         out = self.loss(batch)
         value_key = "loss_qvalue" if "loss_qvalue" in out.keys() else "loss_value"
         actor_turn = self.count % self.policy_delay == 0
@@ -230,6 +278,8 @@ class DDPGUpdate:
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.count = int(state["count"])
+        if self.whole_step is not None:
+            self.whole_step.invalidate()  # the optimizer's state tensors are new objects
 
 
 def _hparams(config: DDPGConfig) -> dict:
@@ -242,10 +292,11 @@ def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_s
     """DDPG + inverting gradients (bounds from ``action_spec``), TD(0) targets, as the paper trains."""
     config = config or DDPGConfig()
     loss = InvertingGradientDDPGLoss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
-                                     fast=config.fast_loss, compile=config.compile, **loss_kwargs)
+                                     fast=config.fast_loss, **loss_kwargs)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
     return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
-                      critic_weight_decay=config.critic_weight_decay, hparams={"algorithm": "ddpg", **_hparams(config)})
+                      critic_weight_decay=config.critic_weight_decay, hparams={"algorithm": "ddpg", **_hparams(config)},
+                      compile=config.compile)
 
 
 def make_td3_update(actor: TensorDictModule, critic: TensorDictModule, action_spec: Any,

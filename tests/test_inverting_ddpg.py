@@ -283,17 +283,41 @@ def _assert_same_training(eager, other, steps=3):
     assert all(torch.allclose(x, y, atol=1e-5) for x, y in zip(pa, pb, strict=True))
 
 
-@pytest.mark.slow  # compiles forward and backward: about a minute on 2 cores
+@pytest.mark.slow  # compiles the whole update: up to a minute on 2 cores with a cold inductor cache
 def test_compiled_update_trains_like_the_eager_one():
+    import copy
+
     eager, compiled = _update_pair(True)
     _assert_same_training(eager, compiled)
-    assert compiled.loss.compiled and compiled.loss.compile_seconds > 0
-    # a resume rebuilds the lean path: its new compiled core is checked (compiled) again, same numbers
-    compiled.load_state_dict(compiled.state_dict())
+    assert compiled.compiled and compiled.compile_seconds > 0
+    assert not eager.compiled and eager.compile_seconds is None
+    # a resume replaces the loss's and the optimizer's tensors: the compiled step follows the new ones
+    compiled.load_state_dict(copy.deepcopy(compiled.state_dict()))
     assert compiled.loss._lean is None
-    _assert_same_training(eager, compiled, steps=1)
-    assert compiled.loss._lean["checked"] and compiled.loss.compiled
-    assert not eager.loss.compiled and eager.loss.compile_seconds is None
+    _assert_same_training(eager, compiled, steps=2)
+    # one checkpoint format: the eager update resumes from the compiled one's state and trains alike
+    eager.load_state_dict(copy.deepcopy(compiled.state_dict()))
+    _assert_same_training(eager, compiled, steps=2)
+    assert eager.count == compiled.count == 7
+    # a non-finite loss stops before any tensor changes, as the eager update does
+    before = copy.deepcopy(compiled.state_dict())
+    bad = _batch(99)
+    bad["next", "reward"][0] = float("nan")
+    from stagewise_trl.trainer import NonFiniteError
+
+    with pytest.raises(NonFiniteError, match="non-finite loss"):
+        compiled(bad)
+    after = compiled.state_dict()
+    assert after["count"] == before["count"]
+    for x, y in zip(before["loss"].values(), after["loss"].values(), strict=True):
+        assert torch.equal(x, y)
+    for (_, sx), (_, sy) in zip(before["optimizer"]["state"].items(), after["optimizer"]["state"].items(), strict=True):
+        assert all(torch.equal(sx[k], sy[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
+    # a second compiled update in the process reuses the compiled code (its tensors are the code's
+    # inputs, not constants) and trains its own networks, like its eager twin
+    eager2, compiled2 = _update_pair(True)
+    _assert_same_training(eager2, compiled2, steps=2)
+    assert compiled2.compile_seconds < compiled.compile_seconds
 
 
 _FAILING_COMPILER = """
@@ -307,7 +331,7 @@ with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     _assert_same_training(eager, fallback)
 print("WARNINGS", sum("torch.compile of the DDPG update failed" in str(w.message) for w in caught))
-print("COMPILED", fallback.loss.compiled)
+print("COMPILED", fallback.compiled)
 """
 
 
@@ -332,5 +356,29 @@ def test_compile_is_refused_where_it_does_not_apply():
         DDPGConfig(compile=True, fast_loss=False)
     with pytest.raises(ValueError, match="DDPG's lean loss only"):
         make_td3_update(make_touch_actor(SPEC), make_touch_critic(SPEC), SPEC, DDPGConfig(compile=True))
+    # the fixation networks share the encoder between actor and critic: refused at construction
+    from stagewise_trl.models.fixation import make_target_fixation_actor_critic
+    from stagewise_trl.trainer import make_ddpg_update
+
+    pixel_spec = Bounded(low=-0.1, high=0.1, shape=(3,))
+    actor, critic, _ = make_target_fixation_actor_critic(pixel_spec)
+    with pytest.raises(ValueError, match="without shared parameters"):
+        make_ddpg_update(actor, critic, pixel_spec, DDPGConfig(compile=True))
     with pytest.raises(Exception, match="algorithm=ddpg only"):
         TouchConfig(compile=True, algorithm="td3")
+
+
+def test_touch_compile_auto_compiles_only_runs_planned_long_enough_to_repay_it():
+    from stagewise_trl.config import ConfigError
+    from stagewise_trl.stages.touch import COMPILE_MIN_UPDATES, TouchConfig
+
+    laptop, paper = TouchConfig(), TouchConfig(train_episodes=4000)
+    assert laptop.compile == "auto" and laptop.planned_updates() < COMPILE_MIN_UPDATES <= paper.planned_updates()
+    assert not laptop.compiled and not laptop.ddpg_config().compile
+    assert paper.compiled and paper.ddpg_config().compile
+    assert not TouchConfig(train_episodes=4000, algorithm="td3").compiled
+    assert not TouchConfig(train_episodes=4000, compile="false").compiled
+    forced = TouchConfig(compile=True)  # a bool (Python, or YAML's true) reads as its name
+    assert forced.compile == "true" and forced.compiled
+    with pytest.raises(ConfigError, match="unknown compile 'sometimes'; valid: 'auto', 'true', 'false'"):
+        TouchConfig(compile="sometimes")

@@ -21,16 +21,14 @@ Two code paths compute the same numbers (``tests/test_inverting_ddpg.py`` checks
   update. It removes most of the ~1.4 ms TensorDict/functional overhead per update that matters
   for the paper's small networks on a CPU (see ``benchmarks/ddpg_speed.py``).
 
-With ``compile=True`` the lean path's tensor work (both losses, forward and backward) runs through
-``torch.compile``; a compile failure falls back to the eager path with one warning.
+The lean path's inputs and outputs (:meth:`InvertingGradientDDPGLoss.lean_args`, ``lean_output``)
+also serve the compiled whole update (``stagewise_trl.objectives.whole_update``).
 """
 
 from __future__ import annotations
 
 import copy
 import logging
-import time
-import warnings
 from typing import Any
 
 import torch
@@ -150,25 +148,18 @@ class InvertingGradientDDPGLoss(DDPGLoss):
         low, high: explicit bounds, overriding the spec.
         delay_actor: target actor network, as in Lillicrap et al. (our choice; DDPGLoss's default is False).
         fast: use the lean tensor path when the modules allow it (same numbers, fewer TensorDict ops).
-        compile: run the lean path's tensor work through ``torch.compile`` (same numbers up to float
-            rounding; the first update pays the compilation). Needs ``fast``; where compilation
-            fails, one ``RuntimeWarning`` and the eager lean path.
         Other keyword arguments go to ``DDPGLoss``.
     """
 
     def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
                  action_spec: Any = None, low: torch.Tensor | None = None, high: torch.Tensor | None = None,
                  action_key: Any = "action", delay_actor: bool = True, delay_value: bool = True,
-                 fast: bool = True, compile: bool = False, **kwargs: Any) -> None:
+                 fast: bool = True, **kwargs: Any) -> None:
         super().__init__(actor_network, value_network, delay_actor=delay_actor, delay_value=delay_value, **kwargs)
         self.action_key = action_key
         register_bounds(self, actor_network, action_spec, low, high, action_key)
         self.__dict__["_lean"] = None  # built lazily (value estimator / keys may change after __init__)
         self.fast = fast
-        if compile and not fast:
-            raise ValueError("compile=True compiles the lean path: it needs fast=True")
-        self.__dict__["_compile"] = bool(compile)
-        self.__dict__["compile_seconds"] = None  # wall time of the last compiling call, once measured
 
     @property
     def fast(self) -> bool:
@@ -226,15 +217,18 @@ class InvertingGradientDDPGLoss(DDPGLoss):
             "action_pos": list(self.value_network.in_keys).index(self.action_key),
         }
         lean["core"] = self._lean_core(lean)
-        lean["compiled"] = self.__dict__["_compile"]
-        if lean["compiled"]:
-            lean["eager_core"] = lean["core"]
-            lean["core"] = torch.compile(lean["core"], dynamic=False)
         self.__dict__["_lean"] = lean
         return lean
 
+    def lean(self) -> dict | None:
+        """The lean path's modules and keys (built on first use), or None where it does not apply."""
+        lean = self._lean
+        if lean is None and self._lean_supported():
+            lean = self._build_lean()
+        return lean
+
     def _lean_core(self, lean: dict):
-        """Both losses from tensors: the part ``compile=True`` hands to ``torch.compile``."""
+        """Both losses from tensors."""
         actor, critic, target_actor = lean["actor"], lean["critic"], lean["target_actor"]
         target_critic, detached_critic = lean["target_critic"], lean["detached_critic"]
         action_pos, low, high, distance = lean["action_pos"], self.action_low, self.action_high, self._distance
@@ -257,36 +251,6 @@ class InvertingGradientDDPGLoss(DDPGLoss):
             return loss_value, loss_actor, pred.detach(), target
 
         return core
-
-    def _run_core(self, lean: dict, args: tuple) -> tuple:
-        if not lean["compiled"] or lean.get("checked"):
-            return lean["core"](*args)
-        # first call of this compiled core (a rebuilt lean path compiles anew): compile forward and
-        # backward now (a gradient that accumulates nowhere), so a failure of either falls back
-        # here, not inside the caller's backward
-        t0 = time.perf_counter()
-        try:
-            out = lean["core"](*args)
-            params = [p for p in (*lean["actor"].parameters(), *lean["critic"].parameters()) if p.requires_grad]
-            torch.autograd.grad(out[0] + out[1], params, allow_unused=True)
-            out = lean["core"](*args)  # the graph above was consumed by autograd.grad
-        except Exception as err:  # noqa: BLE001 - any compiler failure: the eager path computes the same
-            msg = f"torch.compile of the DDPG update failed ({type(err).__name__}: {err}); running it eagerly"
-            log.warning(msg)
-            warnings.warn(msg, RuntimeWarning, stacklevel=3)
-            lean["core"], lean["compiled"] = lean["eager_core"], False
-            self.__dict__["_compile"] = False
-            return lean["core"](*args)
-        lean["checked"] = True
-        self.__dict__["compile_seconds"] = time.perf_counter() - t0
-        log.info("compiled the DDPG update in %.1f s", self.__dict__["compile_seconds"])
-        return out
-
-    @property
-    def compiled(self) -> bool:
-        """Whether updates run compiled (False when asked for but the compilation failed)."""
-        lean = self.__dict__["_lean"]
-        return self.__dict__["_compile"] if lean is None else lean["compiled"]
 
     def _load_from_state_dict(self, *args, **kwargs):
         super()._load_from_state_dict(*args, **kwargs)
@@ -316,24 +280,29 @@ class InvertingGradientDDPGLoss(DDPGLoss):
             return self._forward(tensordict)
 
     def _forward(self, tensordict: TensorDictBase) -> TensorDict:
-        lean = self._lean
-        if lean is None:
-            if not self._lean_supported():
-                return super().forward(tensordict)
-            lean = self._build_lean()
-        if self.use_prioritized_weights and tensordict.get(self.tensor_keys.priority_weight, None) is not None:
-            return super().forward(tensordict)  # PRB weights: the TorchRL path handles them
-        keys = self.tensor_keys
+        lean = self.lean()
+        if lean is None or (self.use_prioritized_weights
+                            and tensordict.get(self.tensor_keys.priority_weight, None) is not None):
+            return super().forward(tensordict)  # the TorchRL path (PRB weights, other modules or estimators)
+        loss_value, loss_actor, pred, target = lean["core"](*self.lean_args(tensordict), self._value_estimator.gamma)
+        return self.lean_output(tensordict, loss_value, loss_actor, pred, target)
+
+    def lean_args(self, tensordict: TensorDictBase) -> tuple:
+        """The lean path's tensors from a batch: (actor inputs, critic observations, action, the same two
+        of the next step, reward, terminated)."""
+        lean, keys = self.lean(), self.tensor_keys
         nxt = tensordict.get("next")
         critic_obs, actor_in = lean["critic_obs"], lean["actor_in"]
-        gamma = self._value_estimator.gamma  # read per call: a user may change it after the first update
-        args = ([tensordict.get(k) for k in actor_in], [tensordict.get(k) for k in critic_obs],
+        return ([tensordict.get(k) for k in actor_in], [tensordict.get(k) for k in critic_obs],
                 tensordict.get(self.action_key), [nxt.get(k) for k in actor_in], [nxt.get(k) for k in critic_obs],
-                nxt.get(keys.reward), nxt.get(keys.terminated), gamma)
-        loss_value, loss_actor, pred, target = self._run_core(lean, args)
+                nxt.get(keys.reward), nxt.get(keys.terminated))
+
+    def lean_output(self, tensordict: TensorDictBase, loss_value: torch.Tensor, loss_actor: torch.Tensor,
+                    pred: torch.Tensor, target: torch.Tensor) -> TensorDict:
+        """The loss's output TensorDict (and the batch's priority entry) from the lean path's tensors."""
         with torch.no_grad():
             td_error = (pred - target).pow(2)
-        tensordict.set(keys.priority, td_error)
+        tensordict.set(self.tensor_keys.priority, td_error)
         return TensorDict({"loss_actor": loss_actor, "loss_value": loss_value, "td_error": td_error,
                            "pred_value": pred, "target_value": target,
                            "pred_value_max": pred.max(), "target_value_max": target.max()},

@@ -77,6 +77,14 @@ def needs_stages(reward: str) -> bool:
     return reward == "r_cam"
 
 
+COMPILE_MODES = ("auto", "true", "false")
+# Our choice: compile=auto compiles from this many planned updates (the frame bound: every episode to its
+# time limit). The compiled update saves ~1 ms per update here (benchmarks/ddpg_speed.py); compiling takes
+# ~5 s with inductor's disk cache warm, ~20 s cold; runs end early when they touch (the laptop budget's
+# 600 episodes ran 8 000-52 000 updates), so only runs planned well past that are sure to repay it.
+COMPILE_MIN_UPDATES = 100_000
+
+
 @dataclasses.dataclass
 class TouchConfig:
     """Stage 3: palm touching with DDPG (or TD3) + inverting gradients."""
@@ -106,8 +114,9 @@ class TouchConfig:
     tau: float = param(0.001, "soft target update rate (our choice, as Lillicrap et al.)")
     actor_lr: float = param(1e-4, "actor Adam learning rate (our choice, as Lillicrap et al.)")
     critic_lr: float = param(1e-3, "critic Adam learning rate (our choice, as Lillicrap et al.)")
-    compile: bool = param(False, "torch.compile the DDPG update (our choice: off, its compilation repays only in "
-                                 "long runs; README, ddpg_speed); algorithm=ddpg only")
+    compile: str = param("auto", "torch.compile the whole DDPG update: auto | true | false (our choice: auto = "
+                                 f"when the run has >= {COMPILE_MIN_UPDATES} updates, which repay the compilation; "
+                                 "README, ddpg_speed); algorithm=ddpg only")
     sigma_trans: float = param(0.01, "exploration std of the translating joints, rad (paper)")
     sigma_rot: float = param(0.04, "exploration std of the wrist joints, rad (paper; wrist = last 3: our choice)")
     init_random_episodes: int = param(10, "uniformly random warm-up episodes (our choice)")
@@ -127,7 +136,9 @@ class TouchConfig:
         choice("reward", self.reward, REWARDS)
         choice("protocol", self.protocol, PROTOCOLS)
         choice("algorithm", self.algorithm, ALGORITHMS)
-        require(not (self.compile and self.algorithm != "ddpg"),
+        self.compile = str(self.compile).lower()  # a bool from Python or YAML reads as its name
+        choice("compile", self.compile, COMPILE_MODES)
+        require(not (self.compile == "true" and self.algorithm != "ddpg"),
                 f"compile=true is implemented for algorithm=ddpg only, got algorithm={self.algorithm}")
         choice("ball", self.ball, BALLS)
         choice("touch_event", self.touch_event, TOUCH_EVENTS)
@@ -167,9 +178,21 @@ class TouchConfig:
             exp_name=f"touch_{self.reward}_{self.protocol}", wandb_mode=self.wandb_mode,
             wandb_group=self.wandb_group, seed=self.seed, num_threads=self.threads, progress=self.progress)
 
+    def planned_updates(self) -> int:
+        """Gradient updates of the run if every episode runs to its time limit (the trainer's frame bound)."""
+        cfg = self.trainer_config()
+        return int((cfg.total_frames - cfg.init_random_frames) * cfg.updates_per_frame)
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the update is compiled: compile=true, or auto with enough updates to repay it (DDPG only)."""
+        if self.compile == "auto":
+            return self.algorithm == "ddpg" and self.planned_updates() >= COMPILE_MIN_UPDATES
+        return self.compile == "true"
+
     def ddpg_config(self) -> DDPGConfig:
         return DDPGConfig(gamma=self.gamma, tau=self.tau, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
-                          compile=self.compile)
+                          compile=self.compiled)
 
     def test_plan(self) -> dict[str, tuple[int, float]]:
         """Test name -> (episodes, P1 perturbation in degrees)."""
