@@ -131,3 +131,56 @@ def test_encoder_reuse_inside_the_loss_gives_the_same_losses_and_gradients():
     # conv passes: s for Q(s,a), pi(s), Q(s,pi(s)) and s' for pi'(s'), Q'(s',.) = 5 without reuse;
     # with it, once on s and once on s' (target actor and critic share the target encoder copy)
     assert results["uncached"][2] == 5 and results["cached"][2] == 2
+
+
+def _pixel_transition_batch(seed=0, n=8):
+    g = torch.Generator().manual_seed(seed)
+
+    def obs():
+        return {**{f"pixels_{c}": torch.randint(0, 256, (n, 32, 32, 3), generator=g, dtype=torch.uint8)
+                   for c in ("left", "right")},
+                "q_camera": torch.randn(n, 3, generator=g) * 0.3,
+                **{f"object_px_{c}": torch.rand(n, 2, generator=g) * 63 for c in ("left", "right")},
+                **{f"object_conf_{c}": torch.rand(n, 1, generator=g) for c in ("left", "right")}}
+
+    return TensorDict({**obs(), "action": torch.randn(n, 3, generator=g) * 0.05,
+                       "next": {**obs(), "reward": torch.randn(n, 1, generator=g),
+                                "done": torch.zeros(n, 1, dtype=torch.bool),
+                                "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+
+
+def test_auxiliary_update_runs_the_encoder_once_on_the_batch_and_trains_as_rl_then_auxiliary():
+    import copy
+
+    from stagewise_trl.models.fixation import make_target_fixation_actor_critic
+    from stagewise_trl.objectives.auxiliary import AuxiliaryUpdate, DetectorRegression
+    from stagewise_trl.trainer import DDPGConfig, make_ddpg_update
+
+    spec = Bounded(low=-0.1, high=0.1, shape=(3,))
+    torch.manual_seed(3)
+    nets = make_target_fixation_actor_critic(spec)
+    twin_actor, twin_critic, twin_encoder = copy.deepcopy(nets)
+    actor, critic, encoder = nets
+    joint = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, DDPGConfig(tau=0.01)), DetectorRegression(encoder))
+    rl = make_ddpg_update(twin_actor, twin_critic, spec, DDPGConfig(tau=0.01))
+    aux_loss = DetectorRegression(twin_encoder)
+    aux_opt = torch.optim.Adam(list(aux_loss.parameters()), lr=joint.lr)
+    passes = {"n": 0}
+    encoder.convs.register_forward_hook(lambda *_: passes.__setitem__("n", passes["n"] + 1))
+    for step in range(3):
+        batch = _pixel_transition_batch(step)
+        passes["n"] = 0
+        out = joint(batch.clone())
+        # online encoder on s once (the auxiliary loss's pass, read detached by DDPG), target copy on s' once
+        assert passes["n"] == 2
+        reference = rl(batch.clone())  # the order before: the RL update, then the auxiliary step
+        aux = aux_loss(batch.clone())
+        aux_opt.zero_grad(set_to_none=True)
+        aux["loss_aux"].backward()
+        aux_opt.step()
+        for key in ("loss_actor", "loss_value"):
+            assert torch.allclose(out[key], reference[key], atol=1e-6), (step, key)
+        assert torch.allclose(out["loss_aux"], aux["loss_aux"], atol=1e-6)
+    for mine, theirs in ((joint.update.loss, rl.loss), (encoder, twin_encoder)):
+        for (name, p), (_, q) in zip(mine.named_parameters(), theirs.named_parameters(), strict=True):
+            assert torch.allclose(p, q, atol=1e-6), name

@@ -5,6 +5,9 @@ times: Q(s, a) (with gradient), the actor pi(s) (reads the shared encoder withou
 Q(s, pi(s)) with detached critic weights. Inside :func:`feature_scope` (the loss opens one per
 call) an encoder wrapped with :func:`cached` computes each (input tensors, weights) pair once.
 The scope ends with the call, so an optimizer step can never leave stale features behind.
+A scope opened inside another joins it: :class:`~stagewise_trl.objectives.auxiliary.AuxiliaryUpdate`
+opens one around its auxiliary loss and the RL update, whose step leaves the encoder's weights as
+they are, so the encoder runs once on the batch's observation for both.
 """
 
 from __future__ import annotations
@@ -23,6 +26,9 @@ _SCOPE: contextvars.ContextVar[dict | None] = contextvars.ContextVar("stagewise_
 
 @contextlib.contextmanager
 def feature_scope() -> Iterator[None]:
+    if _SCOPE.get() is not None:  # inside an open scope: join it
+        yield
+        return
     token = _SCOPE.set({})
     try:
         yield

@@ -23,6 +23,8 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from torch import nn
 
+from stagewise_trl.models.cache import feature_scope
+
 __all__ = ["DetectorRegression", "AuxiliaryUpdate"]
 
 
@@ -105,8 +107,13 @@ class AuxiliaryUpdate:
         return self.update.count
 
     def __call__(self, batch: TensorDictBase, *, frame: int | None = None) -> dict[str, torch.Tensor]:
-        out = dict(self.update(batch, frame=frame).items())
-        aux = self.aux_loss(batch)
+        # One feature scope (models.cache) for both: the auxiliary loss runs the encoder with its graph,
+        # the RL loss reads the same features detached. The RL step changes no encoder weight (its
+        # features are detached), so this is the RL update followed by the auxiliary one, with one
+        # encoder pass fewer; autograd's version check would refuse a step that had changed them.
+        with feature_scope():
+            aux = self.aux_loss(batch)
+            out = dict(self.update(batch, frame=frame).items())
         if not bool(torch.isfinite(aux["loss_aux"])):
             from stagewise_trl.trainer import NonFiniteError
 
