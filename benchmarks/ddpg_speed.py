@@ -18,7 +18,8 @@
 
 (c) The same update with ``compile=True`` (``torch.compile`` of the whole update: losses,
     gradients, Adam, soft targets), its compilation time measured at the first call, and stage 1's
-    pixel update against its plain-PyTorch twin.
+    pixel update against its plain-PyTorch twin and against itself with the detector regression's
+    own encoder pass (the order before ``AuxiliaryUpdate`` shared one feature scope).
 
 Usage: ``python benchmarks/ddpg_speed.py [--quick]``. The last line is
 ``ddpg_speed: update_ratio_vs_plain=<f> loop_steps_per_s=<f> loop_ratio_vs_sb3=<f or nan> ...`` (then the
@@ -281,8 +282,9 @@ def _pixel_batch(gen: torch.Generator, size: int = 32, detector_size: int = 64) 
 
 
 class PlainPixelUpdate:
-    """The same pixel update in plain PyTorch: DDPG (one backward, fused Adam) on detached keypoint
-    features, soft targets by one _foreach_lerp_, then one Adam step of the detector regression."""
+    """The same pixel update in plain PyTorch: the encoder once on s (with its graph), DDPG (one
+    backward, fused Adam) on its detached keypoint features, soft targets by one _foreach_lerp_,
+    then one Adam step of the detector regression on the same encoder output."""
 
     def __init__(self, actor_net, critic_net, low, high, *, gamma=0.9, tau=0.005, detector_size=64):
         from stagewise_trl.models.fixation import _target_features
@@ -305,8 +307,9 @@ class PlainPixelUpdate:
     def __call__(self, td):
         left, right, qc = td["pixels_left"], td["pixels_right"], td["q_camera"]
         nxt = td["next"]
+        out = self.critic.encoder(left, right)  # with its graph, for the regression below; DDPG reads it detached
         with torch.no_grad():
-            f = self.features(self.critic.encoder, left, right)
+            f = torch.cat([out[..., 0:2], torch.sigmoid(out[..., 2:3]), out[..., 3:5], torch.sigmoid(out[..., 5:6])], -1)
             nf = self.features(self.target_critic.encoder, nxt["pixels_left"], nxt["pixels_right"])
             na = self.target_actor.pi(torch.cat([nf, nxt["q_camera"]], -1))
             nq = self.target_critic.q(torch.cat([nf, nxt["q_camera"], na], -1))
@@ -323,7 +326,6 @@ class PlainPixelUpdate:
         self.opt.step()
         with torch.no_grad():
             torch._foreach_lerp_(self.targets, self.sources, self.tau)
-        out = self.critic.encoder(left, right)
         loss = 0.0
         for cam, c in enumerate(("left", "right")):
             target = (td[f"object_px_{c}"] - self.centre) / self.half
@@ -352,10 +354,24 @@ def bench_pixel_update(rounds: int, n: int, warmup: int = 10) -> dict:
     plain = PlainPixelUpdate(actor_copy, critic_copy, spec.space.low, spec.space.high)
     ours = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4)),
                            DetectorRegression(encoder))
-    fns = {"ours": lambda: ours(td.clone()), "plain": lambda: plain(td)}
+    # the order before the shared feature scope: the RL update, then the regression's own encoder pass
+    separate_nets = copy.deepcopy((actor, critic, encoder))
+    separate_rl = make_ddpg_update(*separate_nets[:2], spec, DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4))
+    separate_aux = DetectorRegression(separate_nets[2])
+    separate_opt = torch.optim.Adam(list(separate_aux.parameters()), lr=1e-3)
+
+    def separate(batch):
+        separate_rl(batch)
+        loss = separate_aux(batch)["loss_aux"]
+        separate_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        separate_opt.step()
+
+    fns = {"ours": lambda: ours(td.clone()), "plain": lambda: plain(td), "separate_passes": lambda: separate(td.clone())}
     rates = _interleaved_rates(fns, rounds, n, warmup)
     ratio = statistics.median(o / p for o, p in zip(rates["ours"], rates["plain"], strict=True))
-    return {"rates": {k: statistics.median(v) for k, v in rates.items()}, "ratio": ratio}
+    speedup = statistics.median(o / p for o, p in zip(rates["ours"], rates["separate_passes"], strict=True))
+    return {"rates": {k: statistics.median(v) for k, v in rates.items()}, "ratio": ratio, "speedup": speedup}
 
 
 def main() -> None:
@@ -374,6 +390,7 @@ def main() -> None:
     for k, v in pixel["rates"].items():
         print(f"pixel update {k:12s} {v:8.1f} updates/s (stage 1: batch {B}, two 32x32 images, keypoint encoder)")
     print(f"ratio pixel ours / plain       {pixel['ratio']:.3f}")
+    print(f"ratio pixel ours / the same update with the regression's own encoder pass (before) {pixel['speedup']:.3f}")
     loop, sb3, loop_compiled, compile_s = float("nan"), float("nan"), float("nan"), None
     if not args.skip_loop:
         loop, _ = bench_loop_ours(frames, warmup, buffer)
@@ -408,6 +425,7 @@ def main() -> None:
     print(f"ddpg_speed: update_ratio_vs_plain={res['ratios']['best_plain']:.3f} loop_steps_per_s={loop:.1f} "
           f"loop_ratio_vs_sb3={loop / sb3 if sb3 == sb3 else float('nan'):.3f} "
           f"pixel_update_ratio_vs_plain={pixel['ratio']:.3f} pixel_updates_per_s={pixel['rates']['ours']:.1f} "
+          f"pixel_speedup_vs_separate_passes={pixel['speedup']:.3f} "
           f"compiled_update_ratio_vs_plain={res['ratios']['compiled_vs_best_plain']:.3f} compile_s={compile_s:.1f} "
           f"compiled_loop_steps_per_s={loop_compiled:.1f} compiled_loop_ratio_vs_sb3="
           f"{loop_compiled / sb3 if sb3 == sb3 else float('nan'):.3f}")

@@ -132,3 +132,28 @@ def test_touch_recipe_rejects_an_image_size_stage_0_cannot_use_before_creating_a
     with pytest.raises(ConfigError, match="image_size 40 must be a positive multiple of 16"):
         compose("touch", ["image_size=40", f"out_dir={tmp_path / 'run'}"])
     assert not (tmp_path / "run").exists()
+
+
+def test_stage_3_trains_and_tests_alike_on_the_vectorized_and_the_dm_control_env(tmp_path):
+    # the vectorised env is a speed setting: the same episodes, so the same training, bit for bit
+    from stagewise_trl.artifacts import load_artifact
+
+    touch = _load("touch")
+    results = {}
+    for vectorized in (True, False):
+        run = tmp_path / str(vectorized)
+        touch.main(compose("touch", [f"out_dir={run}", "reward=r_cart", "protocol=P2", *TINY_CHAIN,
+                                     f"touch.vectorized={str(vectorized).lower()}", "touch.video_episodes=0",
+                                     "touch.init_random_episodes=1"]))
+        run_dir = run / "seed0" / "r_cart_P2_ddpg"
+        checkpoint = load_artifact(run_dir / "train" / "checkpoint.pt", kind="checkpoint")["payload"]
+        results[vectorized] = (json.loads((run_dir / "results.json").read_text()), checkpoint)
+    (fast, fast_ckpt), (slow, slow_ckpt) = results[True], results[False]
+    assert fast["config"]["vectorized"] and not slow["config"]["vectorized"]
+    for key in ("frames", "updates", "train_episodes", "test", "eval_history", "train_curve",
+                "random_policy_touch_rate"):
+        assert fast[key] == slow[key], key
+    assert fast["frames"] > 0 and fast["updates"] > 0
+    fast_params, slow_params = fast_ckpt["update"]["loss"], slow_ckpt["update"]["loss"]
+    assert fast_params.keys() == slow_params.keys()
+    assert all(torch.equal(fast_params[k], slow_params[k]) for k in fast_params)

@@ -96,6 +96,8 @@ class TouchConfig:
     algorithm: str = param("ddpg", "ddpg (paper) | td3 (ours: twin critics, smoothing, delayed actor)")
     train_episodes: int = param(600, "training episodes (our choice for a laptop; paper P1 4000, P2 40 000)")
     num_envs: int = param(4, "robots stepped per env call (our choice; the paper has one robot)")
+    vectorized: bool = param(True, "step the robots as one MuJoCo batch (tasks/vector_touch.py: the dm_control "
+                                   "path's episodes bit for bit, faster; our choice); false: N dm_control envs")
     episode_length: int = param(100, "steps per episode N_eps (paper)")
     ball_xy: tuple[float, ...] = param((0.6, 0.1), "ball position on the table, m (our choice; ball=fixed)")
     ball: str = param("fixed", "fixed: the ball at ball_xy (paper) | random: a new ball each episode from a pool of "
@@ -284,7 +286,7 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_e
                          touch_key=success_key)  # fails before any training
 
     def train_env():
-        env = make_env("touch", num_envs=cfg.num_envs, seed=cfg.seed, **env_opts)
+        env = make_env("touch", num_envs=cfg.num_envs, seed=cfg.seed, vectorized=cfg.vectorized, **env_opts)
         blind = ExcludeTransform(*privileged_leaves(env))  # after the reward: the learner never sees privileged
         extra = [ContactBacktrack(cfg.backtrack_buffer)] if cfg.backtrack else []
         return TransformedEnv(env, Compose(*[t.clone() for t in reward], blind, *extra))
@@ -293,7 +295,7 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_e
         opts = dict(test_opts if held_out else env_opts)
         if cfg.protocol == "P1":
             opts["p1_perturbation_deg"] = perturbation
-        return lambda: TransformedEnv(make_env("touch", num_envs=num_envs, seed=seed, **opts),
+        return lambda: TransformedEnv(make_env("touch", num_envs=num_envs, seed=seed, vectorized=cfg.vectorized, **opts),
                                       Compose(*[t.clone() for t in reward]))
 
     spec = make_env("touch", **env_opts).action_spec
@@ -305,7 +307,7 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_e
     periodic = P1_TEST_PERTURBATION_DEG if cfg.protocol == "P1" else 0.0
     run_config = {"stage": "touch", **{k: v for k, v in to_dict(cfg).items()
                                        if k not in ("out_dir", "threads", "progress", "wandb_mode", "wandb_group",
-                                                    "compile")},  # how fast, not what: a run resumes either way
+                                                    "compile", "vectorized")},  # how fast, not what: resumes either way
                   **ball_record}
     trainer = OffPolicyTrainer(
         cfg.trainer_config(), train_env, actor, update,
@@ -335,7 +337,7 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_e
             tests["best"] = test_all(best_actor)
     random_rate = random_rate or random_touch_rate(cfg.protocol, episodes=200, num_envs=20, seed=cfg.seed + 7,
                                                    success_key=success_key, touch_event=cfg.touch_event,
-                                                   **test_balls)
+                                                   vectorized=cfg.vectorized, **test_balls)
     results = {"reward": cfg.reward, "protocol": cfg.protocol, "algorithm": cfg.algorithm, "seed": cfg.seed,
                "touch_event": cfg.touch_event,
                "train_episodes": summary["episodes"], "frames": summary["frames"], "updates": summary["updates"],
