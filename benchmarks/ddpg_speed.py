@@ -367,11 +367,22 @@ def bench_pixel_update(rounds: int, n: int, warmup: int = 10) -> dict:
         loss.backward()
         separate_opt.step()
 
-    fns = {"ours": lambda: ours(td.clone()), "plain": lambda: plain(td), "separate_passes": lambda: separate(td.clone())}
+    # the same update with the encoder's convolutions in bf16 (what conv_precision=auto picks where the CPU
+    # has native bf16), from the same initial weights
+    bf16_nets = make_target_fixation_actor_critic(spec, conv_precision="bf16")
+    for twin, source in zip(bf16_nets[:2], (actor, critic), strict=True):
+        twin.load_state_dict(source.state_dict())
+    ours_bf16 = AuxiliaryUpdate(make_ddpg_update(*bf16_nets[:2], spec, DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4)),
+                                DetectorRegression(bf16_nets[2]))
+    fns = {"ours": lambda: ours(td.clone()), "plain": lambda: plain(td), "separate_passes": lambda: separate(td.clone()),
+           "ours_bf16": lambda: ours_bf16(td.clone())}
     rates = _interleaved_rates(fns, rounds, n, warmup)
-    ratio = statistics.median(o / p for o, p in zip(rates["ours"], rates["plain"], strict=True))
-    speedup = statistics.median(o / p for o, p in zip(rates["ours"], rates["separate_passes"], strict=True))
-    return {"rates": {k: statistics.median(v) for k, v in rates.items()}, "ratio": ratio, "speedup": speedup}
+
+    def ratio(a, b):
+        return statistics.median(x / y for x, y in zip(rates[a], rates[b], strict=True))
+
+    return {"rates": {k: statistics.median(v) for k, v in rates.items()}, "ratio": ratio("ours", "plain"),
+            "speedup": ratio("ours", "separate_passes"), "bf16_speedup": ratio("ours_bf16", "separate_passes")}
 
 
 def main() -> None:
@@ -391,6 +402,7 @@ def main() -> None:
         print(f"pixel update {k:12s} {v:8.1f} updates/s (stage 1: batch {B}, two 32x32 images, keypoint encoder)")
     print(f"ratio pixel ours / plain       {pixel['ratio']:.3f}")
     print(f"ratio pixel ours / the same update with the regression's own encoder pass (before) {pixel['speedup']:.3f}")
+    print(f"ratio pixel ours with bf16 convolutions / that same 'before'                       {pixel['bf16_speedup']:.3f}")
     loop, sb3, loop_compiled, compile_s = float("nan"), float("nan"), float("nan"), None
     if not args.skip_loop:
         loop, _ = bench_loop_ours(frames, warmup, buffer)
@@ -425,7 +437,8 @@ def main() -> None:
     print(f"ddpg_speed: update_ratio_vs_plain={res['ratios']['best_plain']:.3f} loop_steps_per_s={loop:.1f} "
           f"loop_ratio_vs_sb3={loop / sb3 if sb3 == sb3 else float('nan'):.3f} "
           f"pixel_update_ratio_vs_plain={pixel['ratio']:.3f} pixel_updates_per_s={pixel['rates']['ours']:.1f} "
-          f"pixel_speedup_vs_separate_passes={pixel['speedup']:.3f} "
+          f"pixel_speedup_vs_separate_passes={pixel['speedup']:.3f} pixel_bf16_speedup_vs_separate_passes="
+          f"{pixel['bf16_speedup']:.3f} pixel_bf16_updates_per_s={pixel['rates']['ours_bf16']:.1f} "
           f"compiled_update_ratio_vs_plain={res['ratios']['compiled_vs_best_plain']:.3f} compile_s={compile_s:.1f} "
           f"compiled_loop_steps_per_s={loop_compiled:.1f} compiled_loop_ratio_vs_sb3="
           f"{loop_compiled / sb3 if sb3 == sb3 else float('nan'):.3f}")

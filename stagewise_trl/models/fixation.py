@@ -30,7 +30,21 @@ from stagewise_trl.models.mlp import MLP, _small_last_layer
 
 __all__ = ["StereoEncoder", "FixationCriticNet", "FixationActorNet", "make_fixation_critic",
            "make_fixation_actor", "make_fixation_actor_critic", "TargetEncoder", "TargetActorNet",
-           "TargetCriticNet", "make_target_fixation_actor_critic"]
+           "TargetCriticNet", "make_target_fixation_actor_critic", "CONV_PRECISIONS", "resolve_conv_precision"]
+
+CONV_PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def resolve_conv_precision(precision: str) -> str:
+    """``fp32`` or ``bf16``: ``auto`` is bf16 where the CPU computes it natively (AMX or AVX512-BF16
+    convolutions in oneDNN), else fp32 (emulated bf16 would be slower than fp32)."""
+    if precision not in CONV_PRECISIONS:
+        raise ValueError(f"unknown conv precision {precision!r}; valid: {', '.join(map(repr, CONV_PRECISIONS))}")
+    if precision != "auto":
+        return precision
+    native = torch.backends.mkldnn.is_available() and (torch.cpu._is_amx_tile_supported()
+                                                       or torch.cpu._is_avx512_bf16_supported())
+    return "bf16" if native else "fp32"
 
 
 class StereoEncoder(nn.Module):
@@ -135,12 +149,19 @@ class TargetEncoder(nn.Module):
 
     It is trained by regression on the reward's own detector outputs (weak supervision, see
     :class:`~stagewise_trl.objectives.auxiliary.DetectorRegression`), never on privileged truths.
+
+    ``conv_precision="bf16"`` runs the convolutions (forward and backward) under bfloat16 autocast,
+    weights kept in float32 and the soft-argmax in float32 (our choice where the CPU has native
+    bf16: the convolutions are most of a pixel update, and 2-3x faster so); ``auto`` resolves it
+    (:func:`resolve_conv_precision`).
     """
 
-    def __init__(self, image_size: int = 32, channels: int = 16, keypoints: int = 8) -> None:
+    def __init__(self, image_size: int = 32, channels: int = 16, keypoints: int = 8,
+                 conv_precision: str = "fp32") -> None:
         super().__init__()
         if image_size % 2:
             raise ValueError(f"image_size must be even, got {image_size}")
+        self.conv_precision = resolve_conv_precision(conv_precision)
         self.image_size, self.keypoints = int(image_size), int(keypoints)
         self.convs = nn.Sequential(
             nn.Conv2d(3, channels, 5, stride=2, padding=2), nn.ReLU(),
@@ -157,7 +178,9 @@ class TargetEncoder(nn.Module):
 
     def keypoints_xy(self, images: torch.Tensor) -> torch.Tensor:
         """(N, H, W, 3) uint8 -> (N, K, 2) expected keypoint coordinates in [-1, 1]."""
-        maps = self.convs(to_float_image(images))  # (N, K, h, w)
+        with torch.autocast(images.device.type, dtype=torch.bfloat16, enabled=self.conv_precision == "bf16"):
+            maps = self.convs(to_float_image(images))  # (N, K, h, w)
+        maps = maps.float()  # the soft-argmax in float32
         n, k, h, w = maps.shape
         prob = torch.softmax(maps.reshape(n, k, h * w), -1).reshape(n, k, h, w)
         x = (prob.sum(-2) * self.grid[:w]).sum(-1)
@@ -213,10 +236,10 @@ class TargetCriticNet(nn.Module):
 def make_target_fixation_actor_critic(action_spec: Any, *, image_size: int = 32, channels: int = 16,
                                       keypoints: int = 8, in_keys: Sequence[Any] = _IN,
                                       action_key: Any = "action", actor_hidden: Sequence[int] = (200, 150),
-                                      critic_hidden: Sequence[int] = (250, 200)
+                                      critic_hidden: Sequence[int] = (250, 200), conv_precision: str = "fp32"
                                       ) -> tuple[Actor, ValueOperator, TargetEncoder]:
     """Actor and critic of stages 1-2 sharing one :class:`TargetEncoder` (returned third)."""
-    encoder = TargetEncoder(image_size, channels, keypoints)
+    encoder = TargetEncoder(image_size, channels, keypoints, conv_precision=conv_precision)
     dim = int(action_spec.shape[-1])
     actor = Actor(TargetActorNet(encoder, 3, dim, actor_hidden), in_keys=list(in_keys), out_keys=[action_key],
                   spec=action_spec)

@@ -35,7 +35,11 @@ from stagewise_trl.config import choice, param, require, to_dict
 from stagewise_trl.evaluation import SCORE_STATISTICS, FixationError, fixation_summary
 from stagewise_trl.hand_eye import HandEyeLearner, hand_eye_error_deg
 from stagewise_trl.models import load_autoencoder
-from stagewise_trl.models.fixation import make_target_fixation_actor_critic
+from stagewise_trl.models.fixation import (
+    CONV_PRECISIONS,
+    make_target_fixation_actor_critic,
+    resolve_conv_precision,
+)
 from stagewise_trl.models.mlp import HAND_EYE_ACTIVATIONS
 from stagewise_trl.objectives.auxiliary import AuxiliaryUpdate, DetectorRegression
 from stagewise_trl.stages.cache import StageArtifactError, cached_stage
@@ -87,6 +91,8 @@ class ObjectFixationConfig:
     aux_lr: float = param(1e-3, "encoder Adam learning rate of the detector regression (our choice)")
     keypoints: int = param(8, "soft-argmax keypoints of the encoder (our choice)")
     channels: int = param(8, "conv channels of the encoder (our choice: 16 costs 3x the FLOPs, no gain seen)")
+    conv_precision: str = param("auto", "the encoder's convolutions: auto | fp32 | bf16 (our choice: auto = bf16 "
+                                        "where the CPU has it natively, 2-3x faster convolutions; else fp32)")
     eval_every_frames: int = param(6_000, "frames between noise-free evaluations (our choice)")
     eval_episodes: int = param(80, "episodes per periodic evaluation (our choice: picks the best policy)")
     eval_statistic: str = param("mean", "best-policy score over the evaluation's episodes: mean | median (our "
@@ -115,6 +121,7 @@ class ObjectFixationConfig:
                 "action_bound and aux_lr must be > 0, noise_sigma >= 0")
         choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
         choice("eval_statistic", self.eval_statistic, SCORE_STATISTICS)
+        choice("conv_precision", self.conv_precision, CONV_PRECISIONS)
         self.trainer_config()  # validates the schedule (multiples of frames_per_batch, ...)
         self.ddpg_config()
 
@@ -214,7 +221,7 @@ def make_detector(cfg: ObjectFixationConfig, autoencoder_path: str | Path | None
 
 def build_networks(cfg: ObjectFixationConfig, action_spec):
     return make_target_fixation_actor_critic(action_spec, image_size=cfg.policy_image_size, channels=cfg.channels,
-                                             keypoints=cfg.keypoints)
+                                             keypoints=cfg.keypoints, conv_precision=cfg.conv_precision)
 
 
 # -- evaluation ------------------------------------------------------------------------------------------
@@ -268,19 +275,22 @@ def _train(cfg: ObjectFixationConfig, detector, on_batch=(), run_config=None):
 
 # fields added after artifacts of these stages existed, with the value that reproduces the older
 # behaviour: left out of the cache key at that value, so an earlier artifact still matches
-ADDED_FIELDS = {"eval_statistic": "median", "hand_eye_activation": "relu"}
+ADDED_FIELDS = {"eval_statistic": "median", "hand_eye_activation": "relu", "conv_precision": "fp32"}
 
 
 def _stage_config(cfg: ObjectFixationConfig, **extra: Any) -> dict[str, Any]:
-    keep = {k: v for k, v in to_dict(cfg).items() if k not in ("out_dir", "threads", "progress", "overwrite",
-                                                                "wandb_mode", "wandb_group")
+    # the key holds the precision the stage trains with (auto resolved on this machine)
+    fields = {**to_dict(cfg), "conv_precision": resolve_conv_precision(cfg.conv_precision)}
+    keep = {k: v for k, v in fields.items() if k not in ("out_dir", "threads", "progress", "overwrite",
+                                                         "wandb_mode", "wandb_group")
             and not (k in ADDED_FIELDS and v == ADDED_FIELDS[k])}
     return {"stage": cfg.task, **keep, **extra}
 
 
 def _payload(cfg, actor, summary, test) -> dict[str, Any]:
     return {"actor": actor.state_dict(), "networks": {"policy_image_size": cfg.policy_image_size,
-                                                      "channels": cfg.channels, "keypoints": cfg.keypoints},
+                                                      "channels": cfg.channels, "keypoints": cfg.keypoints,
+                                                      "conv_precision": resolve_conv_precision(cfg.conv_precision)},
             "env": {"task": cfg.task, **cfg.env_options()}, "config": to_dict(cfg),
             "train": {k: summary[k] for k in ("frames", "updates", "episodes", "best_score", "eval_history", "wall_s")
                       if k in summary},
@@ -349,8 +359,10 @@ def load_fixation_policy(path: str | Path, target: str = "object", *, image_size
         raise StageArtifactError(f"{stage} artifact {path} was trained on {env['image_size']}x{env['image_size']} "
                                  f"images, this run uses {image_size}x{image_size}. Make a matching one with: "
                                  f"{RECIPE[target]} image_size={image_size}")
-    cfg = ObjectFixationConfig(image_size=env["image_size"], policy_image_size=payload["networks"]["policy_image_size"],
-                               channels=payload["networks"]["channels"], keypoints=payload["networks"]["keypoints"],
+    nets = payload["networks"]
+    cfg = ObjectFixationConfig(image_size=env["image_size"], policy_image_size=nets["policy_image_size"],
+                               channels=nets["channels"], keypoints=nets["keypoints"],
+                               conv_precision=nets.get("conv_precision", "fp32"),  # as trained (older: fp32)
                                action_bound=env["action_bound"], episode_length=env["episode_length"])
     spec = make_env(env["task"], image_size=8, action_bound=env["action_bound"]).action_spec
     actor, _, _ = build_networks(cfg, spec)
