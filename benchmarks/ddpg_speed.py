@@ -18,8 +18,10 @@
 
 (c) The same update with ``compile=True`` (``torch.compile`` of the whole update: losses,
     gradients, Adam, soft targets), its compilation time measured at the first call, and stage 1's
-    pixel update against its plain-PyTorch twin and against itself with the detector regression's
-    own encoder pass (the order before ``AuxiliaryUpdate`` shared one feature scope).
+    pixel update against its plain-PyTorch twin, against itself with the detector regression's
+    own encoder pass (the order before ``AuxiliaryUpdate`` shared one feature scope), and with its
+    convolutions in bf16 (``conv_precision="bf16"``; fp32 otherwise). The encoder has stage 1's
+    sizes (``ObjectFixationConfig``: 8 channels, 8 keypoints; until this session, 16 channels).
 
 Usage: ``python benchmarks/ddpg_speed.py [--quick]``. The last line is
 ``ddpg_speed: update_ratio_vs_plain=<f> loop_steps_per_s=<f> loop_ratio_vs_sb3=<f or nan> ...`` (then the
@@ -344,12 +346,15 @@ def bench_pixel_update(rounds: int, n: int, warmup: int = 10) -> dict:
 
     from stagewise_trl.models.fixation import make_target_fixation_actor_critic
     from stagewise_trl.objectives.auxiliary import AuxiliaryUpdate, DetectorRegression
+    from stagewise_trl.stages.fixation import ObjectFixationConfig
     from stagewise_trl.trainer import DDPGConfig
 
     torch.manual_seed(0)
     spec = Bounded(low=-0.1, high=0.1, shape=(3,))
     td = _pixel_batch(torch.Generator().manual_seed(0))
-    actor, critic, encoder = make_target_fixation_actor_critic(spec)
+    stage = ObjectFixationConfig()  # the encoder stage 1 trains: its channels and keypoints, fp32 here
+    sizes = {"image_size": stage.policy_image_size, "channels": stage.channels, "keypoints": stage.keypoints}
+    actor, critic, encoder = make_target_fixation_actor_critic(spec, **sizes)
     actor_copy, critic_copy = copy.deepcopy((actor.module, critic.module))
     plain = PlainPixelUpdate(actor_copy, critic_copy, spec.space.low, spec.space.high)
     ours = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4)),
@@ -369,7 +374,7 @@ def bench_pixel_update(rounds: int, n: int, warmup: int = 10) -> dict:
 
     # the same update with the encoder's convolutions in bf16 (what conv_precision=auto picks where the CPU
     # has native bf16), from the same initial weights
-    bf16_nets = make_target_fixation_actor_critic(spec, conv_precision="bf16")
+    bf16_nets = make_target_fixation_actor_critic(spec, **sizes, conv_precision="bf16")
     for twin, source in zip(bf16_nets[:2], (actor, critic), strict=True):
         twin.load_state_dict(source.state_dict())
     ours_bf16 = AuxiliaryUpdate(make_ddpg_update(*bf16_nets[:2], spec, DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4)),

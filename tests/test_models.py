@@ -184,3 +184,25 @@ def test_auxiliary_update_runs_the_encoder_once_on_the_batch_and_trains_as_rl_th
     for mine, theirs in ((joint.update.loss, rl.loss), (encoder, twin_encoder)):
         for (name, p), (_, q) in zip(mine.named_parameters(), theirs.named_parameters(), strict=True):
             assert torch.allclose(p, q, atol=1e-6), name
+
+
+def test_bf16_convolutions_give_the_encoder_s_output_closely_and_train_its_float32_weights():
+    from stagewise_trl.models.fixation import TargetEncoder, resolve_conv_precision
+
+    torch.manual_seed(4)
+    fp32 = TargetEncoder(32, 8, 8)
+    bf16 = TargetEncoder(32, 8, 8, conv_precision="bf16")
+    bf16.load_state_dict(fp32.state_dict())
+    g = torch.Generator().manual_seed(0)
+    left, right = (torch.randint(0, 256, (6, 32, 32, 3), generator=g, dtype=torch.uint8) for _ in range(2))
+    out32, out16 = fp32._encode(left, right), bf16._encode(left, right)
+    assert out16.dtype == torch.float32 and torch.allclose(out32, out16, atol=2e-2)
+    out16.square().sum().backward()
+    weight = bf16.convs[0].weight
+    assert weight.dtype == torch.float32 and weight.grad is not None and weight.grad.dtype == torch.float32
+    assert torch.isfinite(weight.grad).all() and weight.grad.abs().sum() > 0
+    assert fp32.conv_precision == "fp32" and bf16.conv_precision == "bf16"
+    native = torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()
+    assert resolve_conv_precision("auto") == ("bf16" if native and torch.backends.mkldnn.is_available() else "fp32")
+    with pytest.raises(ValueError, match="unknown conv precision 'fp16'; valid: 'auto', 'fp32', 'bf16'"):
+        TargetEncoder(conv_precision="fp16")

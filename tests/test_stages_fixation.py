@@ -3,6 +3,7 @@
 The learning goals are shown by the full runs (README); here every piece must run and be finite.
 """
 
+import dataclasses
 import math
 
 import pytest
@@ -11,6 +12,7 @@ from tensordict import TensorDict
 
 from stagewise_trl.config import ConfigError
 from stagewise_trl.hand_eye import HandEyeLearner
+from stagewise_trl.models.fixation import resolve_conv_precision
 from stagewise_trl.stages import autoencoder as stage0
 from stagewise_trl.stages.cache import StageArtifactError
 from stagewise_trl.stages.fixation import (
@@ -62,6 +64,11 @@ def test_stage_1_runs_end_to_end_and_is_cached(tmp_path, autoencoder):
     assert len(q["q_fix"]) == 3 and _finite(q) and q["starts"] == 3
     actor, payload = load_fixation_policy(out["artifact"], "object")
     assert payload["env"]["image_size"] == 32
+    # the policy is rebuilt with the convolution precision it trained with
+    assert payload["networks"]["conv_precision"] == "fp32" == actor.module.encoder.conv_precision
+    bf16 = run_object_fixation(dataclasses.replace(cfg, out_dir=str(tmp_path / "s1_bf16"), conv_precision="bf16"),
+                               autoencoder)
+    assert load_fixation_policy(bf16["artifact"], "object")[0].module.encoder.conv_precision == "bf16"
     with pytest.raises(StageArtifactError, match=r"trained on 32x32 images.*recipes/fixate_object.py image_size=64"):
         load_fixation_policy(out["artifact"], "object", image_size=64)
 
@@ -175,3 +182,10 @@ def test_a_field_added_later_keeps_older_artifacts_at_its_default():
     assert "hand_eye_activation" not in _stage_config(HandFixationConfig(hand_eye_activation="relu"))
     assert _stage_config(HandFixationConfig())["hand_eye_activation"] == "tanh"  # the new default retrains
     assert _stage_config(ObjectFixationConfig(eval_statistic="mean"))["eval_statistic"] == "mean"
+    # conv_precision: the key holds the resolved precision; fp32 is what older artifacts trained with
+    assert "conv_precision" not in _stage_config(ObjectFixationConfig(conv_precision="fp32"))
+    assert _stage_config(ObjectFixationConfig(conv_precision="bf16"))["conv_precision"] == "bf16"
+    resolved = _stage_config(ObjectFixationConfig(conv_precision="auto")).get("conv_precision", "fp32")
+    assert resolved == resolve_conv_precision("auto")
+    with pytest.raises(ConfigError, match="unknown conv_precision 'fp16'; valid: 'auto', 'fp32', 'bf16'"):
+        ObjectFixationConfig(conv_precision="fp16")

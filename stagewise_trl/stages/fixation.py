@@ -91,8 +91,9 @@ class ObjectFixationConfig:
     aux_lr: float = param(1e-3, "encoder Adam learning rate of the detector regression (our choice)")
     keypoints: int = param(8, "soft-argmax keypoints of the encoder (our choice)")
     channels: int = param(8, "conv channels of the encoder (our choice: 16 costs 3x the FLOPs, no gain seen)")
-    conv_precision: str = param("auto", "the encoder's convolutions: auto | fp32 | bf16 (our choice: auto = bf16 "
-                                        "where the CPU has it natively, 2-3x faster convolutions; else fp32)")
+    conv_precision: str = param("fp32", "the encoder's convolutions: fp32 | bf16 | auto (= bf16 where the CPU has "
+                                        "it natively). Our choice: fp32; bf16 made stage 1's updates 7 % faster, "
+                                        "its wall 0.4 % (collection bounds it; README)")
     eval_every_frames: int = param(6_000, "frames between noise-free evaluations (our choice)")
     eval_episodes: int = param(80, "episodes per periodic evaluation (our choice: picks the best policy)")
     eval_statistic: str = param("mean", "best-policy score over the evaluation's episodes: mean | median (our "
