@@ -248,7 +248,8 @@ class DDPGUpdate:
         return out
 
     def __call__(self, batch: TensorDictBase, *, frame: int | None = None) -> TensorDictBase:
-        if self.whole_step is not None:
+        if self.whole_step is not None and not (  # priority weights take the loss's TorchRL path
+                self.loss.use_prioritized_weights and batch.get(self.loss.tensor_keys.priority_weight, None) is not None):
             out = self._compiled_call(batch, frame)
             if out is not None:
                 return out
