@@ -24,6 +24,7 @@ import torch
 from torch import nn
 from torchrl.modules import Actor, ValueOperator
 
+from stagewise_trl.config import choice
 from stagewise_trl.models.autoencoder import to_float_image
 from stagewise_trl.models.cache import cached
 from stagewise_trl.models.mlp import MLP, _small_last_layer
@@ -38,8 +39,7 @@ CONV_PRECISIONS = ("auto", "fp32", "bf16")
 def resolve_conv_precision(precision: str) -> str:
     """``fp32`` or ``bf16``: ``auto`` is bf16 where the CPU computes it natively (AMX or AVX512-BF16
     convolutions in oneDNN), else fp32 (emulated bf16 would be slower than fp32)."""
-    if precision not in CONV_PRECISIONS:
-        raise ValueError(f"unknown conv precision {precision!r}; valid: {', '.join(map(repr, CONV_PRECISIONS))}")
+    choice("conv precision", precision, CONV_PRECISIONS)
     if precision != "auto":
         return precision
     native = torch.backends.mkldnn.is_available() and (torch.cpu._is_amx_tile_supported()

@@ -9,6 +9,8 @@ import torch
 from torch import nn
 from torchrl.modules import Actor, ValueOperator
 
+from stagewise_trl.checks import check_choice
+
 __all__ = ["MLP", "TouchActorNet", "TouchCriticNet", "HandEyeMLP", "HAND_EYE_ACTIVATIONS", "make_touch_actor",
            "make_touch_critic"]
 
@@ -75,9 +77,7 @@ class HandEyeMLP(nn.Module):
     def __init__(self, in_features: int = 7, hidden: Sequence[int] = (10, 5), out_features: int = 3,
                  activation: str = "tanh") -> None:
         super().__init__()
-        if activation not in HAND_EYE_ACTIVATIONS:
-            raise ValueError(f"unknown activation {activation!r}; valid: {', '.join(HAND_EYE_ACTIVATIONS)}")
-        self.activation = activation
+        self.activation = check_choice("activation", activation, tuple(HAND_EYE_ACTIVATIONS))
         self.net = MLP(in_features, hidden, out_features, activation=HAND_EYE_ACTIVATIONS[activation])
 
     def forward(self, q_robot: torch.Tensor) -> torch.Tensor:
