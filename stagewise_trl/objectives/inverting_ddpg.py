@@ -43,8 +43,8 @@ from stagewise_trl.models.cache import feature_scope
 
 log = logging.getLogger("stagewise_trl.objectives")
 
-__all__ = ["InvertGradientFn", "invert_gradients", "invert_action_in", "InvertingGradientDDPGLoss",
-           "InvertingGradientTD3Loss", "FastSoftUpdate", "action_bounds"]
+__all__ = ["InvertGradientFn", "invert_gradients", "inverted_gradient", "critic_inputs", "invert_action_in",
+           "InvertingGradientDDPGLoss", "InvertingGradientTD3Loss", "FastSoftUpdate", "action_bounds"]
 
 
 class InvertGradientFn(torch.autograd.Function):
@@ -58,10 +58,21 @@ class InvertGradientFn(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
         action, low, high = ctx.saved_tensors
-        width = high - low
-        # grad = dL/da = -dQ/da: grad < 0 means Q grows with a, so scale by the room left above.
-        scale = torch.where(grad < 0, (high - action) / width, (action - low) / width)
-        return grad * scale, None, None
+        return inverted_gradient(grad, action, low, high), None, None
+
+
+def inverted_gradient(grad: torch.Tensor, action: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """dL/da (L = -Q) rescaled by the room left towards the bound it points at (the module docstring's rule)."""
+    width = high - low
+    # grad = dL/da = -dQ/da: grad < 0 means Q grows with a, so scale by the room left above.
+    return grad * torch.where(grad < 0, (high - action) / width, (action - low) / width)
+
+
+def critic_inputs(obs: Any, action: torch.Tensor, action_pos: int) -> tuple:
+    """The critic's positional inputs: its observation tensors with the action inserted at ``action_pos``."""
+    args = list(obs)
+    args.insert(action_pos, action)
+    return tuple(args)
 
 
 def invert_gradients(action: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
@@ -234,9 +245,7 @@ class InvertingGradientDDPGLoss(DDPGLoss):
         action_pos, low, high, distance = lean["action_pos"], self.action_low, self.action_high, self._distance
 
         def with_action(obs, action):
-            args = list(obs)
-            args.insert(action_pos, action)
-            return args
+            return critic_inputs(obs, action, action_pos)
 
         def core(actor_in, critic_obs, action, next_actor_in, next_critic_obs, reward, terminated, gamma):
             # Critic: Q(s, a) against r + gamma * (1 - terminated) * Q'(s', pi'(s')).

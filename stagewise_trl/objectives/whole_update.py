@@ -29,6 +29,8 @@ import torch
 from torch import nn
 from torch.func import functional_call, grad, grad_and_value
 
+from stagewise_trl.objectives.inverting_ddpg import critic_inputs, inverted_gradient
+
 __all__ = ["WholeDDPGStep"]
 
 
@@ -112,10 +114,8 @@ class WholeDDPGStep:
         loss, actor, critic, action_pos = self.loss, self.actor, self.critic, self.action_pos
         low, high = loss.action_low, loss.action_high
 
-        def with_action(obs, a):  # the critic's inputs: its observations with the action at its place
-            args = list(obs)
-            args.insert(action_pos, a)
-            return tuple(args)
+        def with_action(obs, a):
+            return critic_inputs(obs, a, action_pos)
 
         with torch.no_grad():
             next_action = functional_call(actor, target_actor_p, tuple(next_actor_in))
@@ -132,8 +132,7 @@ class WholeDDPGStep:
             pi = functional_call(actor, a_params, tuple(actor_in))
             pi_fixed = pi.detach()
             dl_da, loss_actor = grad_and_value(actor_objective)(pi_fixed)
-            width = high - low
-            inverted = dl_da * torch.where(dl_da < 0, (high - pi_fixed) / width, (pi_fixed - low) / width)
+            inverted = inverted_gradient(dl_da, pi_fixed, low, high)
             # d/dθ of (inverted · pi) is inverted carried back through pi: InvertGradientFn's chain rule
             return loss_value + (inverted.detach() * pi).sum(), (loss_value, loss_actor, pred.detach())
 
