@@ -238,14 +238,16 @@ class DDPGUpdate:
             log.info("compiled the DDPG update in %.1f s", self.compile_seconds)
         else:
             result = self.whole_step(*args)
-        loss_value, loss_actor, pred, target, finite = result
-        out = self.loss.lean_output(batch, loss_value, loss_actor, pred, target)
-        if not bool(finite):  # the compiled step left every tensor as it was
-            which = [k for k in ("loss_actor", "loss_value") if not bool(torch.isfinite(out[k]))]
-            raise NonFiniteError(f"non-finite loss {which} at update {self.count} (frame {frame}); "
-                                 "stopped before the optimizer step")
+        out = self.loss.lean_output(batch, *result)
+        self._check_finite(out, "loss_value", frame)  # a non-finite step left every tensor as it was
         self.count += 1
         return out
+
+    def _check_finite(self, out: TensorDictBase, value_key: str, frame: int | None) -> None:
+        if not bool(torch.isfinite(out[value_key] + out["loss_actor"])):
+            which = [k for k in ("loss_actor", value_key) if not bool(torch.isfinite(out[k]))]
+            raise NonFiniteError(f"non-finite loss {which} at update {self.count} (frame {frame}); "
+                                 "stopped before the optimizer step")
 
     def __call__(self, batch: TensorDictBase, *, frame: int | None = None) -> TensorDictBase:
         if self.whole_step is not None and not (  # priority weights take the loss's TorchRL path
@@ -257,10 +259,7 @@ class DDPGUpdate:
         value_key = "loss_qvalue" if "loss_qvalue" in out.keys() else "loss_value"
         actor_turn = self.count % self.policy_delay == 0
         total = out[value_key] + out["loss_actor"] if actor_turn else out[value_key]
-        if not bool(torch.isfinite(out[value_key] + out["loss_actor"])):
-            which = [k for k in ("loss_actor", value_key) if not bool(torch.isfinite(out[k]))]
-            raise NonFiniteError(f"non-finite loss {which} at update {self.count} (frame {frame}); "
-                                 "stopped before the optimizer step")
+        self._check_finite(out, value_key, frame)
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         self.optimizer.step()

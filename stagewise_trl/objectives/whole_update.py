@@ -17,8 +17,8 @@ lean path (``InvertingGradientDDPGLoss``), on the same tensors:
   ``exp_avg_sq`` tensors, so checkpoints are the eager update's and a run resumes either way);
 * targets: ``target <- target + tau (source - target)``.
 
-A non-finite loss leaves every tensor as it was (the step is applied under ``torch.where``) and
-the caller raises, as the eager update stops before its optimizer step.
+A non-finite loss leaves every tensor as it was (the step is applied under ``torch.where``), and
+the caller raises on the returned losses, as the eager update stops before its optimizer step.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ class WholeDDPGStep:
     ``loss`` is an ``InvertingGradientDDPGLoss`` on its lean path whose actor and critic share no
     parameter (the touch networks); ``optimizer`` is the update's Adam, group 0 the actor's
     parameters and group 1 the critic's; ``tau`` the soft update rate. Call with the loss's lean
-    inputs (``loss.lean_args(batch)``); returns ``(loss_value, loss_actor, pred, target, finite)``.
+    inputs (``loss.lean_args(batch)``); returns ``(loss_value, loss_actor, pred, target)``.
     Compilation happens at the first call (its errors surface there, before anything changed).
     """
 
@@ -156,4 +156,4 @@ class WholeDDPGStep:
             for tgt, src in ((target_actor_p, actor_p), (target_critic_p, critic_p)):
                 for name, t in tgt.items():
                     t.copy_(torch.where(finite, t.lerp(src[name], tau), t))
-        return loss_value, loss_actor, pred, target, finite
+        return loss_value, loss_actor, pred, target
