@@ -289,9 +289,9 @@ class PlainPixelUpdate:
     then one Adam step of the detector regression on the same encoder output."""
 
     def __init__(self, actor_net, critic_net, low, high, *, gamma=0.9, tau=0.005, detector_size=64):
-        from stagewise_trl.models.fixation import _target_features
+        from stagewise_trl.models.fixation import _features_of, _target_features
 
-        self.features = _target_features
+        self.features, self.features_of = _target_features, _features_of
         self.actor, self.critic = actor_net, critic_net
         self.target_actor, self.target_critic = copy.deepcopy((actor_net, critic_net))
         for p in [*self.target_actor.parameters(), *self.target_critic.parameters()]:
@@ -311,7 +311,7 @@ class PlainPixelUpdate:
         nxt = td["next"]
         out = self.critic.encoder(left, right)  # with its graph, for the regression below; DDPG reads it detached
         with torch.no_grad():
-            f = torch.cat([out[..., 0:2], torch.sigmoid(out[..., 2:3]), out[..., 3:5], torch.sigmoid(out[..., 5:6])], -1)
+            f = self.features_of(out)
             nf = self.features(self.target_critic.encoder, nxt["pixels_left"], nxt["pixels_right"])
             na = self.target_actor.pi(torch.cat([nf, nxt["q_camera"]], -1))
             nq = self.target_critic.q(torch.cat([nf, nxt["q_camera"], na], -1))

@@ -198,11 +198,15 @@ class TargetEncoder(nn.Module):
         return torch.cat([out[:n], out[n:]], -1).reshape(*lead, 6)
 
 
+def _features_of(out: torch.Tensor) -> torch.Tensor:
+    """Encoder output (x, y, visibility logit per camera) -> (x, y, visibility probability) per camera."""
+    return torch.cat([out[..., 0:2], torch.sigmoid(out[..., 2:3]), out[..., 3:5], torch.sigmoid(out[..., 5:6])], -1)
+
+
 def _target_features(encoder: TargetEncoder, left, right) -> torch.Tensor:
     """Detached (x, y, visibility probability) per camera: the policy's view of the target."""
     with torch.no_grad():
-        out = encoder(left, right)
-    return torch.cat([out[..., 0:2], torch.sigmoid(out[..., 2:3]), out[..., 3:5], torch.sigmoid(out[..., 5:6])], -1)
+        return _features_of(encoder(left, right))
 
 
 class TargetActorNet(nn.Module):
