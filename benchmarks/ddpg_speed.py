@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import math
 import os
 import statistics
@@ -344,24 +345,21 @@ def bench_pixel_update(rounds: int, n: int, warmup: int = 10) -> dict:
     """Stage 1's update (AuxiliaryUpdate over DDPGUpdate, TargetEncoder nets, 2x32x32 images) vs plain PyTorch."""
     from torchrl.data import Bounded
 
-    from stagewise_trl.models.fixation import make_target_fixation_actor_critic
     from stagewise_trl.objectives.auxiliary import AuxiliaryUpdate, DetectorRegression
-    from stagewise_trl.stages.fixation import ObjectFixationConfig
-    from stagewise_trl.trainer import DDPGConfig
+    from stagewise_trl.stages.fixation import ObjectFixationConfig, build_networks
 
     torch.manual_seed(0)
     spec = Bounded(low=-0.1, high=0.1, shape=(3,))
     td = _pixel_batch(torch.Generator().manual_seed(0))
-    stage = ObjectFixationConfig()  # the encoder stage 1 trains: its channels and keypoints, fp32 here
-    sizes = {"image_size": stage.policy_image_size, "channels": stage.channels, "keypoints": stage.keypoints}
-    actor, critic, encoder = make_target_fixation_actor_critic(spec, **sizes)
+    stage = ObjectFixationConfig()  # the networks and update settings stage 1 trains with (fp32 convolutions)
+    actor, critic, encoder = build_networks(stage, spec)
     actor_copy, critic_copy = copy.deepcopy((actor.module, critic.module))
     plain = PlainPixelUpdate(actor_copy, critic_copy, spec.space.low, spec.space.high)
-    ours = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4)),
+    ours = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, stage.ddpg_config()),
                            DetectorRegression(encoder))
     # the order before the shared feature scope: the RL update, then the regression's own encoder pass
     separate_nets = copy.deepcopy((actor, critic, encoder))
-    separate_rl = make_ddpg_update(*separate_nets[:2], spec, DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4))
+    separate_rl = make_ddpg_update(*separate_nets[:2], spec, stage.ddpg_config())
     separate_aux = DetectorRegression(separate_nets[2])
     separate_opt = torch.optim.Adam(list(separate_aux.parameters()), lr=1e-3)
 
@@ -374,10 +372,10 @@ def bench_pixel_update(rounds: int, n: int, warmup: int = 10) -> dict:
 
     # the same update with the encoder's convolutions in bf16 (what conv_precision=auto picks where the CPU
     # has native bf16), from the same initial weights
-    bf16_nets = make_target_fixation_actor_critic(spec, **sizes, conv_precision="bf16")
+    bf16_nets = build_networks(dataclasses.replace(stage, conv_precision="bf16"), spec)
     for twin, source in zip(bf16_nets[:2], (actor, critic), strict=True):
         twin.load_state_dict(source.state_dict())
-    ours_bf16 = AuxiliaryUpdate(make_ddpg_update(*bf16_nets[:2], spec, DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4)),
+    ours_bf16 = AuxiliaryUpdate(make_ddpg_update(*bf16_nets[:2], spec, stage.ddpg_config()),
                                 DetectorRegression(bf16_nets[2]))
     fns = {"ours": lambda: ours(td.clone()), "plain": lambda: plain(td), "separate_passes": lambda: separate(td.clone()),
            "ours_bf16": lambda: ours_bf16(td.clone())}
