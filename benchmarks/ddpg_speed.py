@@ -48,17 +48,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
-from stagewise_trl.exploration import touch_sigma  # noqa: E402
+from stagewise_trl.exploration import make_exploration, touch_sigma  # noqa: E402
 from stagewise_trl.models import make_touch_actor, make_touch_critic  # noqa: E402
 from stagewise_trl.objectives import InvertingGradientDDPGLoss, invert_gradients  # noqa: E402
-from stagewise_trl.trainer import (  # noqa: E402
-    DDPGUpdate,
-    OffPolicyTrainer,
-    TrainerConfig,
-    make_ddpg_update,
-    make_exploration,
-    make_replay_buffer,
-)
+from stagewise_trl.objectives.update import DDPGUpdate, make_ddpg_update  # noqa: E402
+from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, make_replay_buffer  # noqa: E402
 
 B = 32
 
@@ -193,7 +187,7 @@ def _touch_env_fn(seed=0, num_envs=1):
 def bench_loop_ours(frames: int, warmup: int, buffer: int, num_envs: int = 1, compile: bool = False) -> tuple:
     """(steps/s of the whole loop, seconds of its update's compilation or None); the wall time includes it."""
     from stagewise_trl.models import make_touch_actor, make_touch_critic
-    from stagewise_trl.trainer import DDPGConfig
+    from stagewise_trl.objectives.update import DDPGConfig
 
     env_fn = _touch_env_fn(num_envs=num_envs)
     spec = _touch_env_fn()().action_spec
@@ -355,11 +349,11 @@ def bench_pixel_update(rounds: int, n: int, warmup: int = 10) -> dict:
     actor, critic, encoder = build_networks(stage, spec)
     actor_copy, critic_copy = copy.deepcopy((actor.module, critic.module))
     plain = PlainPixelUpdate(actor_copy, critic_copy, spec.space.low, spec.space.high)
-    ours = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, stage.ddpg_config()),
+    ours = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, stage.ddpg),
                            DetectorRegression(encoder))
     # the order before the shared feature scope: the RL update, then the regression's own encoder pass
     separate_nets = copy.deepcopy((actor, critic, encoder))
-    separate_rl = make_ddpg_update(*separate_nets[:2], spec, stage.ddpg_config())
+    separate_rl = make_ddpg_update(*separate_nets[:2], spec, stage.ddpg)
     separate_aux = DetectorRegression(separate_nets[2])
     separate_opt = torch.optim.Adam(list(separate_aux.parameters()), lr=1e-3)
 
@@ -375,7 +369,7 @@ def bench_pixel_update(rounds: int, n: int, warmup: int = 10) -> dict:
     bf16_nets = build_networks(dataclasses.replace(stage, conv_precision="bf16"), spec)
     for twin, source in zip(bf16_nets[:2], (actor, critic), strict=True):
         twin.load_state_dict(source.state_dict())
-    ours_bf16 = AuxiliaryUpdate(make_ddpg_update(*bf16_nets[:2], spec, stage.ddpg_config()),
+    ours_bf16 = AuxiliaryUpdate(make_ddpg_update(*bf16_nets[:2], spec, stage.ddpg),
                                 DetectorRegression(bf16_nets[2]))
     fns = {"ours": lambda: ours(td.clone()), "plain": lambda: plain(td), "separate_passes": lambda: separate(td.clone()),
            "ours_bf16": lambda: ours_bf16(td.clone())}

@@ -38,7 +38,7 @@ from pathlib import Path
 import torch
 
 from stagewise_trl.artifacts import atomic_write_text
-from stagewise_trl.config import choice, param, require, to_dict
+from stagewise_trl.config import choice, node, param, require, to_dict
 from stagewise_trl.hydra_config import recipe
 from stagewise_trl.models import HandEyeMLP
 from stagewise_trl.stages import autoencoder as stage0
@@ -59,10 +59,6 @@ from stagewise_trl.stages.touch import (
     run_touch,
 )
 from stagewise_trl.tasks import PROTOCOLS
-
-
-def _node(cls: type, help: str):
-    return dataclasses.field(default_factory=cls, metadata={"help": help})
 
 
 @dataclasses.dataclass
@@ -96,10 +92,10 @@ class TouchRecipeConfig:
                                    "(default <out_dir>/seed<seed>/stages)")
     run_dir: str = param("???", "this run's stage-3 folder, Hydra's .hydra/ and log included "
                                 "(default <out_dir>/seed<seed>/<reward>_<protocol>_<algorithm>)")
-    stage0: PretrainAutoencoderConfig = _node(PretrainAutoencoderConfig, "stage 0: the autoencoder")
-    stage1: ObjectFixationConfig = _node(ObjectFixationConfig, "stage 1: object fixation")
-    stage2: HandFixationConfig = _node(HandFixationConfig, "stage 2: hand fixation and f_eta")
-    touch: TouchConfig = _node(TouchConfig, "stage 3: touching")
+    stage0: PretrainAutoencoderConfig = node(PretrainAutoencoderConfig, "stage 0: the autoencoder")
+    stage1: ObjectFixationConfig = node(ObjectFixationConfig, "stage 1: object fixation")
+    stage2: HandFixationConfig = node(HandFixationConfig, "stage 2: hand fixation and f_eta")
+    touch: TouchConfig = node(TouchConfig, "stage 3: touching")
 
     def __post_init__(self):
         choice("reward", self.reward, REWARDS)

@@ -16,9 +16,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from stagewise_trl.objectives.inverting_ddpg import action_bounds
+from stagewise_trl.config import require
+from stagewise_trl.specs import action_bounds
 
-__all__ = ["PerDimGaussianNoise", "NoisyActor", "touch_sigma"]
+__all__ = ["PerDimGaussianNoise", "NoisyActor", "make_exploration", "touch_sigma"]
 
 
 def touch_sigma(action_dim: int = 7, sigma_trans: float = 0.01, sigma_rot: float = 0.04,
@@ -49,13 +50,12 @@ class PerDimGaussianNoise(TensorDictModuleBase):
         self.in_keys = [action_key]
         self.out_keys = [action_key]
         low, high = action_bounds(spec, action_key)
-        sigma = torch.as_tensor(sigma, dtype=torch.float32)
-        sigma = sigma.expand(low.shape).clone() if sigma.ndim == 0 else sigma
-        if sigma.shape != low.shape:
-            raise ValueError(f"sigma has shape {tuple(sigma.shape)}, the action {tuple(low.shape)}")
-        if torch.any(sigma < 0):
-            raise ValueError("sigma must be >= 0")
-        self.register_buffer("sigma", sigma)
+        sigma = torch.as_tensor(sigma, dtype=torch.float32).reshape(-1)
+        dim = low.shape[-1]
+        require(sigma.numel() in (1, dim),
+                f"noise sigma has {sigma.numel()} values, the action has {dim} dims (give 1 or {dim})")
+        require(bool(torch.all(sigma >= 0)) and bool(torch.isfinite(sigma).all()), "noise sigma must be finite, >= 0")
+        self.register_buffer("sigma", sigma.expand(low.shape).clone())
         self.register_buffer("low", low)
         self.register_buffer("high", high)
         self.generator = torch.Generator().manual_seed(seed)
@@ -77,6 +77,12 @@ class PerDimGaussianNoise(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.action_key, self.perturb(tensordict.get(self.action_key)))
         return tensordict
+
+
+def make_exploration(action_spec: Any, sigma: float | Sequence[float] | torch.Tensor, *,
+                     seed: int = 0) -> PerDimGaussianNoise:
+    """Additive Gaussian noise on the action: one sigma for every dim, or one per dim."""
+    return PerDimGaussianNoise(action_spec, sigma, seed=seed)
 
 
 class NoisyActor(TensorDictModuleBase):

@@ -2,8 +2,9 @@
 
 Used by the fixation stages (pixels, 3-D camera actions) and the touch stage (joint angles,
 7-D arm actions). What differs between stages and algorithms comes in as objects: the env
-factory, the actor, the update (:func:`make_ddpg_update` builds the paper's DDPG with inverting
-gradients; any object with the :class:`Update` methods drops in, e.g. TD3), the exploration
+factory, the actor, the update (:func:`~stagewise_trl.objectives.update.make_ddpg_update` builds the
+paper's DDPG with inverting gradients; any object with the
+:class:`~stagewise_trl.objectives.update.Update` methods drops in, e.g. TD3), the exploration
 module, the replay buffer, the :class:`Evaluation` that picks the best policy (a success rate
 for touching, a negative pixel error for fixating), and callbacks on each collected batch
 (stage 2 stores hand-eye samples there).
@@ -18,6 +19,8 @@ Reliability:
 * a checkpoint made with another configuration is refused, naming what differs.
 * a sampled batch or a loss with NaN/inf stops training with :class:`NonFiniteError` naming
   the update, the frame and the key, before any optimizer step (the last checkpoint stays good).
+* what a resume must match is derived from the fields' marks (``stagewise_trl.config.result_key``):
+  display, folders and threads may change, and ``total_frames`` (to train a finished run further).
 * periodic noise-free evaluation keeps the best policy so far (``best_policy.pt``) and logs a
   collapse indicator (``eval/drop_from_best``) with a warning on a large drop: DDPG on this
   task is known to reach 100 % and fall back to 0 %.
@@ -32,7 +35,7 @@ import math
 import random
 import time
 import warnings
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -43,28 +46,30 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
-from torchrl.objectives.utils import ValueEstimators
 
 from stagewise_trl.artifacts import ArtifactError, atomic_write_text, load_artifact, save_artifact
-from stagewise_trl.config import choice, param, require, to_dict
-from stagewise_trl.exploration import NoisyActor, PerDimGaussianNoise
-from stagewise_trl.objectives import FastSoftUpdate, InvertingGradientDDPGLoss, InvertingGradientTD3Loss
-from stagewise_trl.objectives.inverting_ddpg import action_bounds
-from stagewise_trl.objectives.whole_update import WholeDDPGStep
+from stagewise_trl.config import choice, param, require, result_key, to_dict
+from stagewise_trl.exploration import NoisyActor
+from stagewise_trl.objectives.update import NonFiniteError, Update
 
-__all__ = ["TrainerConfig", "DDPGConfig", "OffPolicyTrainer", "Update", "DDPGUpdate", "Evaluation", "NonFiniteError",
-           "find_nonfinite", "load_policy", "make_ddpg_update", "make_td3_update", "make_exploration",
-           "make_replay_buffer"]
+__all__ = ["TrainerConfig", "OffPolicyTrainer", "Evaluation", "find_nonfinite", "load_policy", "make_replay_buffer",
+           "resume_key"]
 
 log = logging.getLogger("stagewise_trl.trainer")
 
-# Fields a resumed run may change: how it is displayed, and total_frames (to train a finished run longer).
-RESUMABLE_FIELDS = ("progress", "wandb_mode", "wandb_project", "wandb_group", "wandb_name", "log_every_frames",
-                    "num_threads", "out_dir", "exp_name", "total_frames")
+# moved to the objectives layer; still importable from here, with a warning
+_MOVED = {"DDPGConfig": "stagewise_trl.objectives.update", "DDPGUpdate": "stagewise_trl.objectives.update",
+          "make_ddpg_update": "stagewise_trl.objectives.update", "make_td3_update": "stagewise_trl.objectives.update",
+          "make_exploration": "stagewise_trl.exploration"}
 
 
-class NonFiniteError(RuntimeError):
-    """A sampled batch or a loss holds NaN/inf; training stopped before the optimizer step."""
+def __getattr__(name: str) -> Any:
+    if name in _MOVED:
+        import importlib
+
+        warnings.warn(f"stagewise_trl.trainer.{name} moved to {_MOVED[name]}", DeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module(_MOVED[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclasses.dataclass
@@ -75,7 +80,8 @@ class TrainerConfig:
     is injected into :class:`OffPolicyTrainer`, so one trainer serves every stage and algorithm.
     """
 
-    total_frames: int = param(40_000, "env steps in all, across resumes (our choice; paper P1: 4000 episodes x 100)")
+    total_frames: int = param(40_000, "env steps in all, across resumes (our choice; paper P1: 4000 episodes x 100)",
+                              resume_may_change=True)  # a finished run may be trained further
     total_episodes: int = param(0, "also stop once this many training episodes have ended, checked after each batch "
                                    "(0: no limit; our choice: the paper counts episodes, and a touch ends early)")
     frames_per_batch: int = param(100, "frames collected between update phases (our choice: one episode)")
@@ -91,16 +97,21 @@ class TrainerConfig:
     checkpoint_every_frames: int = param(10_000, "frames between checkpoints (our choice)")
     checkpoint_replay: bool = param(True, "store the replay buffer in checkpoints (our choice; for pixel stages it is "
                                           "GBs: off makes a resumed run refill the buffer from scratch)")
-    log_every_frames: int = param(1_000, "frames between train/ log lines (our choice)")
-    out_dir: str = param("runs/ddpg", "folder for checkpoint.pt, best_policy.pt, logs (our choice)")
-    exp_name: str = param("ddpg", "logger experiment name (our choice)")
-    wandb_mode: str = param("offline", "wandb: offline | online | disabled (our choice: offline, no account needed)")
-    wandb_project: str = param("stagewise_trl", "wandb project (our choice)")
-    wandb_group: str = param("", "wandb run group, e.g. one grid of runs (our choice: none)")
-    wandb_name: str = param("", "wandb run name (our choice: empty = '<exp_name>/seed<seed>')")
+    log_every_frames: int = param(1_000, "frames between train/ log lines (our choice)", affects_result=False)
+    out_dir: str = param("runs/ddpg", "folder for checkpoint.pt, best_policy.pt, logs (our choice)",
+                         affects_result=False)
+    exp_name: str = param("ddpg", "logger experiment name (our choice)", affects_result=False)
+    wandb_mode: str = param("offline", "wandb: offline | online | disabled (our choice: offline, no account needed)",
+                            affects_result=False)
+    wandb_project: str = param("stagewise_trl", "wandb project (our choice)", affects_result=False)
+    wandb_group: str = param("", "wandb run group, e.g. one grid of runs (our choice: none)",
+                             affects_result=False)
+    wandb_name: str = param("", "wandb run name (our choice: empty = '<exp_name>/seed<seed>')",
+                            affects_result=False)
     seed: int = param(0, "seed of torch/numpy/python RNGs and of the envs (our choice)")
-    num_threads: int = param(1, "torch CPU threads; 0 keeps torch's default (our choice: 1, two spin-wait under load)")
-    progress: bool = param(True, "tqdm progress bar (our choice)")
+    num_threads: int = param(1, "torch CPU threads; 0 keeps torch's default (our choice: 1, two spin-wait under "
+                                "load)", affects_result=False)
+    progress: bool = param(True, "tqdm progress bar (our choice)", affects_result=False)
 
     def __post_init__(self) -> None:
         for name in ("total_frames", "frames_per_batch", "batch_size", "buffer_size", "eval_every_frames",
@@ -119,29 +130,6 @@ class TrainerConfig:
         choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
 
 
-@dataclasses.dataclass
-class DDPGConfig:
-    """DDPG with inverting gradients (paper §III-E; Hausknecht & Stone 2016): the update's hyperparameters."""
-
-    gamma: float = param(0.99, "discount (paper)")
-    tau: float = param(0.001, "soft target update rate (our choice, as Lillicrap et al.)")
-    actor_lr: float = param(1e-4, "actor Adam learning rate (our choice, as Lillicrap et al.)")
-    critic_lr: float = param(1e-3, "critic Adam learning rate (our choice, as Lillicrap et al.)")
-    critic_weight_decay: float = param(0.0, "critic L2 weight decay (our choice)")
-    loss_function: str = param("l2", "critic TD loss: l2 | smooth_l1 | l1 (our choice)")
-    fast_loss: bool = param(True, "lean tensor path in the loss (same numbers, ~1.5x faster updates; our choice)")
-    compile: bool = param(False, "torch.compile the whole update: losses, gradients, Adam, soft targets (our "
-                                 "choice: off; README, ddpg_speed: what it gains and costs); DDPG only")
-
-    def __post_init__(self) -> None:
-        require(0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}")
-        require(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
-        require(self.actor_lr > 0 and self.critic_lr > 0, "learning rates must be > 0")
-        require(self.critic_weight_decay >= 0, "critic_weight_decay must be >= 0")
-        choice("loss_function", self.loss_function, ("l2", "smooth_l1", "l1"))
-        require(self.fast_loss or not self.compile, "compile=True compiles the lean loss's update: it needs fast_loss=True")
-
-
 def find_nonfinite(td: TensorDictBase) -> list[Any]:
     """Keys of floating-point leaves of ``td`` that hold NaN or inf."""
     bad = []
@@ -149,180 +137,6 @@ def find_nonfinite(td: TensorDictBase) -> list[Any]:
         if torch.is_tensor(value) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
             bad.append(key)
     return bad
-
-
-class Update(Protocol):
-    """What the trainer needs of an algorithm: one gradient update per call, checkpointable.
-
-    ``__call__`` returns a mapping of tensors; its 0-dim entries are logged under ``train/`` and a
-    ``pred_value`` entry is logged as ``train/q_mean``. ``hparams()`` enters the checkpoint's
-    configuration, so a resume under other hyperparameters is refused.
-    """
-
-    count: int
-
-    def __call__(self, batch: TensorDictBase, *, frame: int | None = None) -> Mapping[str, torch.Tensor]: ...
-    def state_dict(self) -> dict: ...
-    def load_state_dict(self, state: Mapping[str, Any]) -> None: ...
-    def hparams(self) -> dict: ...
-
-
-class DDPGUpdate:
-    """One actor-critic update: loss forward, one backward of (actor + critic), one fused Adam step, soft targets.
-
-    One optimizer with two parameter groups (actor lr, critic lr) and ``fused=True`` where the
-    platform has it: measured faster than two default Adams for these small networks. Parameters
-    shared by actor and critic (the fixation actor reads the critic's encoder) belong to the
-    critic group only. Serves DDPG (``loss_value``) and TD3 (``loss_qvalue``, twin critics held
-    stacked in the loss): with ``policy_delay`` k the actor and the targets step every k-th update
-    only (TD3's delayed policy updates; an actor gradient left unset is skipped by Adam).
-
-    ``compile=True`` runs the whole update (losses, gradients, Adam, soft targets) as one
-    ``torch.compile`` d function (:class:`~stagewise_trl.objectives.whole_update.WholeDDPGStep`):
-    the same numbers up to float rounding, the same checkpoints; the first update pays the
-    compilation (``compile_seconds``). DDPG's lean loss only. Where compilation fails: one
-    ``RuntimeWarning`` and this eager update from then on (``compiled`` turns False).
-    """
-
-    def __init__(self, loss: Any, *, actor_lr: float, critic_lr: float, tau: float,
-                 critic_weight_decay: float = 0.0, policy_delay: int = 1,
-                 hparams: Mapping[str, Any] | None = None, compile: bool = False) -> None:
-        if policy_delay < 1:
-            raise ValueError(f"policy_delay must be >= 1, got {policy_delay}")
-        if compile and (policy_delay != 1 or not isinstance(loss, InvertingGradientDDPGLoss) or loss.lean() is None):
-            raise ValueError("compile=True is implemented for DDPG's lean loss (InvertingGradientDDPGLoss with "
-                             "fast=True, TD(0), single-module actor and critic) with policy_delay=1 only; "
-                             "set compile=False")
-        self.loss = loss
-        if hasattr(loss, "qvalue_network_params"):  # TD3: the trained (stacked) critics live in the loss
-            critic_params = list(loss.qvalue_network_params.values(True, True))
-            actor_candidates = list(loss.actor_network_params.values(True, True))
-        else:
-            critic_params = list(loss.value_network.parameters())
-            actor_candidates = list(loss.actor_network.parameters())
-        critic_ids = {id(p) for p in critic_params}
-        actor_params = [p for p in actor_candidates if id(p) not in critic_ids]
-        groups = [{"params": actor_params, "lr": actor_lr},
-                  {"params": critic_params, "lr": critic_lr, "weight_decay": critic_weight_decay}]
-        try:
-            self.optimizer = torch.optim.Adam(groups, fused=True)
-        except (RuntimeError, TypeError):  # fused Adam unsupported for this device/dtype
-            self.optimizer = torch.optim.Adam(groups, foreach=True)
-        self.target_updater = FastSoftUpdate(loss, tau=tau)
-        self.policy_delay = int(policy_delay)
-        self.count = 0
-        self.whole_step = WholeDDPGStep(loss, self.optimizer, tau) if compile else None
-        self.compile_seconds: float | None = None  # wall time of the compiling first update, once measured
-        self._hparams = dict(hparams or {"actor_lr": actor_lr, "critic_lr": critic_lr, "tau": tau,
-                                         "critic_weight_decay": critic_weight_decay, "policy_delay": policy_delay})
-
-    @property
-    def compiled(self) -> bool:
-        """Whether updates run compiled (False when not asked for, or the compilation failed)."""
-        return self.whole_step is not None
-
-    def _compiled_call(self, batch: TensorDictBase, frame: int | None) -> TensorDictBase | None:
-        """One compiled update; None when compilation failed (the caller runs the eager one)."""
-        args = self.loss.lean_args(batch)
-        if self.compile_seconds is None:  # the first call compiles: a failure changes nothing yet
-            t0 = time.perf_counter()
-            try:
-                result = self.whole_step(*args)
-            except Exception as err:  # noqa: BLE001 - any compiler failure: the eager update computes the same
-                msg = f"torch.compile of the DDPG update failed ({type(err).__name__}: {err}); running it eagerly"
-                log.warning(msg)
-                warnings.warn(msg, RuntimeWarning, stacklevel=3)
-                self.whole_step = None
-                return None
-            self.compile_seconds = time.perf_counter() - t0
-            log.info("compiled the DDPG update in %.1f s", self.compile_seconds)
-        else:
-            result = self.whole_step(*args)
-        out = self.loss.lean_output(batch, *result)
-        self._check_finite(out, "loss_value", frame)  # a non-finite step left every tensor as it was
-        self.count += 1
-        return out
-
-    def _check_finite(self, out: TensorDictBase, value_key: str, frame: int | None) -> None:
-        if not bool(torch.isfinite(out[value_key] + out["loss_actor"])):
-            which = [k for k in ("loss_actor", value_key) if not bool(torch.isfinite(out[k]))]
-            raise NonFiniteError(f"non-finite loss {which} at update {self.count} (frame {frame}); "
-                                 "stopped before the optimizer step")
-
-    def __call__(self, batch: TensorDictBase, *, frame: int | None = None) -> TensorDictBase:
-        if self.whole_step is not None and not (  # priority weights take the loss's TorchRL path
-                self.loss.use_prioritized_weights and batch.get(self.loss.tensor_keys.priority_weight, None) is not None):
-            out = self._compiled_call(batch, frame)
-            if out is not None:
-                return out
-        out = self.loss(batch)
-        value_key = "loss_qvalue" if "loss_qvalue" in out.keys() else "loss_value"
-        actor_turn = self.count % self.policy_delay == 0
-        total = out[value_key] + out["loss_actor"] if actor_turn else out[value_key]
-        self._check_finite(out, value_key, frame)
-        self.optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        self.optimizer.step()
-        if actor_turn:
-            self.target_updater.step()
-        self.count += 1
-        return out
-
-    def hparams(self) -> dict:
-        return dict(self._hparams)
-
-    def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(), "count": self.count}
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.count = int(state["count"])
-        if self.whole_step is not None:
-            self.whole_step.invalidate()  # the optimizer's state tensors are new objects
-
-
-def _hparams(config: DDPGConfig) -> dict:
-    """The config a resumed run must match: compile changes how fast, not what is computed."""
-    return {k: v for k, v in to_dict(config).items() if k != "compile"}
-
-
-def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_spec: Any,
-                     config: DDPGConfig | None = None, **loss_kwargs: Any) -> DDPGUpdate:
-    """DDPG + inverting gradients (bounds from ``action_spec``), TD(0) targets, as the paper trains."""
-    config = config or DDPGConfig()
-    loss = InvertingGradientDDPGLoss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
-                                     fast=config.fast_loss, **loss_kwargs)
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
-    return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
-                      critic_weight_decay=config.critic_weight_decay, hparams={"algorithm": "ddpg", **_hparams(config)},
-                      compile=config.compile)
-
-
-def make_td3_update(actor: TensorDictModule, critic: TensorDictModule, action_spec: Any,
-                    config: DDPGConfig | None = None, *, policy_delay: int = 2, **loss_kwargs: Any) -> DDPGUpdate:
-    """TD3 (Fujimoto et al. 2018) with inverting gradients: twin critics, target-policy smoothing,
-    the actor and targets updated every ``policy_delay`` steps (TD3's 2); same optimizer settings as DDPG."""
-    config = config or DDPGConfig()
-    if config.compile:
-        raise ValueError("compile=True is implemented for DDPG's lean loss only; TD3 runs eagerly: set compile=False")
-    loss = InvertingGradientTD3Loss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
-                                    **loss_kwargs)
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
-    return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
-                      critic_weight_decay=config.critic_weight_decay, policy_delay=policy_delay,
-                      hparams={"algorithm": "td3", "policy_delay": policy_delay, **_hparams(config)})
-
-
-def make_exploration(action_spec: Any, sigma: float | Sequence[float], *, seed: int = 0) -> PerDimGaussianNoise:
-    """Additive Gaussian noise, one value for every action dim or one per dim (clear error otherwise)."""
-    sigma_t = torch.as_tensor(sigma, dtype=torch.float32).reshape(-1)
-    low, _ = action_bounds(action_spec)
-    dim = low.shape[-1]
-    require(sigma_t.numel() in (1, dim),
-            f"noise sigma has {sigma_t.numel()} values, the action has {dim} dims (give 1 or {dim})")
-    require(bool(torch.all(sigma_t >= 0)) and bool(torch.isfinite(sigma_t).all()), "noise sigma must be finite, >= 0")
-    return PerDimGaussianNoise(action_spec, sigma_t.expand(dim).clone(), seed=seed)
 
 
 def make_replay_buffer(capacity: int, *, transform: Any = None, scratch_dir: str | Path | None = None
@@ -365,10 +179,12 @@ class OffPolicyTrainer:
         config: a :class:`TrainerConfig` (the loop's schedule, not the algorithm).
         env_fn: builds the training env (any TorchRL ``EnvBase``).
         actor: the TensorDictModule writing the action; it is what ``best_policy.pt`` saves.
-        update: the algorithm (:class:`Update`), e.g. :func:`make_ddpg_update`; it owns the loss,
-            optimizer and target networks, and its ``state_dict`` goes into checkpoints.
+        update: the algorithm (:class:`~stagewise_trl.objectives.update.Update`), e.g.
+            :func:`~stagewise_trl.objectives.update.make_ddpg_update`; it owns the loss, optimizer and
+            target networks, and its ``state_dict`` goes into checkpoints.
         exploration: TensorDictModule appended to the actor for collection (e.g.
-            :func:`make_exploration`); off under ``ExplorationType.DETERMINISTIC``.
+            :func:`~stagewise_trl.exploration.make_exploration`); off under
+            ``ExplorationType.DETERMINISTIC``.
         replay_buffer: a TorchRL replay buffer (checkpointed through its public ``state_dict``);
             default :func:`make_replay_buffer` with ``config.buffer_size``.
         evaluation: an :class:`Evaluation` run every ``eval_every_frames``; it picks the best policy.
@@ -402,9 +218,7 @@ class OffPolicyTrainer:
         self.best_policy_path = self.out_dir / "best_policy.pt"
         hparams = update.hparams() if hasattr(update, "hparams") else {"type": type(update).__name__}
         self.full_config = {"trainer": to_dict(config), "update": hparams, "run": dict(run_config or {})}
-        # flat "trainer.batch_size"-style keys, so a mismatch names the exact field
-        self._compare_config = {k: v for k, v in _flat(self.full_config, keep_lists=True).items()
-                                if not (k.startswith("trainer.") and k[len("trainer."):] in RESUMABLE_FIELDS)}
+        self._compare_config = resume_key(config, hparams, self.full_config["run"])
 
         if config.num_threads > 0:
             torch.set_num_threads(config.num_threads)
@@ -674,6 +488,13 @@ def _flat(d: Mapping[str, Any], prefix: str = "", keep_lists: bool = False) -> d
         else:
             out[name] = str(v)
     return out
+
+
+def resume_key(config: TrainerConfig, update_hparams: Mapping[str, Any], run_config: Mapping[str, Any]) -> dict:
+    """What a checkpoint must match to be resumed: flat "trainer.batch_size"-style keys, so a mismatch names
+    the exact field; the trainer's fields by their marks (``config.result_key``)."""
+    return _flat({"trainer": result_key(config, resumable=True), "update": dict(update_hparams),
+                  "run": dict(run_config)}, keep_lists=True)
 
 
 def load_policy(path: str | Path, actor: TensorDictModule) -> dict:

@@ -45,6 +45,7 @@ import pytest
 import torch
 from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
+from recipe_loader import load_recipe
 from tensordict import TensorDict
 
 from stagewise_trl.artifacts import ArtifactError, load_artifact, save_artifact
@@ -510,14 +511,6 @@ def test_transform_inputs(name, make, keys, values):
 # ==============================================================================================================
 # recipes: the command line (Hydra overrides and the config dataclasses' parse_config)
 # ==============================================================================================================
-def _load_recipe(name: str):
-    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
 def _recipe_schemas() -> dict[str, dict]:
     """recipe file -> {"hydra": name or None, "schemas": [dataclass names given to parse_config / recipe]}."""
     out = {}
@@ -553,7 +546,7 @@ CLI_TEXT = st.one_of(st.sampled_from(["nan", "inf", "-inf", "-1", "0", "-0", "1e
 
 @pytest.fixture(scope="module")
 def recipe_modules():
-    return {name: _load_recipe(name) for name in RECIPE_INFO}
+    return {name: load_recipe(name) for name in RECIPE_INFO}
 
 
 def _float_field(tp: Any) -> bool:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import subprocess
 import sys
@@ -12,6 +11,7 @@ import pytest
 from hydra import compose as hydra_compose
 from hydra import initialize
 from hydra.errors import MissingConfigException
+from recipe_loader import load_recipe
 
 from stagewise_trl.config import ConfigError, parse_config
 from stagewise_trl.hydra_config import compose, cpu_jobs, field_help
@@ -23,14 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ROOT / "recipes"
 
 
-def _load(name: str):
-    if name in sys.modules and hasattr(sys.modules[name], "cli"):
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)  # registers the recipe's config
-    return module
+_load = load_recipe
 
 
 @pytest.fixture(scope="module")

@@ -264,7 +264,7 @@ def test_td3_actor_gradient_is_inverted_like_ddpg():
 def _update_pair(compile_second: bool):
     import copy
 
-    from stagewise_trl.trainer import DDPGConfig, make_ddpg_update
+    from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update
 
     torch.manual_seed(5)
     nets = (make_touch_actor(SPEC), make_touch_critic(SPEC))
@@ -303,7 +303,7 @@ def test_compiled_update_trains_like_the_eager_one():
     before = copy.deepcopy(compiled.state_dict())
     bad = _batch(99)
     bad["next", "reward"][0] = float("nan")
-    from stagewise_trl.trainer import NonFiniteError
+    from stagewise_trl.objectives.update import NonFiniteError
 
     with pytest.raises(NonFiniteError, match="non-finite loss"):
         compiled(bad)
@@ -349,8 +349,8 @@ def test_a_failed_compilation_warns_once_and_runs_eagerly():
 
 
 def test_compile_is_refused_where_it_does_not_apply():
+    from stagewise_trl.objectives.update import DDPGConfig, make_td3_update
     from stagewise_trl.stages.touch import TouchConfig
-    from stagewise_trl.trainer import DDPGConfig, make_td3_update
 
     with pytest.raises(ValueError, match="fast_loss"):
         DDPGConfig(compile=True, fast_loss=False)
@@ -358,27 +358,33 @@ def test_compile_is_refused_where_it_does_not_apply():
         make_td3_update(make_touch_actor(SPEC), make_touch_critic(SPEC), SPEC, DDPGConfig(compile=True))
     # the fixation networks share the encoder between actor and critic: refused at construction
     from stagewise_trl.models.fixation import make_target_fixation_actor_critic
-    from stagewise_trl.trainer import make_ddpg_update
+    from stagewise_trl.objectives.update import make_ddpg_update
 
     pixel_spec = Bounded(low=-0.1, high=0.1, shape=(3,))
     actor, critic, _ = make_target_fixation_actor_critic(pixel_spec)
     with pytest.raises(ValueError, match="without shared parameters"):
         make_ddpg_update(actor, critic, pixel_spec, DDPGConfig(compile=True))
     with pytest.raises(Exception, match="algorithm=ddpg only"):
-        TouchConfig(compile=True, algorithm="td3")
+        TouchConfig(ddpg=DDPGConfig(compile=True), algorithm="td3")
 
 
 def test_touch_compile_auto_compiles_only_runs_planned_long_enough_to_repay_it():
     from stagewise_trl.config import ConfigError
-    from stagewise_trl.stages.touch import COMPILE_MIN_UPDATES, TouchConfig
+    from stagewise_trl.objectives.update import COMPILE_MIN_UPDATES, DDPGConfig, make_ddpg_update
+    from stagewise_trl.stages.touch import TouchConfig
+
+    def builds_compiled(cfg):  # the update the stage builds (compilation itself waits for the first call)
+        update = make_ddpg_update(make_touch_actor(SPEC), make_touch_critic(SPEC), SPEC, cfg.ddpg,
+                                  planned_updates=cfg.planned_updates())
+        return update.compiled
 
     laptop, paper = TouchConfig(), TouchConfig(train_episodes=4000)
-    assert laptop.compile == "auto" and laptop.planned_updates() < COMPILE_MIN_UPDATES <= paper.planned_updates()
-    assert not laptop.compiled and not laptop.ddpg_config().compile
-    assert paper.compiled and paper.ddpg_config().compile
+    assert laptop.ddpg.compile == "auto" and laptop.planned_updates() < COMPILE_MIN_UPDATES <= paper.planned_updates()
+    assert not laptop.compiled and not builds_compiled(laptop)
+    assert paper.compiled and builds_compiled(paper)
     assert not TouchConfig(train_episodes=4000, algorithm="td3").compiled
-    assert not TouchConfig(train_episodes=4000, compile="false").compiled
-    forced = TouchConfig(compile=True)  # a bool (Python, or YAML's true) reads as its name
-    assert forced.compile == "true" and forced.compiled
+    assert not TouchConfig(train_episodes=4000, ddpg=DDPGConfig(compile="false")).compiled
+    forced = TouchConfig(ddpg=DDPGConfig(compile=True))  # a bool (Python, or YAML's true) reads as its name
+    assert forced.ddpg.compile == "true" and forced.compiled
     with pytest.raises(ConfigError, match="unknown compile 'sometimes'; valid: 'auto', 'true', 'false'"):
-        TouchConfig(compile="sometimes")
+        TouchConfig(ddpg=DDPGConfig(compile="sometimes"))

@@ -12,7 +12,7 @@ from stagewise_trl.models import (
     make_touch_critic,
 )
 from stagewise_trl.objectives import InvertingGradientDDPGLoss
-from stagewise_trl.trainer import DDPGUpdate
+from stagewise_trl.objectives.update import DDPGUpdate
 
 
 def _linear_sizes(module):
@@ -154,7 +154,7 @@ def test_auxiliary_update_runs_the_encoder_once_on_the_batch_and_trains_as_rl_th
 
     from stagewise_trl.models.fixation import make_target_fixation_actor_critic
     from stagewise_trl.objectives.auxiliary import AuxiliaryUpdate, DetectorRegression
-    from stagewise_trl.trainer import DDPGConfig, make_ddpg_update
+    from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update
 
     spec = Bounded(low=-0.1, high=0.1, shape=(3,))
     torch.manual_seed(3)

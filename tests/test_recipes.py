@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from recipe_loader import load_recipe
 
 from stagewise_trl.config import ConfigError
 from stagewise_trl.hydra_config import compose
@@ -18,14 +17,7 @@ from stagewise_trl.models import HandEyeMLP
 RECIPES = Path(__file__).parents[1] / "recipes"
 
 
-def _load(name: str):
-    if hasattr(sys.modules.get(name), "cli"):  # loaded (and its config registered) by another test module
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)  # registers the recipe's Hydra config
-    return module
+_load = load_recipe
 
 
 TINY_CHAIN = ["budget=tiny"]  # image_size 32, 40 renders x 1 epoch, 240 fixation frames, 4 touch episodes

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from recipe_loader import load_recipe
 
 from stagewise_trl.config import ConfigError
 from stagewise_trl.hydra_config import compose
@@ -20,13 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def reproduce():
-    if "reproduce" in sys.modules and hasattr(sys.modules["reproduce"], "aggregate"):
-        return sys.modules["reproduce"]
-    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "recipes" / "reproduce.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["reproduce"] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_recipe("reproduce")
 
 
 def test_the_grid_is_every_reward_protocol_and_seed_with_sparse_once(reproduce):

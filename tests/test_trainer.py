@@ -16,15 +16,9 @@ from toy_env import PointReachEnv, make_toy_models, make_toy_trainer
 from stagewise_trl.artifacts import ArtifactError, load_artifact
 from stagewise_trl.config import ConfigError
 from stagewise_trl.evaluation import EpisodeSuccess, TrainSuccessCounter
-from stagewise_trl.trainer import (
-    DDPGConfig,
-    DDPGUpdate,
-    NonFiniteError,
-    TrainerConfig,
-    load_policy,
-    make_exploration,
-    make_replay_buffer,
-)
+from stagewise_trl.exploration import make_exploration
+from stagewise_trl.objectives.update import DDPGConfig, DDPGUpdate, NonFiniteError
+from stagewise_trl.trainer import TrainerConfig, load_policy, make_replay_buffer
 
 torch.set_num_threads(1)  # two threads spin-wait when other jobs share the 2 cores
 HERE = Path(__file__).parent

@@ -10,15 +10,11 @@ from torchrl.objectives import SoftUpdate, TD3Loss
 from toy_env import PointReachEnv, make_toy_models
 
 from stagewise_trl.evaluation import EpisodeSuccess, FixationError, TrainSuccessCounter
+from stagewise_trl.exploration import make_exploration
 from stagewise_trl.models import make_fixation_actor_critic, make_touch_actor, make_touch_critic
+from stagewise_trl.objectives.update import make_ddpg_update
 from stagewise_trl.tasks import make_env
-from stagewise_trl.trainer import (
-    OffPolicyTrainer,
-    TrainerConfig,
-    make_ddpg_update,
-    make_exploration,
-    make_replay_buffer,
-)
+from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, make_replay_buffer
 from stagewise_trl.transforms import DifferenceDetector, FixationReward
 
 torch.set_num_threads(1)
@@ -162,7 +158,7 @@ def test_exploration_for_a_camera_action_names_the_action_size(bad):
 
 
 def test_make_td3_update_delays_the_actor_and_learns_the_toy_task(tmp_path):
-    from stagewise_trl.trainer import DDPGConfig, make_td3_update
+    from stagewise_trl.objectives.update import DDPGConfig, make_td3_update
 
     torch.manual_seed(0)
     actor, critic = make_toy_models()

@@ -12,15 +12,10 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Transform
 
 from stagewise_trl.evaluation import EpisodeSuccess
-from stagewise_trl.exploration import touch_sigma
+from stagewise_trl.exploration import make_exploration, touch_sigma
 from stagewise_trl.models import make_touch_actor, make_touch_critic
-from stagewise_trl.trainer import (
-    DDPGConfig,
-    OffPolicyTrainer,
-    TrainerConfig,
-    make_ddpg_update,
-    make_exploration,
-)
+from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update
+from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig
 
 torch.set_num_threads(1)
 

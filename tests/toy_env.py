@@ -78,7 +78,9 @@ def make_toy_models(hidden=(64, 64)):
 def make_toy_trainer(config, env_fn=None, *, sigma=0.03, models=None, ddpg=None, **kwargs):
     """The trainer on the toy env as every stage builds it: DDPG update, Gaussian noise, success eval."""
     from stagewise_trl.evaluation import EpisodeSuccess
-    from stagewise_trl.trainer import DDPGConfig, OffPolicyTrainer, make_ddpg_update, make_exploration
+    from stagewise_trl.exploration import make_exploration
+    from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update
+    from stagewise_trl.trainer import OffPolicyTrainer
 
     env_fn = env_fn or (lambda: PointReachEnv())
     actor, critic = models or make_toy_models()

@@ -5,9 +5,8 @@ from stagewise_trl.objectives.inverting_ddpg import (
     InvertGradientFn,
     InvertingGradientDDPGLoss,
     InvertingGradientTD3Loss,
-    action_bounds,
     invert_gradients,
 )
 
 __all__ = ["FastSoftUpdate", "InvertGradientFn", "InvertingGradientDDPGLoss", "InvertingGradientTD3Loss",
-           "action_bounds", "invert_gradients"]
+           "invert_gradients"]

@@ -9,7 +9,7 @@ privileged truth, and the detector is never a policy *input*: at acting time the
 images and ``q_camera`` (our choice; in the spirit of auxiliary tasks in pixel RL, e.g. UNREAL,
 SAC-AE).
 
-:class:`AuxiliaryUpdate` runs any :class:`~stagewise_trl.trainer.Update` and then one step of an
+:class:`AuxiliaryUpdate` runs any :class:`~stagewise_trl.objectives.update.Update` and then one step of an
 auxiliary loss on the same batch, with an optimizer of its own; both are checkpointed.
 """
 
@@ -24,6 +24,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from stagewise_trl.models.cache import feature_scope
+from stagewise_trl.objectives.update import NonFiniteError
 
 __all__ = ["DetectorRegression", "AuxiliaryUpdate"]
 
@@ -90,7 +91,7 @@ class AuxiliaryUpdate:
     """``update(batch)`` then one Adam step of ``aux_loss(batch)["loss_aux"]`` (own optimizer).
 
     Args:
-        update: the RL update (e.g. :func:`~stagewise_trl.trainer.make_ddpg_update`).
+        update: the RL update (e.g. :func:`~stagewise_trl.objectives.update.make_ddpg_update`).
         aux_loss: a module returning ``{"loss_aux": ..., <more 0-dim metrics>}``; its parameters are
             what the auxiliary optimizer trains (e.g. the shared encoder).
         lr: the auxiliary Adam learning rate (our choice: 1e-3).
@@ -115,8 +116,6 @@ class AuxiliaryUpdate:
             aux = self.aux_loss(batch)
             out = dict(self.update(batch, frame=frame).items())
         if not bool(torch.isfinite(aux["loss_aux"])):
-            from stagewise_trl.trainer import NonFiniteError
-
             raise NonFiniteError(f"non-finite auxiliary loss at update {self.count} (frame {frame})")
         self.optimizer.zero_grad(set_to_none=True)
         aux["loss_aux"].backward()

@@ -40,11 +40,12 @@ from torchrl.objectives.utils import ValueEstimators
 from torchrl.objectives.value import TD0Estimator
 
 from stagewise_trl.models.cache import feature_scope
+from stagewise_trl.specs import action_bounds
 
 log = logging.getLogger("stagewise_trl.objectives")
 
 __all__ = ["InvertGradientFn", "invert_gradients", "inverted_gradient", "critic_inputs", "invert_action_in",
-           "InvertingGradientDDPGLoss", "InvertingGradientTD3Loss", "FastSoftUpdate", "action_bounds"]
+           "InvertingGradientDDPGLoss", "InvertingGradientTD3Loss", "FastSoftUpdate"]
 
 
 class InvertGradientFn(torch.autograd.Function):
@@ -102,29 +103,6 @@ def register_bounds(loss: nn.Module, actor_network: Any, action_spec: Any, low: 
         raise ValueError("inverting gradients needs high > low for every action dimension")
     loss.register_buffer("action_low", low)
     loss.register_buffer("action_high", high)
-
-
-def action_bounds(spec: Any, action_key: Any = "action") -> tuple[torch.Tensor, torch.Tensor]:
-    """(low, high) float tensors from a Bounded spec or a Composite holding ``action_key``."""
-    if spec is None:
-        raise ValueError("inverting gradients needs a bounded action spec (pass action_spec= or an Actor with spec)")
-    leaf = spec
-    if hasattr(spec, "keys") and action_key in spec.keys(True, True):
-        leaf = spec[action_key]
-    space = getattr(leaf, "space", None)
-    low, high = getattr(space, "low", None), getattr(space, "high", None)
-    if low is None or high is None:
-        raise ValueError(f"action spec {type(leaf).__name__} has no bounds; inverting gradients needs Bounded")
-    low, high = low.detach().clone().float(), high.detach().clone().float()
-    if not (torch.isfinite(low).all() and torch.isfinite(high).all()) or high.abs().max() > 1e30:
-        raise ValueError(f"action spec {type(leaf).__name__} has no finite bounds; inverting gradients needs Bounded")
-    while low.ndim > 1:  # spec of a batched env: [num_envs, ..., action_dim], same bounds per env
-        if not (torch.equal(low, low[:1].expand_as(low)) and torch.equal(high, high[:1].expand_as(high))):
-            raise ValueError("the batched action spec has different bounds per env; pass low/high explicitly")
-        low, high = low[0], high[0]
-    if not torch.all(high > low):
-        raise ValueError(f"action spec needs high > low everywhere, got low={low.tolist()} high={high.tolist()}")
-    return low, high
 
 
 def _shadows(modules: tuple[nn.Module, ...], params: tuple[TensorDictBase, ...]) -> tuple[nn.Module, ...]:
@@ -324,7 +302,7 @@ class InvertingGradientTD3Loss(TD3Loss):
     The actor output is linear, as for :class:`InvertingGradientDDPGLoss`; the inversion is the same
     (:func:`invert_action_in`), inserted between the actor and the (detached) first critic. Delayed
     actor updates are the update object's job (``policy_delay`` in
-    :func:`stagewise_trl.trainer.make_td3_update`). Target-policy noise is in action units:
+    :func:`stagewise_trl.objectives.update.make_td3_update`). Target-policy noise is in action units:
     ``policy_noise`` and ``noise_clip`` default to 0.2 / 0.5 of the action half-range (Fujimoto et
     al. use 0.2 / 0.5 for actions in [-1, 1]; our choice to scale them to the bounds).
     """

@@ -7,7 +7,7 @@ gain; compiling the update whole removes it: ``torch.func.grad`` gives the gradi
 the traced function, and Adam's rule and the soft target update follow in the same graph, so
 inductor emits one kernel sequence per update (``benchmarks/ddpg_speed.py`` reports the ratio).
 
-What it computes is :class:`~stagewise_trl.trainer.DDPGUpdate`'s eager update on the loss's
+What it computes is :class:`~stagewise_trl.objectives.update.DDPGUpdate`'s eager update on the loss's
 lean path (``InvertingGradientDDPGLoss``), on the same tensors:
 
 * critic: ``distance(Q(s, a), r + gamma (1 - terminated) Q'(s', pi'(s')))``, mean;

@@ -23,7 +23,7 @@ import torch
 from tqdm import tqdm
 
 from stagewise_trl.artifacts import ArtifactError, load_artifact
-from stagewise_trl.config import param, require, to_dict
+from stagewise_trl.config import non_result_fields, param, require, to_dict
 from stagewise_trl.models import ConvAutoencoder, load_autoencoder, save_autoencoder, to_float_image
 from stagewise_trl.stages.cache import stage_lock
 from stagewise_trl.tasks import make_env
@@ -59,12 +59,13 @@ class PretrainAutoencoderConfig:
                                               "empty views 'sure' against 6 % of visible objects 'unsure'; "
                                               "0.99 gives 1.3 % / 18 %)")
     seed: int = param(1, "seed of the envs and of the training")
-    threads: int = param(1, "torch threads (1 is fastest on a shared CPU)")
-    out: str = param("artifacts/autoencoder_64.pt", "artifact path")
-    log_dir: str = param("runs", "CSVLogger folder")
-    exp_name: str = param("pretrain_autoencoder", "CSVLogger experiment name")
-    overwrite: bool = param(False, "retrain even if --out already holds an artifact of this config")
-    progress: bool = param(True, "tqdm progress bars (our choice)")
+    threads: int = param(1, "torch threads (1 is fastest on a shared CPU)", affects_result=False)
+    out: str = param("artifacts/autoencoder_64.pt", "artifact path", affects_result=False)
+    log_dir: str = param("runs", "CSVLogger folder", affects_result=False)
+    exp_name: str = param("pretrain_autoencoder", "CSVLogger experiment name", affects_result=False)
+    overwrite: bool = param(False, "retrain even if --out already holds an artifact of this config",
+                            affects_result=False)
+    progress: bool = param(True, "tqdm progress bars (our choice)", affects_result=False)
 
     def __post_init__(self):
         down = 2 ** len(self.channels)
@@ -83,8 +84,6 @@ class PretrainAutoencoderConfig:
         require(self.opening_radius >= 0, "opening_radius must be >= 0")
 
 
-# fields that do not change the trained model
-_IGNORED = ("out", "log_dir", "exp_name", "overwrite", "threads", "progress")
 # fields that change only the post-training calibration: a change recalibrates, no retraining
 _CALIBRATION_ONLY = ("calibration_quantile", "bandwidth", "opening_radius")
 
@@ -202,7 +201,7 @@ def _run(cfg: PretrainAutoencoderConfig) -> dict:
     if out.exists() and not cfg.overwrite:
         try:
             blob = load_artifact(out, kind="autoencoder", expected_config=config,
-                                 ignore_config_keys=_IGNORED + _CALIBRATION_ONLY)
+                                 ignore_config_keys=non_result_fields(type(cfg)) + _CALIBRATION_ONLY)
         except ArtifactError as err:
             log.warning("retraining stage 0: %s", err)
         else:

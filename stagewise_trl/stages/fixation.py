@@ -31,8 +31,9 @@ import torch
 from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
 
 from stagewise_trl.artifacts import ArtifactError, load_artifact
-from stagewise_trl.config import choice, param, require, to_dict
+from stagewise_trl.config import choice, node, non_result_fields, param, require, result_key, to_dict
 from stagewise_trl.evaluation import SCORE_STATISTICS, FixationError, fixation_summary
+from stagewise_trl.exploration import make_exploration
 from stagewise_trl.hand_eye import HandEyeLearner, hand_eye_error_deg
 from stagewise_trl.models import load_autoencoder
 from stagewise_trl.models.fixation import (
@@ -42,17 +43,11 @@ from stagewise_trl.models.fixation import (
 )
 from stagewise_trl.models.mlp import HAND_EYE_ACTIVATIONS
 from stagewise_trl.objectives.auxiliary import AuxiliaryUpdate, DetectorRegression
+from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update
+from stagewise_trl.stages.autoencoder import PretrainAutoencoderConfig
 from stagewise_trl.stages.cache import StageArtifactError, cached_stage
 from stagewise_trl.tasks import make_env
-from stagewise_trl.trainer import (
-    DDPGConfig,
-    OffPolicyTrainer,
-    TrainerConfig,
-    load_policy,
-    make_ddpg_update,
-    make_exploration,
-    make_replay_buffer,
-)
+from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, load_policy, make_replay_buffer
 from stagewise_trl.transforms import AnomalyDetector, DifferenceDetector, FixationReward
 from stagewise_trl.transforms.images import DownsampleImages
 
@@ -70,7 +65,8 @@ RECIPE = {"object": "python recipes/fixate_object.py", "hand": "python recipes/f
 class ObjectFixationConfig:
     """Stage 1: object fixation from pixels (DDPG + inverting gradients, eq.-6 reward from the anomaly)."""
 
-    out_dir: str = param("runs/fixate_object", "folder of the stage's artifact, checkpoint and logs")
+    out_dir: str = param("runs/fixate_object", "folder of the stage's artifact, checkpoint and logs",
+                         affects_result=False)
     image_size: int = param(64, "rendered camera size, the detector's input (our choice; = stage 0's)")
     policy_image_size: int = param(32, "images the policy sees, area-downsampled (our choice: 4x cheaper convs)")
     num_envs: int = param(4, "robots stepped per env call (our choice)")
@@ -84,29 +80,28 @@ class ObjectFixationConfig:
     batch_size: int = param(32, "minibatch (our choice, = the paper's N_b of the touch stage)")
     buffer_size: int = param(50_000, "replay capacity, transitions of ≈12 KB (our choice)")
     noise_sigma: float = param(0.02, "Gaussian exploration std on Δq_camera, rad (our choice)")
-    gamma: float = param(0.9, "discount (our choice: a fixation takes ≤ 15 steps)")
-    tau: float = param(0.005, "soft target update rate (our choice)")
-    actor_lr: float = param(3e-4, "actor Adam learning rate (our choice)")
-    critic_lr: float = param(1e-3, "critic Adam learning rate (our choice)")
+    ddpg: DDPGConfig = node(lambda: DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4, critic_lr=1e-3),
+                            "the DDPG update (our choice: gamma 0.9, a fixation takes ≤ 15 steps; tau 0.005; "
+                            "actor_lr 3e-4; critic_lr 1e-3)")
     aux_lr: float = param(1e-3, "encoder Adam learning rate of the detector regression (our choice)")
     keypoints: int = param(8, "soft-argmax keypoints of the encoder (our choice)")
     channels: int = param(8, "conv channels of the encoder (our choice: 16 costs 3x the FLOPs, no gain seen)")
     conv_precision: str = param("fp32", "the encoder's convolutions: fp32 | bf16 | auto (= bf16 where the CPU has "
-                                        "it natively). Our choice: fp32; bf16 made stage 1's updates 7 % faster, "
-                                        "its wall 0.4 % (collection bounds it; README)")
+                                        "it natively). Our choice: fp32 (bf16 speeds the updates, not the "
+                                        "collection that bounds the stage)", legacy="fp32")
     eval_every_frames: int = param(6_000, "frames between noise-free evaluations (our choice)")
     eval_episodes: int = param(80, "episodes per periodic evaluation (our choice: picks the best policy)")
     eval_statistic: str = param("mean", "best-policy score over the evaluation's episodes: mean | median (our "
-                                        "choice: the mean counts the scenes where the target was lost; stage 1, "
-                                        "seed 0: p90 8.7 px against 44.5 with the median of 40 episodes)")
+                                        "choice: the mean counts the scenes where the target was lost)",
+                                legacy="median")
     test_scenes: int = param(200, "held-out scenes of the final evaluation (issue: 200)")
     checkpoint_every_frames: int = param(6_000, "frames between checkpoints (our choice)")
     seed: int = param(0, "seed of the envs, networks and noise")
-    threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)")
-    wandb_mode: str = param("offline", "wandb: offline | online | disabled")
-    wandb_group: str = param("", "wandb group (our choice: none)")
-    progress: bool = param(True, "tqdm progress bar")
-    overwrite: bool = param(False, "retrain even if out_dir holds an artifact of this config")
+    threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)", affects_result=False)
+    wandb_mode: str = param("offline", "wandb: offline | online | disabled", affects_result=False)
+    wandb_group: str = param("", "wandb group (our choice: none)", affects_result=False)
+    progress: bool = param(True, "tqdm progress bar", affects_result=False)
+    overwrite: bool = param(False, "retrain even if out_dir holds an artifact of this config", affects_result=False)
 
     target = "object"
 
@@ -123,8 +118,9 @@ class ObjectFixationConfig:
         choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
         choice("eval_statistic", self.eval_statistic, SCORE_STATISTICS)
         choice("conv_precision", self.conv_precision, CONV_PRECISIONS)
+        require(self.ddpg.compile != "true", "ddpg.compile=true does not apply to the fixation stages: their actor "
+                                            "and critic share an encoder, which the compiled update does not handle")
         self.trainer_config()  # validates the schedule (multiples of frames_per_batch, ...)
-        self.ddpg_config()
 
     @property
     def task(self) -> str:
@@ -140,9 +136,6 @@ class ObjectFixationConfig:
             exp_name=f"fixate_{self.target}", wandb_mode=self.wandb_mode, wandb_group=self.wandb_group,
             seed=self.seed, num_threads=self.threads, progress=self.progress)
 
-    def ddpg_config(self) -> DDPGConfig:
-        return DDPGConfig(gamma=self.gamma, tau=self.tau, actor_lr=self.actor_lr, critic_lr=self.critic_lr)
-
     def env_options(self) -> dict[str, Any]:
         return dict(image_size=self.image_size, episode_length=self.episode_length, action_bound=self.action_bound)
 
@@ -155,7 +148,8 @@ class ObjectFixationConfig:
 class HandFixationConfig(ObjectFixationConfig):
     """Stage 2: hand fixation from pixels (eq.-7 reward from the finger-move difference) and f_η."""
 
-    out_dir: str = param("runs/fixate_hand", "folder of the stage's artifact, checkpoint and logs")
+    out_dir: str = param("runs/fixate_hand", "folder of the stage's artifact, checkpoint and logs",
+                         affects_result=False)
     sample_threshold: float = param(1.8, "a (q_robot, q_camera) pair joins D when the fixation reward is above "
                                          "this, in [-2, 2) (our choice: both cameras within ≈2 px at 64x64)")
     hand_eye_batch: int = param(32, "f_η minibatch N_bf (paper)")
@@ -163,7 +157,8 @@ class HandFixationConfig(ObjectFixationConfig):
     hand_eye_final_steps: int = param(5_000, "extra f_η steps on the final D (our choice; D no longer grows)")
     hand_eye_test_poses: int = param(500, "held-out arm poses scoring f_η against the analytic angles (issue)")
     hand_eye_activation: str = param("tanh", "f_η's hidden activation: tanh | relu (our choice; the paper names "
-                                             "none; ReLU's 5-unit layer died in 1 of 3 seeds)")
+                                             "none; ReLU's 5-unit layer can lose its units for good)",
+                                     legacy="relu")
 
     target = "hand"
 
@@ -254,7 +249,7 @@ def _train(cfg: ObjectFixationConfig, detector, on_batch=(), run_config=None):
     spec = make_env(cfg.task, image_size=8, action_bound=cfg.action_bound).action_spec  # (3,) Δq_camera
     actor, critic, encoder = build_networks(cfg, spec)
     fixes = detector.position_keys, detector.confidence_keys
-    update = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, cfg.ddpg_config()),
+    update = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, cfg.ddpg),
                              DetectorRegression(encoder, position_keys=fixes[0], confidence_keys=fixes[1],
                                                 detector_image_size=cfg.image_size), lr=cfg.aux_lr)
     evaluation = FixationError(lambda: make_policy_env(cfg, seed=cfg.seed + 777, keep_privileged=True),
@@ -274,18 +269,10 @@ def _train(cfg: ObjectFixationConfig, detector, on_batch=(), run_config=None):
     return actor, summary
 
 
-# fields added after artifacts of these stages existed, with the value that reproduces the older
-# behaviour: left out of the cache key at that value, so an earlier artifact still matches
-ADDED_FIELDS = {"eval_statistic": "median", "hand_eye_activation": "relu", "conv_precision": "fp32"}
-
-
 def _stage_config(cfg: ObjectFixationConfig, **extra: Any) -> dict[str, Any]:
     # the key holds the precision the stage trains with (auto resolved on this machine)
-    fields = {**to_dict(cfg), "conv_precision": resolve_conv_precision(cfg.conv_precision)}
-    keep = {k: v for k, v in fields.items() if k not in ("out_dir", "threads", "progress", "overwrite",
-                                                         "wandb_mode", "wandb_group")
-            and not (k in ADDED_FIELDS and v == ADDED_FIELDS[k])}
-    return {"stage": cfg.task, **keep, **extra}
+    resolved = dataclasses.replace(cfg, conv_precision=resolve_conv_precision(cfg.conv_precision))
+    return {"stage": cfg.task, **result_key(resolved), **extra}
 
 
 def _payload(cfg, actor, summary, test) -> dict[str, Any]:
@@ -303,9 +290,8 @@ def run_object_fixation(cfg: ObjectFixationConfig, autoencoder_path: str | Path)
     torch.set_num_threads(cfg.threads)
     detector = make_detector(cfg, autoencoder_path)  # fails at once, naming stage 0, if it is missing
     ae_config = load_artifact(autoencoder_path, kind="autoencoder")["config"]
-    config = _stage_config(cfg, autoencoder={k: ae_config.get(k) for k in ae_config
-                                             if k not in ("out", "log_dir", "exp_name", "overwrite", "threads",
-                                                          "progress")})
+    ignored = non_result_fields(PretrainAutoencoderConfig)
+    config = _stage_config(cfg, autoencoder={k: v for k, v in ae_config.items() if k not in ignored})
 
     def build() -> dict[str, Any]:
         actor, summary = _train(cfg, detector, run_config=config)

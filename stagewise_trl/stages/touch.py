@@ -35,23 +35,15 @@ import torch
 from torchrl.envs import Compose, ExcludeTransform, ExplorationType, TransformedEnv, set_exploration_type
 
 from stagewise_trl.artifacts import atomic_write_text
-from stagewise_trl.config import choice, param, require, to_dict
+from stagewise_trl.config import choice, node, param, require, result_key, to_dict
 from stagewise_trl.evaluation import EpisodeSuccess, TrainSuccessCounter, random_touch_rate, touch_test
-from stagewise_trl.exploration import touch_sigma
+from stagewise_trl.exploration import make_exploration, touch_sigma
 from stagewise_trl.models import HandEyeMLP, make_touch_actor, make_touch_critic
+from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update, make_td3_update
 from stagewise_trl.stages.fixation import privileged_leaves
 from stagewise_trl.tasks import PROTOCOLS, make_env, scene
 from stagewise_trl.tasks.touch import EVENT_FLAGS, TOUCH_EVENTS
-from stagewise_trl.trainer import (
-    DDPGConfig,
-    OffPolicyTrainer,
-    TrainerConfig,
-    load_policy,
-    make_ddpg_update,
-    make_exploration,
-    make_replay_buffer,
-    make_td3_update,
-)
+from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, load_policy, make_replay_buffer
 from stagewise_trl.transforms import (
     CameraSpaceShaping,
     CartesianShaping,
@@ -77,19 +69,11 @@ def needs_stages(reward: str) -> bool:
     return reward == "r_cam"
 
 
-COMPILE_MODES = ("auto", "true", "false")
-# Our choice: compile=auto compiles from this many planned updates (the frame bound: every episode to its
-# time limit). The compiled update saves ~1 ms per update here (benchmarks/ddpg_speed.py); compiling takes
-# ~5 s with inductor's disk cache warm, ~20 s cold; runs end early when they touch (the laptop budget's
-# 600 episodes ran 8 000-52 000 updates), so only runs planned well past that are sure to repay it.
-COMPILE_MIN_UPDATES = 100_000
-
-
 @dataclasses.dataclass
 class TouchConfig:
     """Stage 3: palm touching with DDPG (or TD3) + inverting gradients."""
 
-    out_dir: str = param("runs/touch3", "folder of the stage's checkpoint, logs, results")
+    out_dir: str = param("runs/touch3", "folder of the stage's checkpoint, logs, results", affects_result=False)
     reward: str = param("r_cam", "r_cam (paper's method) | r_cam_oracle (analytic stages 1-2) | r_cart | "
                                  "r_sparsePen (paper's baselines)")
     protocol: str = param("P1", "P1: one initial pose | P2: uniform initial joints (paper)")
@@ -97,7 +81,8 @@ class TouchConfig:
     train_episodes: int = param(600, "training episodes (our choice for a laptop; paper P1 4000, P2 40 000)")
     num_envs: int = param(4, "robots stepped per env call (our choice; the paper has one robot)")
     vectorized: bool = param(True, "step the robots as one MuJoCo batch (tasks/vector_touch.py: the dm_control "
-                                   "path's episodes bit for bit, faster; our choice); false: N dm_control envs")
+                                   "path's episodes bit for bit, faster; our choice); false: N dm_control envs",
+                             affects_result=False)
     episode_length: int = param(100, "steps per episode N_eps (paper)")
     ball_xy: tuple[float, ...] = param((0.6, 0.1), "ball position on the table, m (our choice; ball=fixed)")
     ball: str = param("fixed", "fixed: the ball at ball_xy (paper) | random: a new ball each episode from a pool of "
@@ -112,13 +97,8 @@ class TouchConfig:
     backtrack_buffer: int = param(5, "its circular buffer of contact-free poses (our choice; paper: 'short')")
     batch_size: int = param(32, "minibatch N_b (paper)")
     buffer_size: int = param(1_000_000, "replay capacity (our choice)")
-    gamma: float = param(0.99, "discount (paper)")
-    tau: float = param(0.001, "soft target update rate (our choice, as Lillicrap et al.)")
-    actor_lr: float = param(1e-4, "actor Adam learning rate (our choice, as Lillicrap et al.)")
-    critic_lr: float = param(1e-3, "critic Adam learning rate (our choice, as Lillicrap et al.)")
-    compile: str = param("auto", "torch.compile the whole DDPG update: auto | true | false (our choice: auto = "
-                                 f"when the run has >= {COMPILE_MIN_UPDATES} updates, which repay the compilation; "
-                                 "README, ddpg_speed); algorithm=ddpg only")
+    ddpg: DDPGConfig = node(lambda: DDPGConfig(compile="auto"),
+                            "the DDPG / TD3 update (paper gamma 0.99; the rest as Lillicrap et al.; compile: auto)")
     sigma_trans: float = param(0.01, "exploration std of the translating joints, rad (paper)")
     sigma_rot: float = param(0.04, "exploration std of the wrist joints, rad (paper; wrist = last 3: our choice)")
     init_random_episodes: int = param(10, "uniformly random warm-up episodes (our choice)")
@@ -129,19 +109,17 @@ class TouchConfig:
     window: int = param(50, "training touching frequency over the last N episodes (our choice, the curve)")
     video_episodes: int = param(2, "test episodes of the best policy in test_video.mp4 (head cameras + overview; 0: none)")
     seed: int = param(0, "seed of the envs, networks, noise")
-    threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)")
-    wandb_mode: str = param("offline", "wandb: offline | online | disabled")
-    wandb_group: str = param("", "wandb group of a grid of runs")
-    progress: bool = param(True, "tqdm progress bar")
+    threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)", affects_result=False)
+    wandb_mode: str = param("offline", "wandb: offline | online | disabled", affects_result=False)
+    wandb_group: str = param("", "wandb group of a grid of runs", affects_result=False)
+    progress: bool = param(True, "tqdm progress bar", affects_result=False)
 
     def __post_init__(self) -> None:
         choice("reward", self.reward, REWARDS)
         choice("protocol", self.protocol, PROTOCOLS)
         choice("algorithm", self.algorithm, ALGORITHMS)
-        self.compile = str(self.compile).lower()  # a bool from Python or YAML reads as its name
-        choice("compile", self.compile, COMPILE_MODES)
-        require(not (self.compile == "true" and self.algorithm != "ddpg"),
-                f"compile=true is implemented for algorithm=ddpg only, got algorithm={self.algorithm}")
+        require(not (self.ddpg.compile == "true" and self.algorithm != "ddpg"),
+                f"ddpg.compile=true is implemented for algorithm=ddpg only, got algorithm={self.algorithm}")
         choice("ball", self.ball, BALLS)
         choice("touch_event", self.touch_event, TOUCH_EVENTS)
         choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
@@ -155,7 +133,6 @@ class TouchConfig:
         require(len(self.ball_xy) == 2, f"ball_xy needs 2 values (m), got {self.ball_xy}")
         make_env("touch", ball_xy=tuple(self.ball_xy), protocol=self.protocol)  # an unreachable ball fails here
         self.trainer_config()
-        self.ddpg_config()
 
     @property
     def frames_per_batch(self) -> int:
@@ -187,14 +164,8 @@ class TouchConfig:
 
     @property
     def compiled(self) -> bool:
-        """Whether the update is compiled: compile=true, or auto with enough updates to repay it (DDPG only)."""
-        if self.compile == "auto":
-            return self.algorithm == "ddpg" and self.planned_updates() >= COMPILE_MIN_UPDATES
-        return self.compile == "true"
-
-    def ddpg_config(self) -> DDPGConfig:
-        return DDPGConfig(gamma=self.gamma, tau=self.tau, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
-                          compile=self.compiled)
+        """Whether the update is compiled: ddpg.compile=true, or auto with enough updates to repay it (DDPG only)."""
+        return self.ddpg.compiles(self.planned_updates(), algorithm=self.algorithm)
 
     def test_plan(self) -> dict[str, tuple[int, float]]:
         """Test name -> (episodes, P1 perturbation in degrees)."""
@@ -202,6 +173,11 @@ class TouchConfig:
             n = self.test_episodes or 300
             return {"exact": (n, 0.0), "perturbed": (n, P1_TEST_PERTURBATION_DEG)}
         return {"random_initial": (self.test_episodes or 1000, 0.0)}
+
+
+def run_key(cfg: TouchConfig) -> dict[str, Any]:
+    """What stage 3's result depends on, from the fields' marks (a checkpoint of another key is not resumed)."""
+    return {"stage": "touch", **result_key(cfg)}
 
 
 def _analytic_q_fix(ball_xy) -> torch.Tensor:
@@ -301,14 +277,13 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_e
     spec = make_env("touch", **env_opts).action_spec
     torch.manual_seed(cfg.seed)
     actor, critic = make_touch_actor(spec), make_touch_critic(spec)
-    build = make_td3_update if cfg.algorithm == "td3" else make_ddpg_update
-    update = build(actor, critic, spec, cfg.ddpg_config())
+    if cfg.algorithm == "td3":
+        update = make_td3_update(actor, critic, spec, cfg.ddpg)
+    else:
+        update = make_ddpg_update(actor, critic, spec, cfg.ddpg, planned_updates=cfg.planned_updates())
     counter = TrainSuccessCounter(success_key, window=cfg.window)
     periodic = P1_TEST_PERTURBATION_DEG if cfg.protocol == "P1" else 0.0
-    run_config = {"stage": "touch", **{k: v for k, v in to_dict(cfg).items()
-                                       if k not in ("out_dir", "threads", "progress", "wandb_mode", "wandb_group",
-                                                    "compile", "vectorized")},  # how fast, not what: resumes either way
-                  **ball_record}
+    run_config = {**run_key(cfg), **ball_record}
     trainer = OffPolicyTrainer(
         cfg.trainer_config(), train_env, actor, update,
         exploration=make_exploration(spec, touch_sigma(sigma_trans=cfg.sigma_trans, sigma_rot=cfg.sigma_rot),

@@ -1,0 +1,248 @@
+"""The update layer: what the trainer calls once per gradient step, and the paper's DDPG behind it.
+
+:class:`Update` is the trainer's whole view of an algorithm. :class:`DDPGUpdate` serves DDPG and TD3
+with inverting gradients (the losses of :mod:`stagewise_trl.objectives.inverting_ddpg`): one
+optimizer, one backward, soft targets, eager or compiled as one graph
+(:mod:`stagewise_trl.objectives.whole_update`). :class:`DDPGConfig` holds its hyperparameters;
+:func:`make_ddpg_update` / :func:`make_td3_update` build it from them, as the stages do.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+import warnings
+from collections.abc import Mapping
+from typing import Any, Protocol
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.objectives.utils import ValueEstimators
+
+from stagewise_trl.config import choice, param, require, result_key
+from stagewise_trl.objectives.inverting_ddpg import (
+    FastSoftUpdate,
+    InvertingGradientDDPGLoss,
+    InvertingGradientTD3Loss,
+)
+from stagewise_trl.objectives.whole_update import WholeDDPGStep
+
+__all__ = ["Update", "NonFiniteError", "DDPGConfig", "DDPGUpdate", "make_ddpg_update", "make_td3_update",
+           "COMPILE_MODES", "COMPILE_MIN_UPDATES"]
+
+log = logging.getLogger("stagewise_trl.objectives.update")
+
+COMPILE_MODES = ("auto", "true", "false")
+# Our choice: compile=auto compiles from this many planned updates. The compiled update saves ~1 ms per
+# update on a CPU (benchmarks/ddpg_speed.py); compiling takes ~5 s with inductor's disk cache warm, ~20 s
+# cold; a touch run ends early when it touches, so only runs planned well past that are sure to repay it.
+COMPILE_MIN_UPDATES = 100_000
+
+
+class NonFiniteError(RuntimeError):
+    """A sampled batch or a loss holds NaN/inf; training stopped before the optimizer step."""
+
+
+@dataclasses.dataclass
+class DDPGConfig:
+    """DDPG with inverting gradients (paper §III-E; Hausknecht & Stone 2016): the update's hyperparameters."""
+
+    gamma: float = param(0.99, "discount (paper)")
+    tau: float = param(0.001, "soft target update rate (our choice, as Lillicrap et al.)")
+    actor_lr: float = param(1e-4, "actor Adam learning rate (our choice, as Lillicrap et al.)")
+    critic_lr: float = param(1e-3, "critic Adam learning rate (our choice, as Lillicrap et al.)")
+    critic_weight_decay: float = param(0.0, "critic L2 weight decay (our choice)", legacy=0.0)
+    loss_function: str = param("l2", "critic TD loss: l2 | smooth_l1 | l1 (our choice)", legacy="l2")
+    fast_loss: bool = param(True, "lean tensor path in the loss (same numbers, ~1.5x faster updates; our choice)",
+                            legacy=True)
+    compile: str = param("false", "torch.compile the whole update (losses, gradients, Adam, soft targets): "
+                                  f"auto | true | false; auto = when the run plans >= {COMPILE_MIN_UPDATES} updates, "
+                                  "which repay the compilation (our choice: false; touch: auto); DDPG only",
+                         affects_result=False)
+
+    def __post_init__(self) -> None:
+        require(0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}")
+        require(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
+        require(self.actor_lr > 0 and self.critic_lr > 0, "learning rates must be > 0")
+        require(self.critic_weight_decay >= 0, "critic_weight_decay must be >= 0")
+        choice("loss_function", self.loss_function, ("l2", "smooth_l1", "l1"))
+        self.compile = str(self.compile).lower()  # a bool from Python or YAML reads as its name
+        choice("compile", self.compile, COMPILE_MODES)
+        require(self.fast_loss or self.compile != "true",
+                "compile=True compiles the lean loss's update: it needs fast_loss=True")
+
+    def compiles(self, planned_updates: int | None = None, *, algorithm: str = "ddpg") -> bool:
+        """Whether the update runs compiled: compile=true, or auto for a DDPG run planned long enough."""
+        if self.compile == "auto":
+            return (algorithm == "ddpg" and self.fast_loss and planned_updates is not None
+                    and planned_updates >= COMPILE_MIN_UPDATES)
+        return self.compile == "true"
+
+
+class Update(Protocol):
+    """What the trainer needs of an algorithm: one gradient update per call, checkpointable.
+
+    ``__call__`` returns a mapping of tensors; its 0-dim entries are logged under ``train/`` and a
+    ``pred_value`` entry is logged as ``train/q_mean``. ``hparams()`` enters the checkpoint's
+    configuration, so a resume under other hyperparameters is refused.
+    """
+
+    count: int
+
+    def __call__(self, batch: TensorDictBase, *, frame: int | None = None) -> Mapping[str, torch.Tensor]: ...
+    def state_dict(self) -> dict: ...
+    def load_state_dict(self, state: Mapping[str, Any]) -> None: ...
+    def hparams(self) -> dict: ...
+
+
+class DDPGUpdate:
+    """One actor-critic update: loss forward, one backward of (actor + critic), one fused Adam step, soft targets.
+
+    One optimizer with two parameter groups (actor lr, critic lr) and ``fused=True`` where the
+    platform has it: measured faster than two default Adams for these small networks. Parameters
+    shared by actor and critic (the fixation actor reads the critic's encoder) belong to the
+    critic group only. Serves DDPG (``loss_value``) and TD3 (``loss_qvalue``, twin critics held
+    stacked in the loss): with ``policy_delay`` k the actor and the targets step every k-th update
+    only (TD3's delayed policy updates; an actor gradient left unset is skipped by Adam).
+
+    ``compile=True`` runs the whole update (losses, gradients, Adam, soft targets) as one
+    ``torch.compile`` d function (:class:`~stagewise_trl.objectives.whole_update.WholeDDPGStep`):
+    the same numbers up to float rounding, the same checkpoints; the first update pays the
+    compilation (``compile_seconds``). DDPG's lean loss only. Where compilation fails: one
+    ``RuntimeWarning`` and this eager update from then on (``compiled`` turns False).
+    """
+
+    def __init__(self, loss: Any, *, actor_lr: float, critic_lr: float, tau: float,
+                 critic_weight_decay: float = 0.0, policy_delay: int = 1,
+                 hparams: Mapping[str, Any] | None = None, compile: bool = False) -> None:
+        if policy_delay < 1:
+            raise ValueError(f"policy_delay must be >= 1, got {policy_delay}")
+        if compile and (policy_delay != 1 or not isinstance(loss, InvertingGradientDDPGLoss) or loss.lean() is None):
+            raise ValueError("compile=True is implemented for DDPG's lean loss (InvertingGradientDDPGLoss with "
+                             "fast=True, TD(0), single-module actor and critic) with policy_delay=1 only; "
+                             "set compile=False")
+        self.loss = loss
+        if hasattr(loss, "qvalue_network_params"):  # TD3: the trained (stacked) critics live in the loss
+            critic_params = list(loss.qvalue_network_params.values(True, True))
+            actor_candidates = list(loss.actor_network_params.values(True, True))
+        else:
+            critic_params = list(loss.value_network.parameters())
+            actor_candidates = list(loss.actor_network.parameters())
+        critic_ids = {id(p) for p in critic_params}
+        actor_params = [p for p in actor_candidates if id(p) not in critic_ids]
+        groups = [{"params": actor_params, "lr": actor_lr},
+                  {"params": critic_params, "lr": critic_lr, "weight_decay": critic_weight_decay}]
+        try:
+            self.optimizer = torch.optim.Adam(groups, fused=True)
+        except (RuntimeError, TypeError):  # fused Adam unsupported for this device/dtype
+            self.optimizer = torch.optim.Adam(groups, foreach=True)
+        self.target_updater = FastSoftUpdate(loss, tau=tau)
+        self.policy_delay = int(policy_delay)
+        self.count = 0
+        self.whole_step = WholeDDPGStep(loss, self.optimizer, tau) if compile else None
+        self.compile_seconds: float | None = None  # wall time of the compiling first update, once measured
+        self._hparams = dict(hparams or {"actor_lr": actor_lr, "critic_lr": critic_lr, "tau": tau,
+                                         "critic_weight_decay": critic_weight_decay, "policy_delay": policy_delay})
+
+    @property
+    def compiled(self) -> bool:
+        """Whether updates run compiled (False when not asked for, or the compilation failed)."""
+        return self.whole_step is not None
+
+    def _compiled_call(self, batch: TensorDictBase, frame: int | None) -> TensorDictBase | None:
+        """One compiled update; None when compilation failed (the caller runs the eager one)."""
+        args = self.loss.lean_args(batch)
+        if self.compile_seconds is None:  # the first call compiles: a failure changes nothing yet
+            t0 = time.perf_counter()
+            try:
+                result = self.whole_step(*args)
+            except Exception as err:  # noqa: BLE001 - any compiler failure: the eager update computes the same
+                msg = f"torch.compile of the DDPG update failed ({type(err).__name__}: {err}); running it eagerly"
+                log.warning(msg)
+                warnings.warn(msg, RuntimeWarning, stacklevel=3)
+                self.whole_step = None
+                return None
+            self.compile_seconds = time.perf_counter() - t0
+            log.info("compiled the DDPG update in %.1f s", self.compile_seconds)
+        else:
+            result = self.whole_step(*args)
+        out = self.loss.lean_output(batch, *result)
+        self._check_finite(out, "loss_value", frame)  # a non-finite step left every tensor as it was
+        self.count += 1
+        return out
+
+    def _check_finite(self, out: TensorDictBase, value_key: str, frame: int | None) -> None:
+        if not bool(torch.isfinite(out[value_key] + out["loss_actor"])):
+            which = [k for k in ("loss_actor", value_key) if not bool(torch.isfinite(out[k]))]
+            raise NonFiniteError(f"non-finite loss {which} at update {self.count} (frame {frame}); "
+                                 "stopped before the optimizer step")
+
+    def __call__(self, batch: TensorDictBase, *, frame: int | None = None) -> TensorDictBase:
+        if self.whole_step is not None and not (  # priority weights take the loss's TorchRL path
+                self.loss.use_prioritized_weights and batch.get(self.loss.tensor_keys.priority_weight, None) is not None):
+            out = self._compiled_call(batch, frame)
+            if out is not None:
+                return out
+        out = self.loss(batch)
+        value_key = "loss_qvalue" if "loss_qvalue" in out.keys() else "loss_value"
+        actor_turn = self.count % self.policy_delay == 0
+        total = out[value_key] + out["loss_actor"] if actor_turn else out[value_key]
+        self._check_finite(out, value_key, frame)
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        self.optimizer.step()
+        if actor_turn:
+            self.target_updater.step()
+        self.count += 1
+        return out
+
+    def hparams(self) -> dict:
+        return dict(self._hparams)
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(), "count": self.count}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.count = int(state["count"])
+        if self.whole_step is not None:
+            self.whole_step.invalidate()  # the optimizer's state tensors are new objects
+
+
+def _hparams(config: DDPGConfig) -> dict:
+    """The config a resumed run must match (compile changes how fast, not what is computed)."""
+    return result_key(config, leave_out_legacy=False)
+
+
+def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_spec: Any,
+                     config: DDPGConfig | None = None, *, planned_updates: int | None = None,
+                     **loss_kwargs: Any) -> DDPGUpdate:
+    """DDPG + inverting gradients (bounds from ``action_spec``), TD(0) targets, as the paper trains.
+
+    ``planned_updates``: the run's length, which ``compile=auto`` decides on.
+    """
+    config = config or DDPGConfig()
+    loss = InvertingGradientDDPGLoss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
+                                     fast=config.fast_loss, **loss_kwargs)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
+    return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
+                      critic_weight_decay=config.critic_weight_decay, hparams={"algorithm": "ddpg", **_hparams(config)},
+                      compile=config.compiles(planned_updates))
+
+
+def make_td3_update(actor: TensorDictModule, critic: TensorDictModule, action_spec: Any,
+                    config: DDPGConfig | None = None, *, policy_delay: int = 2, **loss_kwargs: Any) -> DDPGUpdate:
+    """TD3 (Fujimoto et al. 2018) with inverting gradients: twin critics, target-policy smoothing,
+    the actor and targets updated every ``policy_delay`` steps (TD3's 2); same optimizer settings as DDPG."""
+    config = config or DDPGConfig()
+    if config.compile == "true":
+        raise ValueError("compile=True is implemented for DDPG's lean loss only; TD3 runs eagerly: set compile=False")
+    loss = InvertingGradientTD3Loss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
+                                    **loss_kwargs)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
+    return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
+                      critic_weight_decay=config.critic_weight_decay, policy_delay=policy_delay,
+                      hparams={"algorithm": "td3", "policy_delay": policy_delay, **_hparams(config)})
