@@ -101,6 +101,45 @@ def test_opening_removes_edge_lines_keeps_blobs():
     assert torch.equal(opening(e, 0), e)
 
 
+def _reference_mean_shift(e: torch.Tensor, bandwidth: float, steps: int) -> torch.Tensor:
+    """The documented climb, written plainly in float64: grid argmax, then ``steps`` mean-shift steps."""
+    e = e.double()
+    h, w = e.shape
+    rows, cols = torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64)
+    k = lambda d: torch.exp(-0.5 * (d / bandwidth) ** 2)  # noqa: E731
+    dens = k(rows[:, None] - rows[None, :]) @ e @ k(cols[:, None] - cols[None, :])
+    i = int(dens.argmax())
+    y, x = float(i // w), float(i % w)
+    for _ in range(steps):
+        weight = e * k(rows - y)[:, None] * k(cols - x)[None, :]
+        if float(weight.sum()) <= 0:
+            break
+        x, y = float((weight * cols).sum() / weight.sum()), float((weight * rows[:, None]).sum() / weight.sum())
+    return torch.tensor([x, y])
+
+
+@pytest.mark.parametrize("target", ["object", "hand"])
+def test_locate_peak_finds_the_kde_mode_on_the_real_scenes_within_a_tenth_of_a_pixel(target):
+    # the error maps the stages' detectors see: an untrained autoencoder's residual (noisy, many
+    # bumps) for the object scenes, the finger-move difference for the hand
+    from stagewise_trl.models import ConvAutoencoder
+    from stagewise_trl.tasks import make_env
+
+    torch.manual_seed(0)
+    env = make_env(f"{target}_fixation", num_envs=4, image_size=32, seed=3)
+    td = env.rollout(3, break_when_any_done=False).reshape(-1)
+    if target == "object":
+        detector = AnomalyDetector(ConvAutoencoder(image_size=32))
+    else:
+        detector = DifferenceDetector(bandwidth=3.0)
+    maps = detector.filtered_error_maps(td)                        # (12, 2, 32, 32)
+    peak = locate_peak(maps, detector.bandwidth, detector.iterations, detector.reference_mass)
+    flat_maps, flat_pos = maps.reshape(-1, 32, 32), peak.position.reshape(-1, 2)
+    for m, pos in zip(flat_maps, flat_pos):  # the same climb, stopped early only where it has converged
+        assert (pos.double() - _reference_mean_shift(m, detector.bandwidth, detector.iterations)).abs().max() < 0.1
+    env.close()
+
+
 def test_locate_peak_rejects_bad_options():
     with pytest.raises(ValueError, match="bandwidth"):
         locate_peak(torch.zeros(8, 8), bandwidth=0.0)
@@ -291,16 +330,9 @@ def test_hand_fixation_env_specs_and_replay():
 # -- the stage-0 recipe, end to end on a tiny config ----------------------------------------------
 
 def _pretrain_recipe():
-    import importlib.util
-    import sys
-    from pathlib import Path
+    from recipe_loader import load_recipe
 
-    spec = importlib.util.spec_from_file_location(
-        "pretrain_autoencoder", Path(__file__).parents[1] / "recipes" / "pretrain_autoencoder.py")
-    recipe = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = recipe                                # dataclasses look their module up
-    spec.loader.exec_module(recipe)
-    return recipe
+    return load_recipe("pretrain_autoencoder")
 
 
 @pytest.mark.slow

@@ -92,51 +92,63 @@ def _check_peak_options(bandwidth: float, iterations: int, reference_mass: float
             check_real("reference_mass", reference_mass, gt=0.0))
 
 
+# Our choice: mean-shift stops once no map's estimate moves more than this (px) in a step; the
+# detectors are tested to 0.1 px, and the climb near a mode shrinks its steps geometrically.
+PEAK_TOLERANCE = 1e-4
+
+
 def locate_peak(error_map: torch.Tensor, bandwidth: float = 2.0, iterations: int = 20,
-                reference_mass: float = 4.0) -> Peak:
+                reference_mass: float = 4.0, tolerance: float = PEAK_TOLERANCE) -> Peak:
     """Mode of the error-weighted Gaussian KDE, with sub-pixel precision, and a confidence.
 
     1. density on the pixel grid (:func:`kde_density`), argmax = integer start;
     2. mean-shift iterations x <- sum_j e_j K(p_j - x) p_j / sum_j e_j K(p_j - x), which climb to the
        mode of the *continuous* KDE (for a symmetric blob: its centre, independently of the grid);
+       at most ``iterations``; a map stops after its first step below ``tolerance`` pixels;
     3. mass = sum_j e_j K(p_j - mode) with K = 1 at 0: the error concentrated at the mode, in
        "pixels fully changed" (a blob much smaller than the kernel counts its whole error, so the
        value hardly depends on the bandwidth; diffuse noise grows with bandwidth^2);
        confidence = mass^2 / (mass^2 + reference_mass^2), 0.5 at ``reference_mass``.
 
-    ``error_map``: (..., H, W), non-negative. Returns :class:`Peak` with leading dims kept.
+    The kernel is separable, so one step is two batched matrix products: the map against the
+    column weights (and the column-weighted columns), then the row weights (and row-weighted rows)
+    against that. ``error_map``: (..., H, W), non-negative. Returns :class:`Peak` with leading dims kept.
     """
     bandwidth, iterations, reference_mass = _check_peak_options(bandwidth, iterations, reference_mass)
+    tolerance = check_real("tolerance", tolerance, ge=0.0, note="pixels")
     e = error_map if error_map.is_floating_point() else error_map.float()
     lead, (h, w) = e.shape[:-2], e.shape[-2:]
     e = e.reshape(-1, h, w).clamp_min(0)
     dens = kde_density(e, bandwidth)
     idx = dens.flatten(1).argmax(1)
-    y = torch.div(idx, w, rounding_mode="floor").to(e.dtype)
-    x = (idx % w).to(e.dtype)
-    rows = torch.arange(h, device=e.device, dtype=e.dtype)
+    pos = torch.stack([idx % w, torch.div(idx, w, rounding_mode="floor")], -1).to(e.dtype)  # (N, 2): x, y
     cols = torch.arange(w, device=e.device, dtype=e.dtype)
+    rows = torch.arange(h, device=e.device, dtype=e.dtype)
+    col_basis = torch.stack([torch.ones_like(cols), cols], -1)[None]       # (1, W, 2): 1, x
+    row_basis = torch.stack([torch.ones_like(rows), rows], 0)[None]        # (1, 2, H): 1, y
     tiny = torch.finfo(e.dtype).tiny
+    scale = -0.5 / bandwidth ** 2
 
-    def weights(x, y):
-        wx = torch.exp(-0.5 * ((cols - x[:, None]) / bandwidth) ** 2)   # (N, W)
-        wy = torch.exp(-0.5 * ((rows - y[:, None]) / bandwidth) ** 2)   # (N, H)
-        return wx, wy
+    def moments(pos):
+        """(N, 2, 2) kernel-weighted [[mass, sum x], [sum y, sum xy]] around ``pos``."""
+        weights = torch.exp(scale * torch.cat([cols - pos[:, :1], rows - pos[:, 1:]], 1).square())
+        wx, wy = weights[:, :w, None] * col_basis, weights[:, None, w:] * row_basis
+        return torch.bmm(wy, torch.bmm(e, wx))
 
+    # a map stops climbing after its own first step below the tolerance: its result does not depend
+    # on the other maps of the batch (an env step and a replay batch give the same positions)
+    climbing = torch.ones(pos.shape[0], 1, dtype=torch.bool, device=e.device)
     for _ in range(iterations):
-        wx, wy = weights(x, y)
-        per_row = torch.einsum("nhw,nw->nh", e, wx)        # error weighted along x, per row
-        mass = (wy * per_row).sum(1)
-        num_y = (wy * per_row * rows).sum(1)
-        num_x = torch.einsum("nh,nhw,nw->n", wy, e, wx * cols)
-        ok = mass > tiny                                   # all-zero map: keep the argmax start
-        safe = mass.clamp_min(tiny)
-        x = torch.where(ok, num_x / safe, x)
-        y = torch.where(ok, num_y / safe, y)
-    wx, wy = weights(x, y)
-    mass = torch.einsum("nh,nhw,nw->n", wy, e, wx)
+        m = moments(pos)
+        mass = m[:, :1, 0]                                                  # (N, 1)
+        centre = torch.stack([m[:, 0, 1], m[:, 1, 0]], -1) / mass.clamp_min(tiny)
+        new = torch.where(climbing & (mass > tiny), centre, pos)            # all-zero map: keep the argmax start
+        climbing = climbing & ((new - pos).abs().amax(1, keepdim=True) > tolerance)
+        pos = new
+        if not bool(climbing.any()):
+            break
+    mass = moments(pos)[:, 0, 0]
     conf = mass ** 2 / (mass ** 2 + reference_mass ** 2)
-    pos = torch.stack([x, y], -1)
     return Peak(pos.reshape(*lead, 2), conf.reshape(*lead, 1), mass.reshape(*lead, 1))
 
 
