@@ -58,6 +58,8 @@ def test_a_field_that_does_not_affect_the_result_leaves_every_key_unchanged():
 
 def test_a_field_added_later_enters_the_key_only_away_from_its_legacy_value():
     cfg = compose("touch", [])
+    assert "ball_share" not in _stage_config(cfg.stage1) and "ball_share" not in _stage_config(cfg.stage2)
+    assert _stage_config(compose("touch", ["stage1.ball_share=0.25"]).stage1)["ball_share"] == 0.25
     assert "loss_function" not in run_key(cfg.touch)  # the update's l2 loss from before the field existed
     assert run_key(dataclasses.replace(cfg.touch, ddpg=DDPGConfig(loss_function="l1", compile="auto")))[
         "loss_function"] == "l1"

@@ -566,3 +566,32 @@ def test_touch_event_option_validates(value):
     with pytest.raises(ValueError, match=f"unknown touch_event {value!r}; valid: palm, strict$"):
         make_env("touch", touch_event=value)
     assert make_task("touch").touch_event == "palm"
+
+
+def test_ball_share_shows_the_touch_ball_where_ball_fixation_does():
+    from stagewise_trl.tasks import scene
+    from stagewise_trl.tasks.common import check_ball_xy
+
+    env = make_env("object_fixation", image_size=32, seed=4, ball_share=1.0)
+    for _ in range(6):
+        td = env.reset()
+        pos = td["privileged", "object_pos"].double()
+        assert abs(float(pos[2]) - (scene.TABLE_HEIGHT + scene.BALL_RADIUS)) < 1e-6  # resting on the table
+        xy = tuple(float(v) for v in pos[:2])
+        check_ball_xy(xy)  # where the palm reaches it
+        # the very images ball_fixation renders at that place from the same gaze (float64, not the float32 obs)
+        source = env.dm_envs[0].physics
+        head = source.data.qpos[source.index.head_qpos].copy()
+        twin = make_env("ball_fixation", image_size=32, seed=0, ball_xy=xy)
+        twin.reset()
+        dm_env = twin.dm_envs[0]
+        dm_env.task.set_head(dm_env.physics, head)
+        dm_env.task.update_kinematics(dm_env.physics)
+        left, right = dm_env.task.render_pair(dm_env.physics)
+        assert np.array_equal(left, td["pixels_left"].numpy()) and np.array_equal(right, td["pixels_right"].numpy())
+        twin.close()
+    # ball_share=0 draws nothing more: the episodes (and stage 0's object-free images) are as before
+    plain, zero = (make_env("object_fixation", image_size=32, seed=5, **kw) for kw in ({}, {"ball_share": 0.0}))
+    assert torch.equal(plain.reset()["pixels_left"], zero.reset()["pixels_left"])
+    with pytest.raises(ValueError, match="ball_share"):
+        make_env("object_fixation", ball_share=1.5)

@@ -72,6 +72,9 @@ class ObjectFixationConfig:
     num_envs: int = param(4, "robots stepped per env call (our choice)")
     episode_length: int = param(30, "steps per fixation episode (our choice; the paper gives none)")
     action_bound: float = param(0.1, "max |Δq_camera| per joint and step, rad (our choice, ≈5.7°)")
+    ball_share: float = param(0.0, "share of training and test scenes showing the touch task's ball on the table "
+                                   "at a random reachable place, the scene q_fix is taken on (0: random objects "
+                                   "above the table only, as the paper describes stage 1)", legacy=0.0)
     total_frames: int = param(48_000, "env steps in all (our choice: ≈15 min here; the paper: 200 000 "
                                       "iterations on a GPU)")
     frames_per_batch: int = param(120, "frames between update phases (our choice: one episode of 4 robots)")
@@ -113,6 +116,7 @@ class ObjectFixationConfig:
         for name in ("num_envs", "episode_length", "batch_size", "buffer_size", "keypoints", "channels",
                      "eval_episodes", "test_scenes", "threads"):
             require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        require(0.0 <= self.ball_share <= 1.0, f"ball_share must lie in [0, 1], got {self.ball_share}")
         require(self.action_bound > 0 and self.noise_sigma >= 0 and self.aux_lr > 0,
                 "action_bound and aux_lr must be > 0, noise_sigma >= 0")
         choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
@@ -137,7 +141,12 @@ class ObjectFixationConfig:
             seed=self.seed, num_threads=self.threads, progress=self.progress)
 
     def env_options(self) -> dict[str, Any]:
+        """The MDP's options, shared by every fixation task (ball_fixation too)."""
         return dict(image_size=self.image_size, episode_length=self.episode_length, action_bound=self.action_bound)
+
+    def scene_options(self) -> dict[str, Any]:
+        """Options of the stage's own task (its scene distribution)."""
+        return {"ball_share": self.ball_share}
 
     @property
     def artifact_path(self) -> Path:
@@ -156,14 +165,19 @@ class HandFixationConfig(ObjectFixationConfig):
     hand_eye_lr: float = param(1e-3, "f_η Adam learning rate (our choice)")
     hand_eye_final_steps: int = param(5_000, "extra f_η steps on the final D (our choice; D no longer grows)")
     hand_eye_test_poses: int = param(500, "held-out arm poses scoring f_η against the analytic angles (issue)")
+    ball_share: float = param(0.0, "unused: the hand scenes show no object (must be 0)", legacy=0.0)
     hand_eye_activation: str = param("tanh", "f_η's hidden activation: tanh | relu (our choice; the paper names "
                                              "none; ReLU's 5-unit layer can lose its units for good)",
                                      legacy="relu")
 
     target = "hand"
 
+    def scene_options(self) -> dict[str, Any]:
+        return {}
+
     def __post_init__(self) -> None:
         super().__post_init__()
+        require(self.ball_share == 0.0, f"ball_share={self.ball_share}: the hand scenes show no object (set 0)")
         require(-2.0 <= self.sample_threshold < 2.0,
                 f"sample_threshold {self.sample_threshold} must lie in [-2, 2), the eq.-7 reward's range")
         require(self.hand_eye_batch >= 1 and self.hand_eye_lr > 0 and self.hand_eye_final_steps >= 0
@@ -190,7 +204,9 @@ def make_policy_env(cfg: ObjectFixationConfig, *, seed: int, num_envs: int | Non
     transitions carry the reward and the detector outputs (the encoder's regression labels). Without
     ``keep_privileged`` the ``privileged`` truths are removed: that is the training env.
     """
-    env = make_env(task or cfg.task, num_envs=num_envs or cfg.num_envs, seed=seed, **{**cfg.env_options(), **options})
+    scene_options = cfg.scene_options() if task is None else {}
+    env = make_env(task or cfg.task, num_envs=num_envs or cfg.num_envs, seed=seed,
+                   **{**cfg.env_options(), **scene_options, **options})
     transforms = []
     if detector is not None:
         transforms += [detector, FixationReward(cfg.image_size, target=cfg.target)]

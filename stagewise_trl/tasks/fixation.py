@@ -17,7 +17,18 @@ from dm_env import specs
 
 from stagewise_trl.checks import check_bool, check_choice, check_float32, check_real
 from stagewise_trl.tasks import scene
-from stagewise_trl.tasks.common import SceneTask, TaskOptions, check_ball_xy, flag, image, privileged, vector
+from stagewise_trl.tasks.common import (
+    BALL_DISTANCE,
+    BALL_X_MIN,
+    BALL_Y_MAX,
+    SceneTask,
+    TaskOptions,
+    check_ball_xy,
+    flag,
+    image,
+    privileged,
+    vector,
+)
 
 # Our choice: at most ≈5.7° per step per head joint, so a fixation takes a few to ~15 steps.
 CAMERA_ACTION_BOUND = 0.1
@@ -43,10 +54,14 @@ class FixationOptions(TaskOptions):
 @dataclasses.dataclass(frozen=True)
 class ObjectFixationOptions(FixationOptions):
     with_object: bool = True  # our choice: False gives the same scenes without the object (stage 0's images)
+    # our choice: the share of episodes whose object is the touch task's ball resting on the table at a
+    # random reachable place (the scene q_fix is taken on); 0: random objects only
+    ball_share: float = 0.0
 
     def __post_init__(self):
         super().__post_init__()
         self._set("with_object", check_bool("with_object", self.with_object))
+        self._set("ball_share", check_real("ball_share", self.ball_share, ge=0.0, le=1.0))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,8 +176,20 @@ class _ObjectSceneTask(_FixationTask):
         return obs
 
 
+def touch_ball(xy) -> tuple[str, np.ndarray, tuple, np.ndarray, np.ndarray]:
+    """The touch scene's ball as a fixation object: (shape, size, rgb, position, quaternion) at ``xy``."""
+    position = np.array([xy[0], xy[1], scene.TABLE_HEIGHT + scene.BALL_RADIUS])
+    # same radius, colour and (identity) orientation, which fixes the sphere's tessellation as it renders there
+    return "sphere", np.full(3, scene.BALL_RADIUS), scene.BALL_RGBA[:3], position, np.array([1.0, 0.0, 0.0, 0.0])
+
+
 class ObjectFixationTask(_ObjectSceneTask):
-    """A random object (shape, size, colour) at a random place above the table; random gaze."""
+    """A random object (shape, size, colour) at a random place above the table; random gaze.
+
+    With ``ball_share`` > 0, that share of the episodes shows the touch task's ball instead, resting on
+    the table at a uniform place of the region the palm reaches (``check_ball_xy``): the scene that
+    ``ball_fixation`` and stage 3 use, so that a policy trained here fixates it too.
+    """
 
     name = "object_fixation"
     Options = ObjectFixationOptions
@@ -170,8 +197,19 @@ class ObjectFixationTask(_ObjectSceneTask):
     def __init__(self, random=None, **options):
         super().__init__(random=random, **options)
         self.with_object = self.options.with_object
+        self.ball_share = self.options.ball_share
+
+    def _reachable_xy(self) -> np.ndarray:
+        while True:  # rejection sampling: about 2 draws on average
+            xy = np.array([self.random.uniform(BALL_X_MIN, BALL_DISTANCE[1]), self.random.uniform(-BALL_Y_MAX, BALL_Y_MAX)])
+            if BALL_DISTANCE[0] <= np.hypot(*xy) <= BALL_DISTANCE[1]:
+                return xy
 
     def draw_object(self):
+        # no draw at all when ball_share is 0, so the random stream (and stage 0's images) stay as they were
+        if self.ball_share > 0 and self.random.uniform() < self.ball_share:
+            shape, size, rgb, position, quat = touch_ball(self._reachable_xy())
+            return (shape if self.with_object else None), size, rgb, position, quat
         # The object is drawn even without it in the scene, so the gaze (and the random stream)
         # follows the same distribution in the autoencoder's object-free images.
         shape = scene.OBJECT_SHAPES[self.random.randint(len(scene.OBJECT_SHAPES))]
@@ -219,10 +257,7 @@ class BallFixationTask(_ObjectSceneTask):
         self.ball_xy = np.asarray(self.options.ball_xy, dtype=np.float64)
 
     def draw_object(self):
-        position = np.array([self.ball_xy[0], self.ball_xy[1], scene.TABLE_HEIGHT + scene.BALL_RADIUS])
-        # The touch scene's ball: same radius, colour and (identity) orientation, which fixes the
-        # sphere's tessellation as it renders there.
-        return "sphere", np.full(3, scene.BALL_RADIUS), scene.BALL_RGBA[:3], position, np.array([1.0, 0.0, 0.0, 0.0])
+        return touch_ball(self.ball_xy)
 
 
 class HandFixationTask(_FixationTask):
