@@ -172,6 +172,18 @@ def _set_rng_state(state: Mapping[str, Any]) -> None:
     random.setstate(state["python"])
 
 
+@dataclasses.dataclass
+class _RunClock:
+    """Counters and timers of one ``train()`` call (the rates it logs are of this call, not of resumes)."""
+
+    frames: int  # frames and updates when the call began
+    updates: int
+    last_log: int  # the frame of the last train/ log line
+    start: float = dataclasses.field(default_factory=time.perf_counter)
+    collect_s: float = 0.0
+    update_s: float = 0.0
+
+
 class OffPolicyTrainer:
     """Train ``actor`` with an injected ``update`` on envs from ``env_fn``; resumable, evaluated, logged.
 
@@ -386,72 +398,23 @@ class OffPolicyTrainer:
         remaining = 0 if self._episodes_done() else cfg.total_frames - self.frames
         self._open_loggers()
         self.env.set_seed(cfg.seed + self.frames)
-        collector = None
-        bar = None
-        t_start = time.perf_counter()
-        t_collect = t_update = 0.0
-        frames_at_start, updates_at_start = self.frames, self.update.count
-        last_log = self.frames
+        self._clock = _RunClock(frames=self.frames, updates=self.update.count, last_log=self.frames)
+        collector = self._make_collector(remaining) if remaining > 0 else None
+        bar = self._progress_bar() if collector is not None and cfg.progress else None
         try:
-            if remaining > 0:
-                collector = Collector(self.env, self.policy, frames_per_batch=cfg.frames_per_batch,
-                                      total_frames=remaining,
-                                      init_random_frames=max(0, cfg.init_random_frames - self.frames),
-                                      exploration_type=ExplorationType.RANDOM,
-                                      auto_register_policy_transforms=False)
-                if cfg.progress:
-                    from tqdm.auto import tqdm
-
-                    bar = tqdm(total=cfg.total_frames, initial=self.frames, unit="frame", dynamic_ncols=True)
-            t0 = time.perf_counter()
             metrics: dict[str, float] = {}
+            t0 = time.perf_counter()
             for data in collector if collector is not None else ():
                 data = data.reshape(-1)
-                t_collect += time.perf_counter() - t0
-                self.frames += data.numel()
-                for cb in self.on_batch:
-                    extra = cb(data)
-                    if isinstance(extra, Mapping):
-                        metrics.update({k if "/" in k else f"train/{k}": float(v) for k, v in extra.items()})
-                self.episodes += int(data["next", "done"].sum())
-                self.replay.extend(data)
-                t1 = time.perf_counter()
-                out = None
-                if self.frames >= cfg.init_random_frames and len(self.replay) >= cfg.batch_size:
-                    self.update_credit += cfg.updates_per_frame * data.numel()
-                    n = int(self.update_credit)
-                    self.update_credit -= n
-                    if n > 0:
-                        for batch in self._sample_batches(n):
-                            out = self.update(batch, frame=self.frames)
-                collector.update_policy_weights_()
-                t_update += time.perf_counter() - t1
-                if out is not None:
-                    metrics.update(self._update_metrics(out))
-                if self.frames - last_log >= cfg.log_every_frames or self.frames >= cfg.total_frames:
-                    elapsed = time.perf_counter() - t_start
-                    metrics.update({
-                        "train/episodes": self.episodes,
-                        "train/buffer_size": len(self.replay),
-                        "time/frames_per_s": (self.frames - frames_at_start) / max(elapsed, 1e-9),
-                        "time/updates_per_s": (self.update.count - updates_at_start) / max(t_update, 1e-9),
-                        "time/collect_s": t_collect, "time/update_s": t_update, "time/elapsed_s": elapsed})
-                    self._log(metrics, self.frames)
-                    metrics = {}
-                    last_log = self.frames
-                clock = self.episodes if cfg.eval_every_episodes else self.frames
-                if self.evaluation is not None and clock >= self.next_eval and cfg.eval_episodes > 0:
-                    self._run_eval()
-                    self.next_eval += cfg.eval_every_episodes or cfg.eval_every_frames
+                self._clock.collect_s += time.perf_counter() - t0
+                metrics.update(self._receive(data))
+                metrics.update(self._update_phase(data, collector))
+                metrics = self._log_if_due(metrics)
+                self._evaluate_if_due()
                 finished = self.frames >= cfg.total_frames or self._episodes_done()
-                if self.frames >= self.next_checkpoint or finished:
-                    self.save_checkpoint()
-                    self.next_checkpoint += cfg.checkpoint_every_frames
+                self._checkpoint_if_due(finished)
                 if bar is not None:
-                    bar.update(data.numel())
-                    if self.eval_history:
-                        bar.set_postfix(eval=f"{self.eval_history[-1][self.score_name]:.3g}",
-                                        best=f"{self.best_score:.3g}")
+                    self._show_progress(bar, data.numel())
                 if finished:
                     break
                 t0 = time.perf_counter()
@@ -461,6 +424,87 @@ class OffPolicyTrainer:
             if collector is not None:
                 collector.shutdown()
             self._close_loggers()
+        return self._write_summary()
+
+    # -- the loop's steps -------------------------------------------------------------------
+    def _make_collector(self, remaining: int) -> Collector:
+        cfg = self.config
+        return Collector(self.env, self.policy, frames_per_batch=cfg.frames_per_batch, total_frames=remaining,
+                         init_random_frames=max(0, cfg.init_random_frames - self.frames),
+                         exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
+
+    def _receive(self, data: TensorDictBase) -> dict[str, float]:
+        """Count a collected batch, run the ``on_batch`` hooks on it (their metrics), store it."""
+        self.frames += data.numel()
+        metrics: dict[str, float] = {}
+        for cb in self.on_batch:
+            extra = cb(data)
+            if isinstance(extra, Mapping):
+                metrics.update({k if "/" in k else f"train/{k}": float(v) for k, v in extra.items()})
+        self.episodes += int(data["next", "done"].sum())
+        self.replay.extend(data)
+        return metrics
+
+    def _update_phase(self, data: TensorDictBase, collector: Collector) -> dict[str, float]:
+        """``updates_per_frame`` updates per collected frame (credit carried over), then new weights to the collector."""
+        cfg = self.config
+        t1 = time.perf_counter()
+        out = None
+        if self.frames >= cfg.init_random_frames and len(self.replay) >= cfg.batch_size:
+            self.update_credit += cfg.updates_per_frame * data.numel()
+            n = int(self.update_credit)
+            self.update_credit -= n
+            if n > 0:
+                for batch in self._sample_batches(n):
+                    out = self.update(batch, frame=self.frames)
+        collector.update_policy_weights_()
+        self._clock.update_s += time.perf_counter() - t1
+        return self._update_metrics(out) if out is not None else {}
+
+    @staticmethod
+    def _due(now: int, at: int) -> bool:
+        """The clocks' one rule: a periodic step is due once its counter reaches its next value."""
+        return now >= at
+
+    def _log_if_due(self, metrics: dict[str, float]) -> dict[str, float]:
+        """Log ``metrics`` with the loop's counters and timings when due; returns what is left to log."""
+        cfg, clock = self.config, self._clock
+        if not (self._due(self.frames, clock.last_log + cfg.log_every_frames) or self.frames >= cfg.total_frames):
+            return metrics
+        elapsed = time.perf_counter() - clock.start
+        metrics.update({
+            "train/episodes": self.episodes,
+            "train/buffer_size": len(self.replay),
+            "time/frames_per_s": (self.frames - clock.frames) / max(elapsed, 1e-9),
+            "time/updates_per_s": (self.update.count - clock.updates) / max(clock.update_s, 1e-9),
+            "time/collect_s": clock.collect_s, "time/update_s": clock.update_s, "time/elapsed_s": elapsed})
+        self._log(metrics, self.frames)
+        clock.last_log = self.frames
+        return {}
+
+    def _evaluate_if_due(self) -> None:
+        cfg = self.config
+        now = self.episodes if cfg.eval_every_episodes else self.frames
+        if self.evaluation is not None and cfg.eval_episodes > 0 and self._due(now, self.next_eval):
+            self._run_eval()
+            self.next_eval += cfg.eval_every_episodes or cfg.eval_every_frames
+
+    def _checkpoint_if_due(self, finished: bool) -> None:
+        if self._due(self.frames, self.next_checkpoint) or finished:
+            self.save_checkpoint()
+            self.next_checkpoint += self.config.checkpoint_every_frames
+
+    def _progress_bar(self):
+        from tqdm.auto import tqdm
+
+        return tqdm(total=self.config.total_frames, initial=self.frames, unit="frame", dynamic_ncols=True)
+
+    def _show_progress(self, bar, frames: int) -> None:
+        bar.update(frames)
+        if self.eval_history:
+            bar.set_postfix(eval=f"{self.eval_history[-1][self.score_name]:.3g}", best=f"{self.best_score:.3g}")
+
+    def _write_summary(self) -> dict:
         summary = {"frames": self.frames, "updates": self.update.count, "episodes": self.episodes,
                    "score_name": self.score_name, "best_score": self.best_score if self.eval_history else None,
                    "eval_history": self.eval_history, "resumed_from": self.resumed_from,

@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -219,119 +220,162 @@ def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEy
     return [SparsePenalty(touch_key)]
 
 
-def _ball_options(cfg: TouchConfig, q_fix) -> tuple[dict, dict, dict]:
-    """Env options of training and of the tests, and the record of the balls and gazes (results, resume check).
+@dataclasses.dataclass(frozen=True)
+class BallPlan:
+    """Where the ball lies and the head looks: env options of training and of the tests, and their record.
 
-    ball=fixed: the head at q_fix (r_cam) or at the analytic ball fixation. ball=random: ``q_fix`` is
-    {"train": (N, 3), "test": (M, 3)}, stage 1's gaze at each position (r_cam), else the analytic gazes.
+    ball=fixed: the head at q_fix (r_cam) or at the analytic ball fixation, the same in training and
+    tests. ball=random: a pool of positions each with its gaze for training, another for the tests.
+    ``record`` (q_fix, and the positions for ball=random) enters results.json and the resume key.
     """
-    positions = ball_positions(cfg)
-    if positions is None:
-        gaze = q_fix if cfg.reward == "r_cam" else _analytic_q_fix(cfg.ball_xy)
-        opts = dict(ball_xy=tuple(cfg.ball_xy), camera_pose=tuple(float(v) for v in gaze))
-        return opts, opts, {"q_fix": [float(v) for v in gaze]}
-    if cfg.reward == "r_cam":
-        if not isinstance(q_fix, dict) or any(len(q_fix.get(k, ())) != len(positions[k]) for k in positions):
-            raise ValueError("ball=random with r_cam needs q_fix = {'train': (N, 3), 'test': (M, 3)}: stage 1's "
-                             f"gaze at each of ball_positions(cfg)'s {len(positions['train'])} + "
-                             f"{len(positions['test'])} positions")
-        gazes = {k: np.asarray(torch.as_tensor(q_fix[k]), dtype=np.float64) for k in positions}
-    else:
-        gazes = {k: np.stack([_analytic_q_fix(xy).numpy() for xy in v]) for k, v in positions.items()}
-    pools = {k: dict(ball_pool=tuple(map(tuple, positions[k].tolist())),
-                     camera_pool=tuple(map(tuple, gazes[k].astype(float).tolist()))) for k in positions}
-    record = {"q_fix": {k: gazes[k].tolist() for k in positions},
-              "ball_positions": {k: positions[k].tolist() for k in positions}}
-    return pools["train"], pools["test"], record
+
+    train: dict[str, Any]
+    test: dict[str, Any]
+    record: dict[str, Any]
+
+    @classmethod
+    def of(cls, cfg: TouchConfig, q_fix: torch.Tensor | dict[str, torch.Tensor] | None) -> BallPlan:
+        """``q_fix``: stage 1's gaze at the ball, (3,) for ball=fixed, {"train": (N, 3), "test": (M, 3)}
+        for ball=random (``ball_positions``); only r_cam reads it (the others use the analytic gaze)."""
+        positions = ball_positions(cfg)
+        if positions is None:
+            gaze = q_fix if cfg.reward == "r_cam" else _analytic_q_fix(cfg.ball_xy)
+            opts = dict(ball_xy=tuple(cfg.ball_xy), camera_pose=tuple(float(v) for v in gaze))
+            return cls(opts, opts, {"q_fix": [float(v) for v in gaze]})
+        if cfg.reward == "r_cam":
+            if not isinstance(q_fix, dict) or any(len(q_fix.get(k, ())) != len(positions[k]) for k in positions):
+                raise ValueError("ball=random with r_cam needs q_fix = {'train': (N, 3), 'test': (M, 3)}: stage 1's "
+                                 f"gaze at each of ball_positions(cfg)'s {len(positions['train'])} + "
+                                 f"{len(positions['test'])} positions")
+            gazes = {k: np.asarray(torch.as_tensor(q_fix[k]), dtype=np.float64) for k in positions}
+        else:
+            gazes = {k: np.stack([_analytic_q_fix(xy).numpy() for xy in v]) for k, v in positions.items()}
+        pools = {k: dict(ball_pool=tuple(map(tuple, positions[k].tolist())),
+                         camera_pool=tuple(map(tuple, gazes[k].astype(float).tolist()))) for k in positions}
+        record = {"q_fix": {k: gazes[k].tolist() for k in positions},
+                  "ball_positions": {k: positions[k].tolist() for k in positions}}
+        return cls(pools["train"], pools["test"], record)
 
 
-def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict | None = None, f_eta: HandEyeMLP | None = None,
-              random_rate: dict | None = None) -> dict[str, Any]:
+def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict[str, torch.Tensor] | None = None,
+              f_eta: HandEyeMLP | None = None, random_rate: dict | None = None) -> dict[str, Any]:
     """Train (resuming from ``out_dir/train``), test best and last policies, write ``results.json``.
 
-    ``q_fix``: stage 1's gaze at the ball, (3,) for ball=fixed, or a dict of (N, 3) per pool for
-    ball=random (``ball_positions``); only r_cam reads it.
+    ``q_fix``: stage 1's gaze at the ball (see :meth:`BallPlan.of`); ``f_eta``: stage 2's hand-eye map.
+    Both are read by r_cam only.
     """
     torch.set_num_threads(cfg.threads)
-    base = dict(protocol=cfg.protocol, episode_length=cfg.episode_length, touch_event=cfg.touch_event)
-    success_key = EVENT_FLAGS[cfg.touch_event]  # the terminal event is what success counts
-    train_balls, test_balls, ball_record = _ball_options(cfg, q_fix)
-    env_opts, test_opts = dict(base, **train_balls), dict(base, **test_balls)
+    plan = BallPlan.of(cfg, q_fix)
     reward = make_reward(cfg.reward, q_fix=q_fix if cfg.ball == "fixed" else None, f_eta=f_eta,
                          q_fix_key="q_camera" if cfg.ball == "random" else None,
-                         touch_key=success_key)  # fails before any training
-
-    def train_env():
-        env = make_env("touch", num_envs=cfg.num_envs, seed=cfg.seed, vectorized=cfg.vectorized, **env_opts)
-        blind = ExcludeTransform(*privileged_leaves(env))  # after the reward: the learner never sees privileged
-        extra = [ContactBacktrack(cfg.backtrack_buffer)] if cfg.backtrack else []
-        return TransformedEnv(env, Compose(*[t.clone() for t in reward], blind, *extra))
-
-    def eval_env(perturbation: float = 0.0, num_envs: int = 10, seed: int = cfg.seed + 999, held_out: bool = False):
-        opts = dict(test_opts if held_out else env_opts)
-        if cfg.protocol == "P1":
-            opts["p1_perturbation_deg"] = perturbation
-        return lambda: TransformedEnv(make_env("touch", num_envs=num_envs, seed=seed, vectorized=cfg.vectorized, **opts),
-                                      Compose(*[t.clone() for t in reward]))
-
-    spec = make_env("touch", **env_opts).action_spec
-    torch.manual_seed(cfg.seed)
-    actor, critic = make_touch_actor(spec), make_touch_critic(spec)
-    if cfg.algorithm == "td3":
-        update = make_td3_update(actor, critic, spec, cfg.ddpg)
-    else:
-        update = make_ddpg_update(actor, critic, spec, cfg.ddpg, planned_updates=cfg.planned_updates())
-    counter = TrainSuccessCounter(success_key, window=cfg.window)
-    periodic = P1_TEST_PERTURBATION_DEG if cfg.protocol == "P1" else 0.0
-    run_config = {**run_key(cfg), **ball_record}
-    trainer = OffPolicyTrainer(
-        cfg.trainer_config(), train_env, actor, update,
-        exploration=make_exploration(spec, touch_sigma(sigma_trans=cfg.sigma_trans, sigma_rot=cfg.sigma_rot),
-                                     seed=cfg.seed + 1),
-        replay_buffer=make_replay_buffer(cfg.buffer_size),
-        evaluation=EpisodeSuccess(eval_env(periodic, num_envs=min(cfg.eval_episodes, 10)), success_key=success_key,
-                                  max_steps=cfg.episode_length),
-        on_batch=[counter], run_config=run_config)
-    t0 = time.perf_counter()
-    summary = trainer.train()
-    wall = time.perf_counter() - t0
-    trainer.close()
-
-    tests: dict[str, dict] = {}
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        def test_all(policy) -> dict[str, dict]:
-            return {name: touch_test(policy, eval_env(pert, num_envs=50, seed=cfg.seed + 20_000 + i, held_out=True),
-                                     episodes=n, success_key=success_key,
-                                     seed=cfg.seed + 20_000 + i, max_steps=cfg.episode_length)
-                    for i, (name, (n, pert)) in enumerate(cfg.test_plan().items())}
-
-        tests["last"] = test_all(actor)
-        if summary.get("best_policy") and Path(summary["best_policy"]).is_file():
-            best_actor = make_touch_actor(spec)
-            load_policy(summary["best_policy"], best_actor)
-            tests["best"] = test_all(best_actor)
+                         touch_key=EVENT_FLAGS[cfg.touch_event])  # fails before any training
+    run = _TouchRun(cfg, plan, reward)
+    summary, wall = run.train()
+    tests, best_actor = run.test(summary)
     random_rate = random_rate or random_touch_rate(cfg.protocol, episodes=200, num_envs=20, seed=cfg.seed + 7,
-                                                   success_key=success_key, touch_event=cfg.touch_event,
-                                                   vectorized=cfg.vectorized, **test_balls)
+                                                   success_key=run.success_key, touch_event=cfg.touch_event,
+                                                   vectorized=cfg.vectorized, **plan.test)
     results = {"reward": cfg.reward, "protocol": cfg.protocol, "algorithm": cfg.algorithm, "seed": cfg.seed,
                "touch_event": cfg.touch_event,
                "train_episodes": summary["episodes"], "frames": summary["frames"], "updates": summary["updates"],
-               "wall_s": wall, "ball": cfg.ball, **ball_record, "test": tests,
+               "wall_s": wall, "ball": cfg.ball, **plan.record, "test": tests,
                "random_policy_touch_rate": random_rate["touch_rate"],
-               "eval_history": summary["eval_history"], "train_curve": counter.curve(),
+               "eval_history": summary["eval_history"], "train_curve": run.counter.curve(),
                "resumed_from": summary["resumed_from"], "config": to_dict(cfg)}
-    out = Path(cfg.out_dir)
-    atomic_write_text(out / "results.json", json.dumps(results, indent=1))
-    from stagewise_trl.plots import plot_touch_curve
-
-    plot_touch_curve(results, out / "touch_curve.png")
-    if cfg.video_episodes:
-        from stagewise_trl.video import record_touch_video
-
-        video_actor = best_actor if "best" in tests else actor
-        opts = dict(test_opts, p1_perturbation_deg=P1_TEST_PERTURBATION_DEG) if cfg.protocol == "P1" else test_opts
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            results["video"] = str(record_touch_video(video_actor, out / "test_video.mp4", episodes=cfg.video_episodes,
-                                                      seed=cfg.seed + 30_000, **opts))
-        atomic_write_text(out / "results.json", json.dumps(results, indent=1))
+    run.report(results, best_actor or run.actor)
     return results
+
+
+class _TouchRun:
+    """Stage 3's pieces, built from the config and the ball plan: its envs, networks, update and trainer."""
+
+    def __init__(self, cfg: TouchConfig, plan: BallPlan, reward: list) -> None:
+        self.cfg, self.plan, self.reward = cfg, plan, reward
+        self.success_key = EVENT_FLAGS[cfg.touch_event]  # the terminal event is what success counts
+        base = dict(protocol=cfg.protocol, episode_length=cfg.episode_length, touch_event=cfg.touch_event)
+        self.train_options, self.test_options = dict(base, **plan.train), dict(base, **plan.test)
+        self.spec = make_env("touch", **self.train_options).action_spec
+        torch.manual_seed(cfg.seed)
+        self.actor, critic = make_touch_actor(self.spec), make_touch_critic(self.spec)
+        if cfg.algorithm == "td3":
+            update = make_td3_update(self.actor, critic, self.spec, cfg.ddpg)
+        else:
+            update = make_ddpg_update(self.actor, critic, self.spec, cfg.ddpg, planned_updates=cfg.planned_updates())
+        self.counter = TrainSuccessCounter(self.success_key, window=cfg.window)
+        periodic = P1_TEST_PERTURBATION_DEG if cfg.protocol == "P1" else 0.0
+        self.trainer = OffPolicyTrainer(
+            cfg.trainer_config(), self.train_env, self.actor, update,
+            exploration=make_exploration(self.spec, touch_sigma(sigma_trans=cfg.sigma_trans, sigma_rot=cfg.sigma_rot),
+                                         seed=cfg.seed + 1),
+            replay_buffer=make_replay_buffer(cfg.buffer_size),
+            evaluation=EpisodeSuccess(self.eval_env(periodic, num_envs=min(cfg.eval_episodes, 10)),
+                                      success_key=self.success_key, max_steps=cfg.episode_length),
+            on_batch=[self.counter], run_config={**run_key(cfg), **plan.record})
+
+    def train_env(self) -> TransformedEnv:
+        cfg = self.cfg
+        env = make_env("touch", num_envs=cfg.num_envs, seed=cfg.seed, vectorized=cfg.vectorized, **self.train_options)
+        blind = ExcludeTransform(*privileged_leaves(env))  # after the reward: the learner never sees privileged
+        extra = [ContactBacktrack(cfg.backtrack_buffer)] if cfg.backtrack else []
+        return TransformedEnv(env, Compose(*[t.clone() for t in self.reward], blind, *extra))
+
+    def eval_env(self, perturbation: float = 0.0, num_envs: int = 10, seed: int | None = None, held_out: bool = False):
+        cfg = self.cfg
+        seed = cfg.seed + 999 if seed is None else seed
+        opts = dict(self.test_options if held_out else self.train_options)
+        if cfg.protocol == "P1":
+            opts["p1_perturbation_deg"] = perturbation
+        return lambda: TransformedEnv(make_env("touch", num_envs=num_envs, seed=seed, vectorized=cfg.vectorized,
+                                               **opts), Compose(*[t.clone() for t in self.reward]))
+
+    def train(self) -> tuple[dict, float]:
+        t0 = time.perf_counter()
+        summary = self.trainer.train()
+        wall = time.perf_counter() - t0
+        self.trainer.close()
+        return summary, wall
+
+    def test(self, summary: dict) -> tuple[dict[str, dict], Any]:
+        """The noise-free tests of the last and (when evaluated) the best policy; returns them and the best actor."""
+        cfg = self.cfg
+
+        def test_all(policy) -> dict[str, dict]:
+            return {name: touch_test(policy, self.eval_env(pert, num_envs=50, seed=cfg.seed + 20_000 + i, held_out=True),
+                                     episodes=n, success_key=self.success_key,
+                                     seed=cfg.seed + 20_000 + i, max_steps=cfg.episode_length)
+                    for i, (name, (n, pert)) in enumerate(cfg.test_plan().items())}
+
+        tests: dict[str, dict] = {}
+        best_actor = None
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            tests["last"] = test_all(self.actor)
+            if summary.get("best_policy") and Path(summary["best_policy"]).is_file():
+                best_actor = make_touch_actor(self.spec)
+                load_policy(summary["best_policy"], best_actor)
+                tests["best"] = test_all(best_actor)
+        return tests, best_actor
+
+    def report(self, results: dict, video_actor) -> None:
+        """The curve and the test video beside ``results.json``, written last (atomically) with the video's path
+        (None, with a warning, if recording failed)."""
+        from stagewise_trl.plots import plot_touch_curve
+
+        cfg = self.cfg
+        out = Path(cfg.out_dir)
+        plot_touch_curve(results, out / "touch_curve.png")
+        if cfg.video_episodes:
+            from stagewise_trl.video import record_touch_video
+
+            opts = self.test_options
+            if cfg.protocol == "P1":
+                opts = dict(opts, p1_perturbation_deg=P1_TEST_PERTURBATION_DEG)
+            try:
+                with set_exploration_type(ExplorationType.DETERMINISTIC):
+                    results["video"] = str(record_touch_video(video_actor, out / "test_video.mp4",
+                                                              episodes=cfg.video_episodes, seed=cfg.seed + 30_000,
+                                                              **opts))
+            except Exception as err:  # noqa: BLE001 - a failed video must not cost the tested results
+                results["video"] = None
+                warnings.warn(f"the test video could not be recorded ({type(err).__name__}: {err}); "
+                              f"results.json is written without it", RuntimeWarning, stacklevel=2)
+        atomic_write_text(out / "results.json", json.dumps(results, indent=1))
