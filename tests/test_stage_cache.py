@@ -32,3 +32,16 @@ def test_two_processes_on_one_empty_cache_train_the_stage_once(tmp_path):
     assert results[0]["train_time_s"] == results[1]["train_time_s"]  # the same artifact, not two
     assert load_autoencoder(out, image_size=32).image_size == 32
     assert sorted(p.name for p in out.parent.iterdir()) == ["autoencoder_32.pt", "autoencoder_32.pt.lock"]
+
+
+def test_stage_0_collects_the_same_renders_whatever_ran_before():
+    import torch
+
+    from stagewise_trl.stages import autoencoder as stage0
+
+    cfg = stage0.PretrainAutoencoderConfig(image_size=32, num_images=24, steps_per_episode=2, num_envs=2,
+                                           progress=False)
+    torch.manual_seed(123)
+    first = stage0.collect_object_free_images(cfg)
+    torch.rand(7)  # another state of the global generator, as another stage or test would leave it
+    assert torch.equal(first, stage0.collect_object_free_images(cfg))

@@ -105,7 +105,11 @@ def collect_object_free_images(cfg: PretrainAutoencoderConfig) -> torch.Tensor:
                    with_object=False)
     frames: list[torch.Tensor] = []
     n = 0
-    with tqdm(total=cfg.num_images, desc="stage 0 collect", unit="img", disable=not cfg.progress) as bar:
+    # the random camera actions come from torch's global generator (the action spec's rand()): seed it
+    # here, in a forked state, so the same config collects the same renders whatever ran before
+    with torch.random.fork_rng(devices=[]), tqdm(total=cfg.num_images, desc="stage 0 collect", unit="img",
+                                                 disable=not cfg.progress) as bar:
+        torch.manual_seed(cfg.seed)
         while n < cfg.num_images:
             # rollout resets first (a new random gaze), then takes random camera actions
             td = env.rollout(cfg.steps_per_episode + 1, break_when_any_done=False)
