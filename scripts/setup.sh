@@ -5,7 +5,7 @@
 #   bash scripts/setup.sh test,bench # + benchmark extras (stable-baselines3)
 #   bash scripts/setup.sh sweep      # + the Slurm launcher (hydra/launcher=submitit_slurm)
 # torch is installed first and pinned: an unpinned torch pulled in by a dependency would
-# download a multi-GB CUDA build (DEVELOPERS.md).
+# download a multi-GB CUDA build instead of the CPU one.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 extras="${1:-}"

@@ -5,8 +5,9 @@ its value comes from ("paper" or "our choice"); ``__post_init__`` of each config
 a bad setting fails at start-up, not an hour into training.
 
 The recipes read these dataclasses as Hydra structured configs (``key=value`` overrides, ``-m``
-grids: :mod:`stagewise_trl.hydra_config`). ``parse_config(Cls, argv)`` is the plain ``--name value`` /
-``--name=value`` reader of one dataclass, kept for the benchmarks and for tests.
+grids: :mod:`stagewise_trl.hydra_config`). ``parse_config(Cls, argv)`` reads one dataclass from plain
+``--name value`` / ``--name=value`` flags (a nested config as ``--node.field``), for a script that is
+not a Hydra app (the test helpers' subprocess scripts use it).
 
 What a result depends on is marked where each field is defined, and every key that decides whether
 an artifact or a checkpoint may be reused is derived from those marks (:func:`result_key`):

@@ -327,8 +327,9 @@ def random_touch_rate(protocol: str, episodes: int = 200, num_envs: int = 20, se
                       success_key: str = "palm_touch", **env_options: Any) -> dict[str, float]:
     """How often a uniformly random policy touches the ball: the floor drawn under every touch curve.
 
-    Actions are uniform over the action bounds (DESIGN: the random rate from the P1 pose makes
-    early learning curves look better than they are, so it is reported beside them).
+    Actions are uniform over the action bounds (from the P1 pose a random arm already touches the ball
+    in a few % of episodes, which makes early learning curves look better than they are: the rate is
+    reported beside them).
     """
     from stagewise_trl.tasks import make_env
 

@@ -3,8 +3,8 @@
 Inputs: ``pixels_left``, ``pixels_right`` (uint8, [..., H, W, 3]) and ``q_camera`` ([..., 3]);
 output: Δq_camera (3). The paper does not give this architecture; it is our choice, sized for
 a 2-core CPU: the two images are stacked into 6 channels and go through 3 stride-2 3x3
-convolutions with 16 channels (DESIGN §4 measured ~30 DDPG updates/s at 64x64 with separate
-encoders, 32 channels ~14), then one linear layer to a small feature vector.
+convolutions with 16 channels (separate encoders, or 32 channels, halve the DDPG updates per
+second a 2-core CPU runs), then one linear layer to a small feature vector.
 
 The actor *shares the critic's encoder* and reads it without gradient (detached): the
 encoder is trained by the critic's TD loss only, as in many pixel DDPG/SAC agents (e.g.
@@ -140,8 +140,8 @@ def make_fixation_actor_critic(action_spec: Any, **kwargs: Any) -> tuple[Actor, 
 class TargetEncoder(nn.Module):
     """Per camera, where the target is: uint8 images -> (x, y, visibility logit) per camera, (..., 6).
 
-    Our choice (the paper gives no architecture; DESIGN §4 measured that a plain strided conv
-    encoder trained by the critic alone learns nothing in 15 CPU minutes): a spatial soft-argmax
+    Our choice (the paper gives no architecture; a plain strided conv encoder trained by the critic
+    alone learned nothing in 15 CPU minutes, README "The representation"): a spatial soft-argmax
     (keypoint) encoder, which outputs image coordinates directly, shared by both cameras (they see
     the same kind of scene). Two convolutions (the first stride 2), ``keypoints`` softmax maps
     whose expected (x, y) go through one linear layer to the target's position in normalised image

@@ -1,7 +1,7 @@
 """Weakly supervised representation learning for the fixation policies: regress the detector's output.
 
 A pixel DDPG agent whose encoder is trained by the critic's TD loss alone learned nothing in 15 CPU
-minutes on this task (DESIGN §4). The reward of stages 1-2 is computed from a detector (the
+minutes on this task (README, "The representation"). The reward of stages 1-2 is computed from a detector (the
 autoencoder's anomaly, the finger-move difference); the same detector outputs, stored with every
 transition, are a free training signal for the policy's image encoder: where the target is in each
 camera, and whether it is seen. This is weak supervision of the same kind as the reward, never a

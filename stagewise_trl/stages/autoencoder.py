@@ -55,9 +55,9 @@ class PretrainAutoencoderConfig:
                                   "= AnomalyDetector's default)")
     opening_radius: int = param(1, "error-map opening of that detector (= AnomalyDetector's default)")
     calibration_quantile: float = param(0.95, "object-free peak-mass quantile stored as the detector's "
-                                              "confidence-0.5 reference (our choice: measured at 64x64, 5 % of "
-                                              "empty views 'sure' against 6 % of visible objects 'unsure'; "
-                                              "0.99 gives 1.3 % / 18 %)")
+                                              "confidence-0.5 reference: that share of empty views comes out "
+                                              "unsure (our choice; the trade-off against missed objects is in "
+                                              "the README)")
     seed: int = param(1, "seed of the envs and of the training")
     threads: int = param(1, "torch threads (1 is fastest on a shared CPU)", affects_result=False)
     out: str = param("artifacts/autoencoder_64.pt", "artifact path", affects_result=False)

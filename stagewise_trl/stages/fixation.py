@@ -75,7 +75,7 @@ class ObjectFixationConfig:
     ball_share: float = param(0.0, "share of training and test scenes showing the touch task's ball on the table "
                                    "at a random reachable place, the scene q_fix is taken on (0: random objects "
                                    "above the table only, as the paper describes stage 1)", legacy=0.0)
-    total_frames: int = param(48_000, "env steps in all (our choice: ≈15 min here; the paper: 200 000 "
+    total_frames: int = param(48_000, "env steps in all (our choice, sized for a CPU; the paper: 200 000 "
                                       "iterations on a GPU)")
     frames_per_batch: int = param(120, "frames between update phases (our choice: one episode of 4 robots)")
     init_random_frames: int = param(2_400, "uniformly random warm-up frames (our choice)")
@@ -88,7 +88,7 @@ class ObjectFixationConfig:
                             "actor_lr 3e-4; critic_lr 1e-3)")
     aux_lr: float = param(1e-3, "encoder Adam learning rate of the detector regression (our choice)")
     keypoints: int = param(8, "soft-argmax keypoints of the encoder (our choice)")
-    channels: int = param(8, "conv channels of the encoder (our choice: 16 costs 3x the FLOPs, no gain seen)")
+    channels: int = param(8, "conv channels of the encoder (our choice: 16 triples the FLOPs)")
     conv_precision: str = param("fp32", "the encoder's convolutions: fp32 | bf16 | auto (= bf16 where the CPU has "
                                         "it natively). Our choice: fp32 (bf16 speeds the updates, not the "
                                         "collection that bounds the stage)", legacy="fp32")

@@ -58,7 +58,7 @@ def privileged(**entries) -> collections.OrderedDict:
     return collections.OrderedDict((PRIVILEGED + k, v) for k, v in entries.items())
 
 
-# Where the palm reaches the ball from above (DESIGN §4; tests/test_tasks.py touches each corner).
+# Where the palm reaches the ball from above (our choice of region; tests/test_tasks.py touches each corner).
 BALL_X_MIN = 0.35  # m
 BALL_Y_MAX = 0.35  # m, |y|
 BALL_DISTANCE = (0.45, 0.80)  # m, horizontal distance from the arm base
@@ -67,8 +67,8 @@ BALL_DISTANCE = (0.45, 0.80)  # m, horizontal distance from the arm base
 def check_ball_xy(value) -> tuple[float, float]:
     """Ball centre (x, y) in metres, where the palm can touch it from above.
 
-    Valid: x ≥ 0.35, |y| ≤ 0.35 and 0.45 ≤ √(x² + y²) ≤ 0.8 from the arm base (the region of DESIGN
-    §4, inside the table top, which spans x 0.15–0.95, y ±0.5). A scripted palm coming from above
+    Valid: x ≥ 0.35, |y| ≤ 0.35 and 0.45 ≤ √(x² + y²) ≤ 0.8 from the arm base (inside the table top,
+    which spans x 0.15–0.95, y ±0.5). A scripted palm coming from above
     touches the ball at every corner of this region (tests/test_tasks.py) and misses it at 0.40 m and
     0.90 m straight ahead. Our choice: refuse a ball elsewhere (off the table or out of reach) rather
     than train on a task that may have no solution; ``ball_fixation`` uses the same region, since its

@@ -15,16 +15,16 @@ import numpy as np
 
 from stagewise_trl.tasks import gl
 
-TABLE_HEIGHT = 0.75  # top surface, DESIGN §4
+TABLE_HEIGHT = 0.75  # top surface, m (our choice: a standard table)
 TABLE_X = (0.15, 0.95)
 TABLE_Y = (-0.5, 0.5)
-BALL_RADIUS = 0.045  # ≈ 6 px across at 64×64 from the head (DESIGN §4)
+BALL_RADIUS = 0.045  # m; ≈ 6 px across at 64×64 from the head (our choice: large enough to detect)
 BALL_RGBA = (0.1, 0.25, 0.95, 1.0)  # the paper's blue ball
 # Our choice: inside the region where the palm reaches the ball from above (common.check_ball_xy).
 DEFAULT_BALL_XY = (0.6, 0.1)
 
 ARM_JOINTS = tuple(f"arm_j{i}" for i in range(1, 8))
-ARM_RANGE_DEG = np.array([170, 120, 170, 120, 170, 120, 175], dtype=np.float64)  # iiwa-like, DESIGN §4
+ARM_RANGE_DEG = np.array([170, 120, 170, 120, 170, 120, 175], dtype=np.float64)  # KUKA iiwa's joint limits
 # Home pose (our choice): the hand points straight down above the table centre line
 # (j2 + j4 + j6 = 180°); j4 = j6 = 70° leaves room for the paper's ±amplitude/2 inside the limits.
 HOME_DEG = np.array([0.0, 40.0, 0.0, 70.0, 0.0, 70.0, 0.0])
@@ -39,7 +39,7 @@ FINGERS = ("finger_a", "finger_b", "finger_c")
 FINGER_OPEN = 0.0
 FINGER_CLOSED = np.pi / 2  # the pre-defined finger move: open (0°) ↔ closed (90°)
 
-HEAD_POS = np.array([-0.10, 0.30, TABLE_HEIGHT + 0.50])  # behind-left of the arm (DESIGN §4)
+HEAD_POS = np.array([-0.10, 0.30, TABLE_HEIGHT + 0.50])  # behind-left of the arm, seeing its workspace (our choice)
 CAMERA_BASELINE = 0.10
 CAMERA_FOVY_DEG = 60.0
 HEAD_JOINTS = ("head_tilt", "head_pan_left", "head_pan_right")

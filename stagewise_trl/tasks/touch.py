@@ -2,7 +2,7 @@
 
 State q = (q_camera, q_robot); action Δq_robot (7, bounded). The arm is driven by position
 servos whose target is the *measured* joint angle plus the action, so a blocked arm cannot wind
-up its target (DESIGN §4). The ball is a free body resting on the table: a push can roll it.
+up its target (a target that ran ahead of a blocked joint would fling the arm once it is freed). The ball is a free body resting on the table: a push can roll it.
 The episode ends on the touch event (terminated) or after ``episode_length`` steps. The event is
 the paper's palm-pad ↔ ball contact (``touch_event="palm"``) or, stricter, such a contact whose
 normal is within 45° of the pad's outward normal (``"strict"``, what a tactile palm sensor would
@@ -39,14 +39,14 @@ PROTOCOLS = ("P1", "P2")
 # touch_event -> the observed flag that is that event (it ends an episode as terminated; module docstring)
 EVENT_FLAGS = {"palm": "palm_touch", "strict": "palm_touch_strict"}
 TOUCH_EVENTS = tuple(EVENT_FLAGS)
-ACTION_BOUND_DEG = 5.0  # our choice (DESIGN §4: Δ up to ~5° a step)
+ACTION_BOUND_DEG = 5.0  # our choice: Δq up to 5° a joint and step (the paper gives no bound)
 CONTROL_SUBSTEPS = 10  # our choice: 0.05 s control period (10 × 5 ms)
 DEFAULT_BALL_XY = scene.DEFAULT_BALL_XY
 # Our choice: the gaze that cameras hold during touch learning when no q_fix is given; the
 # pipeline replaces it with the stage-1 fixation (q_fix) on this scene.
 DEFAULT_CAMERA_POSE = tuple(float(q) for q in np.deg2rad([35.0, -10.0, -10.0]))
 MAX_INITIAL_TRIES = 50
-COS_FACING = float(np.cos(np.deg2rad(45.0)))  # "palm faced the ball": normal within 45° (DESIGN §4)
+COS_FACING = float(np.cos(np.deg2rad(45.0)))  # "palm faced the ball": normal within 45° (our choice)
 # Our choice: a strict touch is a palm-pad ↔ ball contact whose normal is within 45° of the pad's normal.
 COS_STRICT = float(np.cos(np.deg2rad(45.0)))
 
