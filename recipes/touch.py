@@ -174,6 +174,15 @@ def machine_info() -> dict:
             "python": platform.python_version(), "torch": torch.__version__}
 
 
+def _print_fixation_test(test: dict) -> None:
+    p = test["policy"]
+    lost = test.get("lost_share")  # artifacts from before the lost-target count have none
+    verdict = "FAILED: " if test.get("failed") else ""
+    print(f"        {verdict}test median {p['final_median_px_left']:.2f} / {p['final_median_px_right']:.2f} px, "
+          f"p90 {p['final_p90_px_left']:.1f} / {p['final_p90_px_right']:.1f} px (left / right) on {test['scenes']} "
+          f"scenes" + (f", target lost in {lost:.0%}" if lost is not None else ""))
+
+
 def main(cfg: TouchRecipeConfig) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(cfg.threads)
@@ -193,12 +202,14 @@ def main(cfg: TouchRecipeConfig) -> dict:
         s1 = run_object_fixation(cfg.stage1, s0["artifact"])
         summary["stages"]["1"] = {"artifact": s1["artifact"], "reused": s1["reused"], "test": s1["test"]["policy"],
                                   "wall_s": time.perf_counter() - t}
+        _print_fixation_test(s1["test"])
         print("[stage 2] hand fixation from pixels, D and f_eta")
         t = time.perf_counter()
         s2 = run_hand_fixation(cfg.stage2)
         hand_eye = {k: v for k, v in s2["hand_eye"].items() if k not in ("model", "dataset")}
         summary["stages"]["2"] = {"artifact": s2["artifact"], "reused": s2["reused"], "test": s2["test"]["policy"],
                                   "hand_eye": hand_eye, "wall_s": time.perf_counter() - t}
+        _print_fixation_test(s2["test"])
         print("[q_fix] stage-1 policy fixating the ball on the touch scene")
         f_eta = HandEyeMLP(activation=s2["hand_eye"].get("activation", "relu"))  # artifacts without it: ReLU
         f_eta.load_state_dict(s2["hand_eye"]["model"])

@@ -174,6 +174,7 @@ class FixationError:
         env.set_seed(seed)
         first: dict[str, list] = {c: [] for c in CAMERAS}
         last: dict[str, list] = {c: [] for c in CAMERAS}
+        lost: list[torch.Tensor] = []
         size = None
         done_episodes = 0  # each rollout adds one episode per sub-env, not one
         with torch.no_grad():
@@ -183,13 +184,17 @@ class FixationError:
                 done_episodes += roll.shape[0]
                 size = ((self.image_size, self.image_size) if self.image_size is not None
                         else roll["pixels_left"].shape[-3:-1])
+                out_of_view = torch.zeros(roll.shape[0], dtype=torch.bool)
                 for c in CAMERAS:
-                    start = _error_px(roll[:, 0]["privileged"], self.target, c, size)
-                    end = _error_px(roll[:, -1]["next", "privileged"], self.target, c, size)
+                    start, _ = _error_px(roll[:, 0]["privileged"], self.target, c, size)
+                    end, seen = _error_px(roll[:, -1]["next", "privileged"], self.target, c, size)
                     first[c].append(start)
                     last[c].append(end)
+                    out_of_view |= ~seen
+                lost.append(out_of_view)
         return {**{f"initial_{c}": torch.cat(first[c])[:episodes] for c in CAMERAS},
-                **{f"final_{c}": torch.cat(last[c])[:episodes] for c in CAMERAS}}
+                **{f"final_{c}": torch.cat(last[c])[:episodes] for c in CAMERAS},
+                "final_lost": torch.cat(lost)[:episodes]}
 
     def __call__(self, policy, *, episodes: int, seed: int) -> dict[str, float]:
         errors = self.final_errors(policy, episodes=episodes, seed=seed)
@@ -201,20 +206,22 @@ class FixationError:
         self._env = None
 
 
-def _error_px(privileged: TensorDictBase, target: str, camera: str, size) -> torch.Tensor:
+def _error_px(privileged: TensorDictBase, target: str, camera: str, size) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance (px) of the target to the image centre, the half diagonal where it is out of view; and in view."""
     h, w = int(size[0]), int(size[1])
     centre = torch.tensor([(w - 1) / 2.0, (h - 1) / 2.0])
     d_max = float(centre.norm())
     px = privileged[f"{target}_px_{camera}"]
     err = (px - centre).norm(dim=-1)
     inside = (px[..., 0] >= -0.5) & (px[..., 0] <= w - 0.5) & (px[..., 1] >= -0.5) & (px[..., 1] <= h - 0.5)
-    return torch.where(inside, err, torch.full_like(err, d_max))
+    return torch.where(inside, err, torch.full_like(err, d_max)), inside
 
 
 def fixation_summary(errors: dict[str, torch.Tensor], within_px: float = 2.0,
                      statistic: str = "median") -> dict[str, float]:
     """Median/p90 per camera (final and initial), the share within ``within_px`` in both, the mean
-    final error, and the score: minus the ``statistic`` (median | mean) over episodes of the cameras' mean."""
+    final error, the share of episodes that lost the target (``lost_share``: it ended out of view in a
+    camera; when ``errors`` has ``final_lost``), and the score: minus the ``statistic`` (median | mean) over episodes of the cameras' mean."""
     out: dict[str, float] = {}
     for when in ("final", "initial"):
         for c in CAMERAS:
@@ -226,6 +233,8 @@ def fixation_summary(errors: dict[str, torch.Tensor], within_px: float = 2.0,
         (both <= within_px).all(0).float().mean())
     per_episode = both.mean(0)  # the two cameras' mean error of each episode
     out["final_mean_px"] = float(per_episode.mean())
+    if "final_lost" in errors:  # the target ended out of view in a camera
+        out["lost_share"] = float(errors["final_lost"].float().mean())
     median = check_choice("statistic", statistic, SCORE_STATISTICS) == "median"
     out["neg_fixation_error_px"] = -float(per_episode.median() if median else per_episode.mean())
     return out

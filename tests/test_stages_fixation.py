@@ -189,3 +189,24 @@ def test_a_field_added_later_keeps_older_artifacts_at_its_default():
     assert resolved == resolve_conv_precision("auto")
     with pytest.raises(ConfigError, match="unknown conv_precision 'fp16'; valid: 'auto', 'fp32', 'bf16'"):
         ObjectFixationConfig(conv_precision="fp16")
+
+
+def test_a_policy_that_loses_the_target_fails_its_test_whatever_its_median():
+    from tensordict.nn import TensorDictModule
+
+    from stagewise_trl.stages.fixation import evaluate_fixation
+
+    cfg = HandFixationConfig(image_size=32, policy_image_size=16, episode_length=12, max_lost_share=0.1)
+
+    class LookAway(torch.nn.Module):  # pans and tilts as far as each step allows
+        def forward(self, q_camera):
+            return torch.full_like(q_camera, cfg.action_bound)
+
+    actor = TensorDictModule(LookAway(), in_keys=["q_camera"], out_keys=["action"])
+    with pytest.warns(RuntimeWarning, match=r"lost the target in \d+% of its 6 test scenes"):
+        test = evaluate_fixation(cfg, actor, scenes=6, seed=3)
+    assert test["failed"] and test["lost_share"] > 0.1 == cfg.max_lost_share
+    assert test["policy"]["lost_share"] == test["lost_share"]
+    assert not evaluate_fixation(HandFixationConfig(image_size=32, policy_image_size=16, episode_length=1),
+                                 TensorDictModule(lambda q: torch.zeros_like(q), in_keys=["q_camera"],
+                                                  out_keys=["action"]), scenes=6, seed=3)["failed"]

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -97,7 +98,10 @@ class ObjectFixationConfig:
     eval_statistic: str = param("mean", "best-policy score over the evaluation's episodes: mean | median (our "
                                         "choice: the mean counts the scenes where the target was lost)",
                                 legacy="median")
-    test_scenes: int = param(200, "held-out scenes of the final evaluation (issue: 200)")
+    test_scenes: int = param(200, "held-out scenes of the final evaluation (our choice: 200)")
+    max_lost_share: float = param(0.1, "the final test fails (reported, with a warning) when the policy ends with "
+                                       "the target out of view in more than this share of its scenes, whatever "
+                                       "its median (our choice)", affects_result=False)
     checkpoint_every_frames: int = param(6_000, "frames between checkpoints (our choice)")
     seed: int = param(0, "seed of the envs, networks and noise")
     threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)", affects_result=False)
@@ -117,6 +121,7 @@ class ObjectFixationConfig:
                      "eval_episodes", "test_scenes", "threads"):
             require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
         require(0.0 <= self.ball_share <= 1.0, f"ball_share must lie in [0, 1], got {self.ball_share}")
+        require(0.0 <= self.max_lost_share <= 1.0, f"max_lost_share must lie in [0, 1], got {self.max_lost_share}")
         require(self.action_bound > 0 and self.noise_sigma >= 0 and self.aux_lr > 0,
                 "action_bound and aux_lr must be > 0, noise_sigma >= 0")
         choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
@@ -253,7 +258,16 @@ def evaluate_fixation(cfg: ObjectFixationConfig, actor, *, scenes: int, seed: in
     initial["within_2px_both"] = float(torch.stack([learned[f"initial_{c}"] for c in ("left", "right")]
                                                    ).le(2.0).all(0).float().mean())
     rand = fixation_summary(random)
-    return {"scenes": scenes,
+    lost = policy["lost_share"]
+    failed = lost > cfg.max_lost_share
+    if failed:
+        msg = (f"{cfg.task}: the policy lost the target in {lost:.0%} of its {scenes} test scenes (more than "
+               f"max_lost_share={cfg.max_lost_share:.0%}); its median error "
+               f"({policy['final_median_px_left']:.2f} / {policy['final_median_px_right']:.2f} px) leaves them out. "
+               "Train the stage longer, or check its detector")
+        log.warning(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=2)
+    return {"scenes": scenes, "failed": failed, "lost_share": lost,
             "policy": {k: v for k, v in policy.items() if not k.startswith("initial_")},
             "initial_gaze": initial,
             "random_policy": {k: v for k, v in rand.items() if not k.startswith("initial_")}}
