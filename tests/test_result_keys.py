@@ -22,7 +22,9 @@ from stagewise_trl.tasks import make_env
 from stagewise_trl.trainer import resume_key
 
 V1 = json.loads((Path(__file__).parent / "data" / "result_keys_v1.json").read_text())
-OVERRIDES = {"laptop_P1_ddpg": [], "paper_P2_td3": ["budget=paper", "protocol=P2", "algorithm=td3"]}
+# stage1.ball_share=0: the scenes from before the option (its legacy value), which the v1 keys describe
+OVERRIDES = {"laptop_P1_ddpg": ["stage1.ball_share=0"],
+             "paper_P2_td3": ["budget=paper", "protocol=P2", "algorithm=td3", "stage1.ball_share=0"]}
 load_recipe("touch")  # registers the recipe's config for compose()
 
 
@@ -58,8 +60,9 @@ def test_a_field_that_does_not_affect_the_result_leaves_every_key_unchanged():
 
 def test_a_field_added_later_enters_the_key_only_away_from_its_legacy_value():
     cfg = compose("touch", [])
-    assert "ball_share" not in _stage_config(cfg.stage1) and "ball_share" not in _stage_config(cfg.stage2)
-    assert _stage_config(compose("touch", ["stage1.ball_share=0.25"]).stage1)["ball_share"] == 0.25
+    assert _stage_config(cfg.stage1)["ball_share"] == 0.25  # the default since the option: stage 1 trains anew
+    assert "ball_share" not in _stage_config(compose("touch", ["stage1.ball_share=0"]).stage1)
+    assert "ball_share" not in _stage_config(cfg.stage2)
     assert "loss_function" not in run_key(cfg.touch)  # the update's l2 loss from before the field existed
     assert run_key(dataclasses.replace(cfg.touch, ddpg=DDPGConfig(loss_function="l1", compile="auto")))[
         "loss_function"] == "l1"

@@ -73,9 +73,10 @@ class ObjectFixationConfig:
     num_envs: int = param(4, "robots stepped per env call (our choice)")
     episode_length: int = param(30, "steps per fixation episode (our choice; the paper gives none)")
     action_bound: float = param(0.1, "max |Δq_camera| per joint and step, rad (our choice, ≈5.7°)")
-    ball_share: float = param(0.0, "share of training and test scenes showing the touch task's ball on the table "
-                                   "at a random reachable place, the scene q_fix is taken on (0: random objects "
-                                   "above the table only, as the paper describes stage 1)", legacy=0.0)
+    ball_share: float = param(0.25, "share of training and test scenes showing the touch task's ball on the table "
+                                    "at a random reachable place, the scene q_fix is taken on (our choice; 0: "
+                                    "random objects above the table only, as the paper describes stage 1)",
+                              legacy=0.0)
     total_frames: int = param(48_000, "env steps in all (our choice, sized for a CPU; the paper: 200 000 "
                                       "iterations on a GPU)")
     frames_per_batch: int = param(120, "frames between update phases (our choice: one episode of 4 robots)")
