@@ -1,0 +1,10 @@
+- out_dir=/work/main/runs/touch
+- protocol=P2
+- algorithm=td3
+- touch.train_episodes=1000
+- touch.video_episodes=0
+- wandb_mode=disabled
+- progress=false
+- stage1.ball_share=0.25
+- stage1.out_dir=/work/main/runs/touch/seed0/stages/stage1_ball25
+- run_dir=/work/main/runs/touch/seed0/p2_td3_rcam_ball25

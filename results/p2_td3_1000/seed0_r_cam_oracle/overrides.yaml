@@ -1,0 +1,9 @@
+- out_dir=/work/main/runs/touch
+- protocol=P2
+- algorithm=td3
+- touch.train_episodes=1000
+- touch.video_episodes=0
+- wandb_mode=disabled
+- progress=false
+- reward=r_cam_oracle
+- run_dir=/work/main/runs/touch/seed0/p2_td3_oracle
