@@ -1,5 +1,7 @@
 """InvertingGradientDDPGLoss: the gradient at the actor output is the inverted one (Hausknecht & Stone)."""
 
+import copy
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -388,3 +390,30 @@ def test_touch_compile_auto_compiles_only_runs_planned_long_enough_to_repay_it()
     assert forced.ddpg.compile == "true" and forced.compiled
     with pytest.raises(ConfigError, match="unknown compile 'sometimes'; valid: 'auto', 'true', 'false'"):
         TouchConfig(ddpg=DDPGConfig(compile="sometimes"))
+
+
+def test_td3_lean_path_trains_like_torchrl_td3():
+    """TD3's lean path (twin critics in one stacked pass) against TorchRL's TD3Loss path: the same
+    losses, target-noise draws and parameters over updates that include delayed actor steps."""
+    from stagewise_trl.objectives.update import DDPGConfig, make_td3_update
+
+    torch.manual_seed(4)
+    nets = (make_touch_actor(SPEC), make_touch_critic(SPEC))
+    runs = {}
+    for fast in (True, False):
+        actor, critic = copy.deepcopy(nets)
+        torch.manual_seed(5)  # TD3Loss draws the second critic's initial weights
+        update = make_td3_update(actor, critic, SPEC, DDPGConfig(fast_loss=fast, tau=0.05))
+        assert (update.loss.lean() is not None) == fast
+        torch.manual_seed(11)  # the target-policy noise comes from the global generator, in the same order
+        outs = [update(_batch(20 + i)) for i in range(5)]
+        runs[fast] = (outs, update.loss.state_dict())
+    (lean_outs, lean_state), (ref_outs, ref_state) = runs[True], runs[False]
+    for a, b in zip(lean_outs, ref_outs, strict=True):
+        for key in ("loss_actor", "loss_qvalue", "pred_value", "target_value", "next_state_value"):
+            torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-6, msg=key)
+    assert lean_state.keys() == ref_state.keys()
+    for key in lean_state:
+        torch.testing.assert_close(lean_state[key], ref_state[key], rtol=1e-5, atol=1e-6, msg=key)
+    assert not torch.equal(lean_state["qvalue_network_params.module.net.0.weight"],
+                           nets[1].state_dict()["module.net.0.weight"].expand(2, -1, -1))  # they trained

@@ -28,6 +28,20 @@ class MLP(nn.Sequential):
         layers.append(nn.Linear(width, out_features))
         super().__init__(*layers)
 
+    def stacked_forward(self, params: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+        """The network under ``n`` stacked parameter sets at once: ``params[name]`` is (n, *shape) for each
+        of ``named_parameters()``; x (B, in) -> (n, B, out). One batched product per layer (TD3's twin
+        critics: a faster pass than ``vmap`` over ``functional_call``)."""
+        h = None
+        for i, layer in enumerate(self):
+            if isinstance(layer, nn.Linear):
+                weight, bias = params[f"{i}.weight"], params[f"{i}.bias"]
+                h = (torch.baddbmm(bias.unsqueeze(1), x.expand(weight.shape[0], *x.shape), weight.transpose(1, 2))
+                     if h is None else torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2)))
+            else:
+                h = layer(h)
+        return h
+
 
 def _small_last_layer(net: nn.Sequential, scale: float) -> None:
     # Lillicrap et al. (2016) start the output layer near zero so initial actions/Q are ~0 (our choice).
@@ -60,6 +74,10 @@ class TouchCriticNet(nn.Module):
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat(inputs, -1))
+
+    def stacked_forward(self, params: dict[str, torch.Tensor], *inputs: torch.Tensor) -> torch.Tensor:
+        """Q under ``n`` stacked parameter sets (names as ``named_parameters()``): (n, B, 1)."""
+        return self.net.stacked_forward({k[len("net."):]: v for k, v in params.items()}, torch.cat(inputs, -1))
 
 
 HAND_EYE_ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}

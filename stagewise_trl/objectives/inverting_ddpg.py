@@ -76,6 +76,15 @@ def critic_inputs(obs: Any, action: torch.Tensor, action_pos: int) -> tuple:
     return tuple(args)
 
 
+def td_distance(loss_function: str, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The critic's element-wise TD loss, as TorchRL's ``distance_loss`` (l2 | l1 | smooth_l1)."""
+    if loss_function == "l2":
+        return (pred - target).pow(2)
+    if loss_function == "l1":
+        return (pred - target).abs()
+    return nn.functional.smooth_l1_loss(pred, target, reduction="none")
+
+
 def invert_gradients(action: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
     return InvertGradientFn.apply(action, low.to(action), high.to(action))
 
@@ -256,11 +265,7 @@ class InvertingGradientDDPGLoss(DDPGLoss):
         return super().make_value_estimator(value_type, **hyperparams)
 
     def _distance(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        if self.loss_function == "l2":
-            return (pred - target).pow(2)
-        if self.loss_function == "l1":
-            return (pred - target).abs()
-        return nn.functional.smooth_l1_loss(pred, target, reduction="none")
+        return td_distance(self.loss_function, pred, target)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         with feature_scope():  # encoders opting in (models.cache) run once per observation
@@ -310,7 +315,7 @@ class InvertingGradientTD3Loss(TD3Loss):
     def __init__(self, actor_network: TensorDictModule, qvalue_network: TensorDictModule, *,
                  action_spec: Any = None, low: torch.Tensor | None = None, high: torch.Tensor | None = None,
                  action_key: Any = "action", policy_noise: float | None = None, noise_clip: float | None = None,
-                 **kwargs: Any) -> None:
+                 fast: bool = True, **kwargs: Any) -> None:
         holder = nn.Module()
         register_bounds(holder, actor_network, action_spec, low, high, action_key)
         half = float(((holder.action_high - holder.action_low) / 2).mean())
@@ -320,6 +325,93 @@ class InvertingGradientTD3Loss(TD3Loss):
         self.action_key = action_key
         self.register_buffer("action_low", holder.action_low)
         self.register_buffer("action_high", holder.action_high)
+        self.__dict__["_lean"] = None
+        self.__dict__["_fast"] = bool(fast)
+
+    # -- lean path: TD3's losses from tensors, the twin critics in one stacked pass --------------
+    def _lean_supported(self) -> bool:
+        def plain(m):
+            return (type(m) is not TensorDictSequential and isinstance(m, TensorDictModule)
+                    and len(m.out_keys) == 1 and isinstance(m.module, nn.Module))
+
+        est = self._value_estimator
+        return (self.__dict__["_fast"] and plain(self.actor_network) and plain(self.qvalue_network)
+                and hasattr(self.qvalue_network.module, "stacked_forward")
+                and self.actor_network.out_keys[0] == self.action_key
+                and self.qvalue_network.out_keys[0] == self.tensor_keys.state_action_value
+                and self.qvalue_network.in_keys[-1] == self.action_key
+                and (est is None or type(est) is TD0Estimator)
+                and self.loss_function in ("l2", "smooth_l1", "l1") and self.reduction == "mean")
+
+    def lean(self) -> dict | None:
+        """The lean path's modules, parameters and keys (built on first use), or None where it does not apply."""
+        lean = self.__dict__["_lean"]
+        if lean is None and self._lean_supported():
+            if self._value_estimator is None:
+                self.make_value_estimator(ValueEstimators.TD0)
+            (target_actor,) = _shadows((self.actor_network.module,), (self.target_actor_network_params["module"],))
+            params = self.qvalue_network_params["module"].flatten_keys(".")
+            lean = self.__dict__["_lean"] = {
+                "actor": self.actor_network.module, "target_actor": target_actor,
+                "critic": self.qvalue_network.module,
+                "params": dict(params.items()),
+                "target_params": dict(self.target_qvalue_network_params["module"].flatten_keys(".").items()),
+                "first_detached": {k: v[0].detach() for k, v in params.items()},
+                "actor_in": list(self.actor_network.in_keys), "critic_obs": list(self.qvalue_network.in_keys[:-1]),
+            }
+        return lean
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        super()._load_from_state_dict(*args, **kwargs)
+        self.__dict__["_lean"] = None
+
+    def _apply(self, fn, *args, **kwargs):
+        self.__dict__["_lean"] = None
+        return super()._apply(fn, *args, **kwargs)
+
+    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
+        self.__dict__["_lean"] = None
+        return super().make_value_estimator(value_type, **hyperparams)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        lean = self.lean()
+        if lean is None or (self.use_prioritized_weights
+                            and tensordict.get(self.tensor_keys.priority_weight, None) is not None):
+            return super().forward(tensordict)  # the TorchRL path (PRB weights, other modules or estimators)
+        return self._lean_forward(lean, tensordict)
+
+    def _lean_forward(self, lean: dict, tensordict: TensorDictBase) -> TensorDict:
+        """``TD3Loss.forward``'s numbers (the same random draw, in the same order) without TensorDict work."""
+        keys, critic = self.tensor_keys, lean["critic"]
+        nxt = tensordict.get("next")
+        actor_in = [tensordict.get(k) for k in lean["actor_in"]]
+        critic_obs = [tensordict.get(k) for k in lean["critic_obs"]]
+        action = tensordict.get(self.action_key)
+        # actor: -Q_1(s, pi(s)), the critic detached, the action gradient inverted at the bounds
+        pi = invert_gradients(lean["actor"](*actor_in), self.action_low, self.action_high)
+        q_actor = critic.stacked_forward({k: v.unsqueeze(0) for k, v in lean["first_detached"].items()},
+                                         *critic_obs, pi)[0].squeeze(-1)
+        loss_actor = -q_actor.mean()
+        # critics: both against r + gamma (1 - terminated) min(Q'_1, Q'_2)(s', clip(pi'(s') + clipped noise))
+        noise = (torch.randn_like(action) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
+        with torch.no_grad():
+            next_action = (lean["target_actor"](*[nxt.get(k) for k in lean["actor_in"]]) + noise).clamp(
+                self.min_action, self.max_action)
+            next_q = critic.stacked_forward(lean["target_params"], *[nxt.get(k) for k in lean["critic_obs"]],
+                                            next_action).squeeze(-1).min(0)[0]
+            gamma = self._value_estimator.gamma
+            target = nxt.get(keys.reward).squeeze(-1) + gamma * (~nxt.get(keys.terminated)).squeeze(-1).to(
+                next_q.dtype) * next_q
+        pred = critic.stacked_forward(lean["params"], *critic_obs, action).squeeze(-1)  # (n, B)
+        loss_qvalue = self._distance(pred, target.expand_as(pred)).sum(0).mean()
+        with torch.no_grad():
+            td_error = (pred - target).pow(2)
+        tensordict.set(keys.priority, td_error.max(0)[0])
+        return TensorDict({"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "next_state_value": next_q,
+                           "pred_value": pred.detach(), "target_value": target}, batch_size=[])
+
+    def _distance(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return td_distance(self.loss_function, pred, target)
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """As ``TD3Loss.actor_loss``: -Q_1(s, pi(s)), with the action passed through :class:`InvertGradientFn`."""

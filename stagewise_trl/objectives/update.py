@@ -241,7 +241,7 @@ def make_td3_update(actor: TensorDictModule, critic: TensorDictModule, action_sp
     if config.compile == "true":
         raise ValueError("compile=True is implemented for DDPG's lean loss only; TD3 runs eagerly: set compile=False")
     loss = InvertingGradientTD3Loss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
-                                    **loss_kwargs)
+                                    fast=config.fast_loss, **loss_kwargs)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
     return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
                       critic_weight_decay=config.critic_weight_decay, policy_delay=policy_delay,
