@@ -1,6 +1,6 @@
 """Where stage 3's training time goes: one P2 run of the touch stage, its wall time split by part.
 
-    python benchmarks/touch_profile.py [--quick] [--algorithm ddpg|td3] [--episodes N]
+    python benchmarks/touch_profile.py [--quick] [--algorithm ddpg|td3] [--episodes N] [--torchrl-loss]
 
 It runs ``stages.touch`` as the recipe does (P2, r_cart: no stage 0-2 needed, the same env, networks,
 update and trainer as r_cam), with timers wrapped around the parts of the loop:
@@ -14,7 +14,7 @@ update and trainer as r_cam), with timers wrapped around the parts of the loop:
 * ``evaluation``: the periodic noise-free evaluations;
 * ``other``: logging, checkpoints, hooks, the loop itself (the total less the parts above).
 
-Last line: ``touch_profile: algorithm=<a> frames=<n> ms_per_frame=<ms> env=<%> policy=<%>
+Last line: ``touch_profile: algorithm=<a> loss=<lean|torchrl> frames=<n> ms_per_frame=<ms> env=<%> policy=<%>
 collector=<%> replay=<%> update=<%> evaluation=<%> other=<%>``.
 """
 
@@ -32,6 +32,7 @@ from collections import defaultdict
 
 import torch
 
+from stagewise_trl.objectives.update import DDPGConfig
 from stagewise_trl.stages import touch as stage3
 from stagewise_trl.stages.touch import TouchConfig
 from stagewise_trl.trainer import OffPolicyTrainer
@@ -112,13 +113,16 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="a smoke run: 60 episodes")
     parser.add_argument("--algorithm", default="td3", choices=("ddpg", "td3"))
     parser.add_argument("--episodes", type=int, default=400)
+    parser.add_argument("--torchrl-loss", action="store_true",
+                        help="the loss's TorchRL path (ddpg.fast_loss=false) instead of its lean one")
     args = parser.parse_args()
     torch.set_num_threads(1)
     episodes = 60 if args.quick else args.episodes
     with tempfile.TemporaryDirectory() as out:
         cfg = TouchConfig(out_dir=out, reward="r_cart", protocol="P2", algorithm=args.algorithm,
                           train_episodes=episodes, eval_every_episodes=max(10, episodes // 8), test_episodes=1,
-                          video_episodes=0, wandb_mode="disabled", progress=False)
+                          video_episodes=0, wandb_mode="disabled", progress=False,
+                          ddpg=DDPGConfig(fast_loss=not args.torchrl_loss, compile="false"))
         plan = stage3.BallPlan.of(cfg, None)
         run = stage3._TouchRun(cfg, plan, stage3.make_reward(cfg.reward))
         instrument(run.trainer)
@@ -135,7 +139,8 @@ def main() -> None:
     for p, share in shares.items():
         seconds = SPENT[p] if p != "other" else total * share
         print(f"  {p:<11} {seconds:7.1f} s  {share:6.1%}  {seconds / frames * 1e3:6.3f} ms/frame")
-    print(f"touch_profile: algorithm={args.algorithm} frames={frames} ms_per_frame={total / frames * 1e3:.3f} "
+    loss = "torchrl" if args.torchrl_loss else "lean"
+    print(f"touch_profile: algorithm={args.algorithm} loss={loss} frames={frames} ms_per_frame={total / frames * 1e3:.3f} "
           + " ".join(f"{p}={s * 100:.1f}" for p, s in shares.items()))
 
 

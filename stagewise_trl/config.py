@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -191,6 +191,20 @@ def parse_config(cls: type[T], argv: list[str] | None = None, description: str |
 
 def to_dict(config: Any) -> dict[str, Any]:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(config).items()}
+
+
+def flat_dict(d: Mapping[str, Any], prefix: str = "", keep_lists: bool = False) -> dict:
+    """A nested config dict as dotted keys ("trainer.batch_size"); values that are not plain become strings."""
+    out = {}
+    for k, v in d.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(flat_dict(v, name + ".", keep_lists))
+        elif isinstance(v, (int, float, str, bool)) or v is None or (keep_lists and isinstance(v, (list, tuple))):
+            out[name] = list(v) if isinstance(v, tuple) else v
+        else:
+            out[name] = str(v)
+    return out
 
 
 def config_diff(saved: dict[str, Any], current: dict[str, Any], ignore: typing.Iterable[str] = ()) -> list[str]:

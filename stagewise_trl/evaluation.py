@@ -10,16 +10,31 @@ from __future__ import annotations
 import collections
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 
 from stagewise_trl.checks import check_choice
 from stagewise_trl.tasks.scene import CAMERAS
 from stagewise_trl.transforms import DifferenceDetector
+
+
+class Evaluation(Protocol):
+    """A noise-free evaluation that scores a policy; the trainer keeps the policy of the best ``score``.
+
+    ``__call__`` returns metrics (logged under ``eval/``) holding ``score_name`` (higher is better:
+    a success rate, a negative pixel error, ...). A score ``collapse_drop`` below the best warns.
+    """
+
+    score_name: str
+    collapse_drop: float
+
+    def __call__(self, policy: TensorDictModule, *, episodes: int, seed: int) -> dict[str, float]: ...
+    def close(self) -> None: ...
 
 
 def score_detector(detector, data: TensorDictBase, target: str, min_confidence: float = 0.5) -> dict:

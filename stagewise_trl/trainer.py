@@ -5,7 +5,7 @@ Used by the fixation stages (pixels, 3-D camera actions) and the touch stage (jo
 factory, the actor, the update (:func:`~stagewise_trl.objectives.update.make_ddpg_update` builds the
 paper's DDPG with inverting gradients; any object with the
 :class:`~stagewise_trl.objectives.update.Update` methods drops in, e.g. TD3), the exploration
-module, the replay buffer, the :class:`Evaluation` that picks the best policy (a success rate
+module, the replay buffer, the :class:`~stagewise_trl.evaluation.Evaluation` that picks the best policy (a success rate
 for touching, a negative pixel error for fixating), and callbacks on each collected batch
 (stage 2 stores hand-eye samples there).
 
@@ -37,40 +37,27 @@ import time
 import warnings
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
 from stagewise_trl.artifacts import ArtifactError, atomic_write_text, load_artifact, save_artifact
-from stagewise_trl.config import choice, param, require, result_key, to_dict
+from stagewise_trl.config import choice, flat_dict, param, require, result_key, to_dict
+from stagewise_trl.evaluation import Evaluation
 from stagewise_trl.exploration import NoisyActor
-from stagewise_trl.objectives.update import NonFiniteError, Update
+from stagewise_trl.loggers import RunLoggers
+from stagewise_trl.objectives.update import Update
+from stagewise_trl.replay import find_nonfinite, make_replay_buffer, sample_minibatches
 
 __all__ = ["TrainerConfig", "OffPolicyTrainer", "Evaluation", "find_nonfinite", "load_policy", "make_replay_buffer",
            "resume_key"]
 
 log = logging.getLogger("stagewise_trl.trainer")
-
-# moved to the objectives layer; still importable from here, with a warning
-_MOVED = {"DDPGConfig": "stagewise_trl.objectives.update", "DDPGUpdate": "stagewise_trl.objectives.update",
-          "make_ddpg_update": "stagewise_trl.objectives.update", "make_td3_update": "stagewise_trl.objectives.update",
-          "make_exploration": "stagewise_trl.exploration"}
-
-
-def __getattr__(name: str) -> Any:
-    if name in _MOVED:
-        import importlib
-
-        warnings.warn(f"stagewise_trl.trainer.{name} moved to {_MOVED[name]}", DeprecationWarning, stacklevel=2)
-        return getattr(importlib.import_module(_MOVED[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
 
 @dataclasses.dataclass
 class TrainerConfig:
@@ -128,38 +115,6 @@ class TrainerConfig:
                     f"{name}={getattr(self, name)} must be a multiple of frames_per_batch={self.frames_per_batch}")
         require(self.updates_per_frame >= 0, "updates_per_frame must be >= 0")
         choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
-
-
-def find_nonfinite(td: TensorDictBase) -> list[Any]:
-    """Keys of floating-point leaves of ``td`` that hold NaN or inf."""
-    bad = []
-    for key, value in td.items(True, True):
-        if torch.is_tensor(value) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
-            bad.append(key)
-    return bad
-
-
-def make_replay_buffer(capacity: int, *, transform: Any = None, scratch_dir: str | Path | None = None
-                       ) -> TensorDictReplayBuffer:
-    """Uniform replay (as the paper): in RAM, or memory-mapped under ``scratch_dir`` (pixel stages)."""
-    require(capacity > 0, f"replay capacity must be > 0, got {capacity}")
-    storage = (LazyTensorStorage(capacity) if scratch_dir is None
-               else LazyMemmapStorage(capacity, scratch_dir=str(scratch_dir), existsok=True))
-    return TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), transform=transform)
-
-
-class Evaluation(Protocol):
-    """A noise-free evaluation that scores a policy; the trainer keeps the policy of the best ``score``.
-
-    ``__call__`` returns metrics (logged under ``eval/``) holding ``score_name`` (higher is better:
-    a success rate, a negative pixel error, ...). A score ``collapse_drop`` below the best warns.
-    """
-
-    score_name: str
-    collapse_drop: float
-
-    def __call__(self, policy: TensorDictModule, *, episodes: int, seed: int) -> dict[str, float]: ...
-    def close(self) -> None: ...
 
 
 def _rng_state() -> dict:
@@ -253,7 +208,7 @@ class OffPolicyTrainer:
         self.next_eval = config.eval_every_episodes or config.eval_every_frames  # episodes or frames (config)
         self.next_checkpoint = config.checkpoint_every_frames
         self.resumed_from: int | None = None
-        self.loggers: list[Any] = []
+        self.loggers = RunLoggers.none()
 
     @property
     def score_name(self) -> str:
@@ -295,33 +250,7 @@ class OffPolicyTrainer:
 
     # -- logging --------------------------------------------------------------------------
     def _open_loggers(self) -> None:
-        from torchrl.record.loggers import CSVLogger
-
-        cfg = self.config
-        self.loggers = [CSVLogger(cfg.exp_name, log_dir=str(self.out_dir / "logs"))]
-        if cfg.wandb_mode != "disabled":
-            from torchrl.record.loggers import WandbLogger
-
-            self.loggers.append(WandbLogger(cfg.wandb_name or f"{cfg.exp_name}/seed{cfg.seed}",
-                                            offline=cfg.wandb_mode == "offline",
-                                            save_dir=str(self.out_dir), project=cfg.wandb_project,
-                                            group=cfg.wandb_group or None, log_env_packages=False,
-                                            config=self.full_config))
-        if self.resumed_from is None:
-            for lg in self.loggers:
-                lg.log_hparams(_flat(self.full_config))
-
-    def _log(self, metrics: Mapping[str, float], step: int) -> None:
-        for lg in self.loggers:
-            for name, value in metrics.items():
-                lg.log_scalar(name, float(value), step=step)
-
-    def _close_loggers(self) -> None:
-        for lg in self.loggers:
-            exp = getattr(lg, "experiment", None)
-            if hasattr(exp, "finish"):
-                exp.finish()
-        self.loggers = []
+        self.loggers = RunLoggers(self.config, self.full_config, new_run=self.resumed_from is None)
 
     # -- evaluation -----------------------------------------------------------------------
     def evaluate(self, episodes: int | None = None, seed: int | None = None) -> dict:
@@ -354,30 +283,13 @@ class OffPolicyTrainer:
             warnings.warn(msg, RuntimeWarning, stacklevel=2)
         metrics = {f"eval/{k}": float(v) for k, v in res.items()}
         metrics.update({f"eval/best_{name}": self.best_score, "eval/drop_from_best": drop})
-        self._log(metrics, self.frames)
+        self.loggers.log(metrics, self.frames)
         return metrics
 
     # -- training -------------------------------------------------------------------------
     def _sample_batches(self, n: int) -> list[TensorDictBase]:
-        """``n`` minibatches from one ``sample()`` of n x batch_size transitions.
-
-        Same distribution as n separate calls (uniform, with replacement, and nothing enters the
-        buffer during an update phase), but one index/gather, one transform call and one
-        finite check instead of n: replay sampling was the largest cost of the loop after the
-        env step (~1 ms per minibatch).
-        """
-        b = self.config.batch_size
-        big = self.replay.sample(batch_size=n * b)
-        floats = [v for v in big.values(True, True) if torch.is_tensor(v) and v.is_floating_point()]
-        if floats and not bool(torch.stack([torch.isfinite(v).all() for v in floats]).all()):
-            keys = find_nonfinite(big)
-            rows = torch.zeros(n * b, dtype=torch.bool)
-            for k in keys:
-                rows |= ~torch.isfinite(big.get(k)).reshape(n * b, -1).all(-1)
-            first = int(rows.nonzero()[0, 0]) // b
-            raise NonFiniteError(f"non-finite values in sampled batch at update {self.update.count + first} "
-                                 f"(frame {self.frames}): keys {keys}; last good checkpoint: {self.checkpoint_path}")
-        return list(big.reshape(n, b).unbind(0))
+        return sample_minibatches(self.replay, n, self.config.batch_size, first_update=self.update.count,
+                                  frame=self.frames, checkpoint=self.checkpoint_path)
 
     @staticmethod
     def _update_metrics(out: Mapping[str, torch.Tensor]) -> dict[str, float]:
@@ -423,7 +335,7 @@ class OffPolicyTrainer:
                 bar.close()
             if collector is not None:
                 collector.shutdown()
-            self._close_loggers()
+            self.loggers.close()
         return self._write_summary()
 
     # -- the loop's steps -------------------------------------------------------------------
@@ -478,7 +390,7 @@ class OffPolicyTrainer:
             "time/frames_per_s": (self.frames - clock.frames) / max(elapsed, 1e-9),
             "time/updates_per_s": (self.update.count - clock.updates) / max(clock.update_s, 1e-9),
             "time/collect_s": clock.collect_s, "time/update_s": clock.update_s, "time/elapsed_s": elapsed})
-        self._log(metrics, self.frames)
+        self.loggers.log(metrics, self.frames)
         clock.last_log = self.frames
         return {}
 
@@ -521,23 +433,10 @@ class OffPolicyTrainer:
             self.evaluation.close()
 
 
-def _flat(d: Mapping[str, Any], prefix: str = "", keep_lists: bool = False) -> dict:
-    out = {}
-    for k, v in d.items():
-        name = f"{prefix}{k}"
-        if isinstance(v, Mapping):
-            out.update(_flat(v, name + ".", keep_lists))
-        elif isinstance(v, (int, float, str, bool)) or v is None or (keep_lists and isinstance(v, (list, tuple))):
-            out[name] = list(v) if isinstance(v, tuple) else v
-        else:
-            out[name] = str(v)
-    return out
-
-
 def resume_key(config: TrainerConfig, update_hparams: Mapping[str, Any], run_config: Mapping[str, Any]) -> dict:
     """What a checkpoint must match to be resumed: flat "trainer.batch_size"-style keys, so a mismatch names
     the exact field; the trainer's fields by their marks (``config.result_key``)."""
-    return _flat({"trainer": result_key(config, resumable=True), "update": dict(update_hparams),
+    return flat_dict({"trainer": result_key(config, resumable=True), "update": dict(update_hparams),
                   "run": dict(run_config)}, keep_lists=True)
 
 

@@ -1,0 +1,57 @@
+"""The replay buffer of the off-policy stages, and its minibatches checked for NaN/inf.
+
+Uniform replay, as the paper's DDPG. A minibatch phase of ``n`` updates draws ``n x batch_size``
+transitions in one ``sample()`` (same distribution as ``n`` draws: uniform with replacement, and
+nothing enters the buffer during an update phase): one index/gather, one transform call and one
+finite check instead of ``n`` (sampling was the loop's largest cost after the env step, ~1 ms per
+minibatch).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+
+from stagewise_trl.config import require
+from stagewise_trl.objectives.update import NonFiniteError
+
+__all__ = ["make_replay_buffer", "find_nonfinite", "sample_minibatches"]
+
+
+def find_nonfinite(td: TensorDictBase) -> list[Any]:
+    """Keys of floating-point leaves of ``td`` that hold NaN or inf."""
+    bad = []
+    for key, value in td.items(True, True):
+        if torch.is_tensor(value) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            bad.append(key)
+    return bad
+
+
+def make_replay_buffer(capacity: int, *, transform: Any = None, scratch_dir: str | Path | None = None
+                       ) -> TensorDictReplayBuffer:
+    """Uniform replay (as the paper): in RAM, or memory-mapped under ``scratch_dir`` (pixel stages)."""
+    require(capacity > 0, f"replay capacity must be > 0, got {capacity}")
+    storage = (LazyTensorStorage(capacity) if scratch_dir is None
+               else LazyMemmapStorage(capacity, scratch_dir=str(scratch_dir), existsok=True))
+    return TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), transform=transform)
+
+
+def sample_minibatches(replay: Any, n: int, batch_size: int, *, first_update: int, frame: int,
+                       checkpoint: str | Path) -> list[TensorDictBase]:
+    """``n`` minibatches from one ``sample()``; NaN/inf anywhere raises :class:`NonFiniteError` naming the
+    update it would have fed (``first_update`` + its index), the frame, the keys and the last checkpoint."""
+    big = replay.sample(batch_size=n * batch_size)
+    floats = [v for v in big.values(True, True) if torch.is_tensor(v) and v.is_floating_point()]
+    if floats and not bool(torch.stack([torch.isfinite(v).all() for v in floats]).all()):
+        keys = find_nonfinite(big)
+        rows = torch.zeros(n * batch_size, dtype=torch.bool)
+        for k in keys:
+            rows |= ~torch.isfinite(big.get(k)).reshape(n * batch_size, -1).all(-1)
+        first = int(rows.nonzero()[0, 0]) // batch_size
+        raise NonFiniteError(f"non-finite values in sampled batch at update {first_update + first} "
+                             f"(frame {frame}): keys {keys}; last good checkpoint: {checkpoint}")
+    return list(big.reshape(n, batch_size).unbind(0))
