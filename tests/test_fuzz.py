@@ -636,7 +636,8 @@ def test_recipe_rejecting_a_value_leaves_nothing_behind(recipe_modules, data):
 # The library's own config dataclasses (the recipes nest them), beside the recipes' schemas.
 LIBRARY_SCHEMAS = {"stagewise_trl.stages.autoencoder": "PretrainAutoencoderConfig",
                    "stagewise_trl.stages.fixation": ("ObjectFixationConfig", "HandFixationConfig"),
-                   "stagewise_trl.stages.touch": "TouchConfig", "stagewise_trl.trainer": ("TrainerConfig", "DDPGConfig")}
+                   "stagewise_trl.stages.touch": "TouchConfig", "stagewise_trl.trainer": "TrainerConfig",
+                   "stagewise_trl.objectives.update": "DDPGConfig"}
 PARSE_CONFIG_SCHEMAS = []
 for _recipe, _info in RECIPE_INFO.items():
     for _schema in _info["schemas"]:
