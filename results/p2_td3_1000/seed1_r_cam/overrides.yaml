@@ -1,0 +1,8 @@
+- out_dir=/work/main/runs/touch
+- seed=1
+- protocol=P2
+- algorithm=td3
+- touch.train_episodes=1000
+- touch.video_episodes=0
+- wandb_mode=disabled
+- progress=false
