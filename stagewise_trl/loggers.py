@@ -23,28 +23,26 @@ class RunLoggers:
     ``full_config`` the run's whole configuration, logged once as hyperparameters.
     """
 
-    def __init__(self, config: Any, full_config: Mapping[str, Any], *, new_run: bool) -> None:
+    def __init__(self, loggers: list[Any] | None = None) -> None:
+        self.loggers: list[Any] = list(loggers or [])  # none until a run opens them
+
+    @classmethod
+    def open(cls, config: Any, full_config: Mapping[str, Any], *, new_run: bool) -> RunLoggers:
         from torchrl.record.loggers import CSVLogger
 
         out_dir = Path(config.out_dir)
-        self.loggers: list[Any] = [CSVLogger(config.exp_name, log_dir=str(out_dir / "logs"))]
+        loggers: list[Any] = [CSVLogger(config.exp_name, log_dir=str(out_dir / "logs"))]
         if config.wandb_mode != "disabled":
             from torchrl.record.loggers import WandbLogger
 
-            self.loggers.append(WandbLogger(config.wandb_name or f"{config.exp_name}/seed{config.seed}",
-                                            offline=config.wandb_mode == "offline", save_dir=str(out_dir),
-                                            project=config.wandb_project, group=config.wandb_group or None,
-                                            log_env_packages=False, config=dict(full_config)))
+            loggers.append(WandbLogger(config.wandb_name or f"{config.exp_name}/seed{config.seed}",
+                                       offline=config.wandb_mode == "offline", save_dir=str(out_dir),
+                                       project=config.wandb_project, group=config.wandb_group or None,
+                                       log_env_packages=False, config=dict(full_config)))
         if new_run:
-            for lg in self.loggers:
+            for lg in loggers:
                 lg.log_hparams(flat_dict(full_config))
-
-    @classmethod
-    def none(cls) -> RunLoggers:
-        """No loggers (before a run opens them)."""
-        empty = cls.__new__(cls)
-        empty.loggers = []
-        return empty
+        return cls(loggers)
 
     def log(self, metrics: Mapping[str, float], step: int) -> None:
         for lg in self.loggers:

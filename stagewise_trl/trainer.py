@@ -208,7 +208,7 @@ class OffPolicyTrainer:
         self.next_eval = config.eval_every_episodes or config.eval_every_frames  # episodes or frames (config)
         self.next_checkpoint = config.checkpoint_every_frames
         self.resumed_from: int | None = None
-        self.loggers = RunLoggers.none()
+        self.loggers = RunLoggers()
 
     @property
     def score_name(self) -> str:
@@ -250,7 +250,7 @@ class OffPolicyTrainer:
 
     # -- logging --------------------------------------------------------------------------
     def _open_loggers(self) -> None:
-        self.loggers = RunLoggers(self.config, self.full_config, new_run=self.resumed_from is None)
+        self.loggers = RunLoggers.open(self.config, self.full_config, new_run=self.resumed_from is None)
 
     # -- evaluation -----------------------------------------------------------------------
     def evaluate(self, episodes: int | None = None, seed: int | None = None) -> dict:

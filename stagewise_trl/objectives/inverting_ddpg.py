@@ -133,7 +133,37 @@ def _shadows(modules: tuple[nn.Module, ...], params: tuple[TensorDictBase, ...])
 
 
 
-class InvertingGradientDDPGLoss(DDPGLoss):
+def _plain(module: Any) -> bool:
+    """A single TensorDictModule over an nn.Module with one output: what the lean paths call on tensors."""
+    return (type(module) is not TensorDictSequential and isinstance(module, TensorDictModule)
+            and len(module.out_keys) == 1 and isinstance(module.module, nn.Module))
+
+
+class _LeanCache:
+    """What both losses' lean paths share: their cache of modules, tensors and keys (``_lean``), dropped
+    whenever what it was built from may change, and the element-wise TD loss."""
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        super()._load_from_state_dict(*args, **kwargs)
+        self.__dict__["_lean"] = None  # re-point shadows at the (possibly new) tensors
+
+    def _apply(self, fn, *args, **kwargs):
+        self.__dict__["_lean"] = None
+        return super()._apply(fn, *args, **kwargs)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self.__dict__["_lean"] = None  # set_keys() was called
+        super()._forward_value_estimator_keys(**kwargs)
+
+    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
+        self.__dict__["_lean"] = None
+        return super().make_value_estimator(value_type, **hyperparams)
+
+    def _distance(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return td_distance(self.loss_function, pred, target)
+
+
+class InvertingGradientDDPGLoss(_LeanCache, DDPGLoss):
     """``DDPGLoss`` whose actor gradient is inverted at the action bounds (linear actor output).
 
     Args:
@@ -184,12 +214,8 @@ class InvertingGradientDDPGLoss(DDPGLoss):
 
     # -- lean path ----------------------------------------------------------------------------
     def _lean_supported(self) -> bool:
-        def plain(m):
-            return (type(m) is not TensorDictSequential and isinstance(m, TensorDictModule)
-                    and len(m.out_keys) == 1 and isinstance(m.module, nn.Module))
-
         est = self._value_estimator
-        return (self.fast and plain(self.actor_network) and plain(self.value_network)
+        return (self.fast and _plain(self.actor_network) and _plain(self.value_network)
                 and self.actor_network.out_keys[0] == self.action_key
                 and self.value_network.out_keys[0] == self.tensor_keys.state_action_value
                 and self.action_key in self.value_network.in_keys
@@ -248,25 +274,6 @@ class InvertingGradientDDPGLoss(DDPGLoss):
 
         return core
 
-    def _load_from_state_dict(self, *args, **kwargs):
-        super()._load_from_state_dict(*args, **kwargs)
-        self.__dict__["_lean"] = None  # re-point shadows at the (possibly new) tensors
-
-    def _apply(self, fn, *args, **kwargs):
-        self.__dict__["_lean"] = None
-        return super()._apply(fn, *args, **kwargs)
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self.__dict__["_lean"] = None  # set_keys() was called
-        super()._forward_value_estimator_keys(**kwargs)
-
-    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
-        self.__dict__["_lean"] = None
-        return super().make_value_estimator(value_type, **hyperparams)
-
-    def _distance(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return td_distance(self.loss_function, pred, target)
-
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         with feature_scope():  # encoders opting in (models.cache) run once per observation
             return self._forward(tensordict)
@@ -301,7 +308,7 @@ class InvertingGradientDDPGLoss(DDPGLoss):
                           batch_size=[])
 
 
-class InvertingGradientTD3Loss(TD3Loss):
+class InvertingGradientTD3Loss(_LeanCache, TD3Loss):
     """TorchRL's ``TD3Loss`` (twin critics, target-policy smoothing) with the actor gradient inverted.
 
     The actor output is linear, as for :class:`InvertingGradientDDPGLoss`; the inversion is the same
@@ -330,12 +337,8 @@ class InvertingGradientTD3Loss(TD3Loss):
 
     # -- lean path: TD3's losses from tensors, the twin critics in one stacked pass --------------
     def _lean_supported(self) -> bool:
-        def plain(m):
-            return (type(m) is not TensorDictSequential and isinstance(m, TensorDictModule)
-                    and len(m.out_keys) == 1 and isinstance(m.module, nn.Module))
-
         est = self._value_estimator
-        return (self.__dict__["_fast"] and plain(self.actor_network) and plain(self.qvalue_network)
+        return (self.__dict__["_fast"] and _plain(self.actor_network) and _plain(self.qvalue_network)
                 and hasattr(self.qvalue_network.module, "stacked_forward")
                 and self.actor_network.out_keys[0] == self.action_key
                 and self.qvalue_network.out_keys[0] == self.tensor_keys.state_action_value
@@ -356,22 +359,10 @@ class InvertingGradientTD3Loss(TD3Loss):
                 "critic": self.qvalue_network.module,
                 "params": dict(params.items()),
                 "target_params": dict(self.target_qvalue_network_params["module"].flatten_keys(".").items()),
-                "first_detached": {k: v[0].detach() for k, v in params.items()},
+                "first_detached": {k: v[:1].detach() for k, v in params.items()},  # (1, ...): Q_1 alone
                 "actor_in": list(self.actor_network.in_keys), "critic_obs": list(self.qvalue_network.in_keys[:-1]),
             }
         return lean
-
-    def _load_from_state_dict(self, *args, **kwargs):
-        super()._load_from_state_dict(*args, **kwargs)
-        self.__dict__["_lean"] = None
-
-    def _apply(self, fn, *args, **kwargs):
-        self.__dict__["_lean"] = None
-        return super()._apply(fn, *args, **kwargs)
-
-    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
-        self.__dict__["_lean"] = None
-        return super().make_value_estimator(value_type, **hyperparams)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         lean = self.lean()
@@ -389,8 +380,7 @@ class InvertingGradientTD3Loss(TD3Loss):
         action = tensordict.get(self.action_key)
         # actor: -Q_1(s, pi(s)), the critic detached, the action gradient inverted at the bounds
         pi = invert_gradients(lean["actor"](*actor_in), self.action_low, self.action_high)
-        q_actor = critic.stacked_forward({k: v.unsqueeze(0) for k, v in lean["first_detached"].items()},
-                                         *critic_obs, pi)[0].squeeze(-1)
+        q_actor = critic.stacked_forward(lean["first_detached"], *critic_obs, pi)[0].squeeze(-1)
         loss_actor = -q_actor.mean()
         # critics: both against r + gamma (1 - terminated) min(Q'_1, Q'_2)(s', clip(pi'(s') + clipped noise))
         noise = (torch.randn_like(action) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
@@ -409,9 +399,6 @@ class InvertingGradientTD3Loss(TD3Loss):
         tensordict.set(keys.priority, td_error.max(0)[0])
         return TensorDict({"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "next_state_value": next_q,
                            "pred_value": pred.detach(), "target_value": target}, batch_size=[])
-
-    def _distance(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return td_distance(self.loss_function, pred, target)
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """As ``TD3Loss.actor_loss``: -Q_1(s, pi(s)), with the action passed through :class:`InvertGradientFn`."""
