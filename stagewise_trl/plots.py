@@ -9,7 +9,7 @@ from pathlib import Path
 
 log = logging.getLogger("stagewise_trl.plots")
 
-__all__ = ["plot_fixation_curve", "plot_touch_curve"]
+__all__ = ["plot_fixation_curve", "plot_touch_curve", "plot_grid_curves"]
 
 
 def _pyplot():
@@ -78,3 +78,42 @@ def plot_touch_curve(results: dict, path: str | Path) -> Path | None:
     out = _save(fig, path)
     plt.close(fig)
     return out
+
+
+def plot_grid_curves(summary_runs: dict[str, dict[str, list[dict]]], results_dir: str | Path) -> list[str]:
+    """curves_<protocol>.png: per reward the mean and min-max over seeds of the training touching frequency."""
+    plt = _pyplot()
+    if plt is None:
+        log.info("no curve PNGs: matplotlib is not installed (bash scripts/setup.sh plots)")
+        return []
+    written = []
+    for protocol, by_key in sorted(summary_runs.items()):
+        fig, ax = plt.subplots(figsize=(7, 4))
+        randoms = []
+        for members in by_key.values():
+            curves = [r["results"].get("train_curve") or [] for r in members]
+            curves = [c for c in curves if c]
+            randoms += [r["results"].get("random_policy_touch_rate") for r in members]
+            if not curves:
+                continue
+            n = min(len(c) for c in curves)
+            cols = list(zip(*[c[:n] for c in curves]))
+            mean = [sum(col) / len(col) for col in cols]
+            x = range(1, n + 1)
+            (line,) = ax.plot(x, mean, label=f"{members[0]['results']['reward']} ({len(curves)} seed{'s' * (len(curves) > 1)})")
+            if len(curves) > 1:
+                ax.fill_between(x, [min(col) for col in cols], [max(col) for col in cols], alpha=0.2,
+                                color=line.get_color())
+        randoms = [r for r in randoms if r is not None]
+        if randoms:
+            rnd = sum(randoms) / len(randoms)
+            ax.axhline(rnd, color="grey", ls=":", label=f"random policy ({100 * rnd:.1f} %)")
+        ax.set_xlabel("training episodes")
+        ax.set_ylabel("touching frequency (sliding window)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(f"{protocol}: touching frequency during training (paper Fig. {4 if protocol == 'P1' else 5})")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper left")
+        written.append(str(_save(fig, Path(results_dir) / f"curves_{protocol}.png")))
+        plt.close(fig)
+    return written

@@ -14,6 +14,7 @@ import pytest
 from recipe_loader import load_recipe
 
 from stagewise_trl.config import ConfigError
+from stagewise_trl import report
 from stagewise_trl.hydra_config import compose
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,7 +100,7 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
     (grid / "seed0" / "stages").mkdir()
     (grid / "seed0" / "stages" / "results.json").write_text("{}")  # not a stage-3 result: skipped
     out = tmp_path / "results"
-    summary = reproduce.aggregate(grid, out, name="g", command="python recipes/reproduce.py name=g")
+    summary = report.aggregate(grid, out, name="g", command="python recipes/reproduce.py name=g")
     written = json.loads((out / "summary.json").read_text())
     assert written == json.loads(json.dumps(summary, default=str).replace("NaN", "null"))
     assert set(written) == {"P1", "P2"} and set(written["P1"]) == {"cam", "cart", "sparse_pen"}
@@ -145,3 +146,26 @@ def test_a_tiny_grid_shares_one_stage_cache_and_is_aggregated(tmp_path):
     assert len(summary["P1"]["cam"]["test_success"]) == 1 and summary["P2"]["cam"]["episodes"] >= 4
     assert "budget=tiny" in (results / "README.md").read_text()
     print(f"tiny grid: {wall:.0f} s")
+
+
+def test_no_recipe_imports_another_recipe():
+    """Reporting and the chain's config live in the package: a recipe is a command line over it."""
+    recipes = sorted((ROOT / "recipes").glob("*.py"))
+    names = {p.stem for p in recipes}
+    for path in recipes:
+        text = path.read_text()
+        assert "spec_from_file_location" not in text, f"{path.name} loads a file as a module"
+        imported = {line.split()[1].split(".")[0] for line in text.splitlines()
+                    if line.startswith(("import ", "from "))}
+        assert not imported & names, f"{path.name} imports the recipe(s) {imported & names}"
+
+
+def test_the_chain_config_composes_from_the_package_alone():
+    code = ("from stagewise_trl.stages.chain import register_touch_recipe\n"
+            "from stagewise_trl.hydra_config import compose\n"
+            "register_touch_recipe()\n"
+            "cfg = compose('touch', ['budget=tiny', 'seed=3'])\n"
+            "print(cfg.stage1.total_frames, cfg.touch.seed, cfg.run_dir)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["240", "3", "runs/touch/seed3/r_cam_P1_ddpg"]

@@ -1,0 +1,326 @@
+"""The results of a grid of touch runs: read every run's ``results.json``, summarise, write the table.
+
+``aggregate(out_dir, results_dir)`` reads every stage-3 run under ``out_dir`` and writes ``summary.json``
+({protocol: {reward: {test_success: [per seed], ...}}}), ``README.md`` (the table beside the paper's Table II,
+budgets, wall times, machine, the commands), Fig. 4/5-style curves (``plots.plot_grid_curves``) and one test
+video per reward and protocol. ``recipes/reproduce.py`` drives it; it also works on runs made by hand.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import platform
+import shlex
+import shutil
+import subprocess
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from stagewise_trl.artifacts import atomic_write_text
+from stagewise_trl.plots import plot_grid_curves
+from stagewise_trl.stages.touch import ALGORITHMS
+
+log = logging.getLogger("stagewise_trl.report")
+
+__all__ = ["KEYS", "PAPER", "PAPER_EPISODES", "machine_info", "git_commit", "load_runs", "summarise", "write_readme",
+           "success_cell", "aggregate"]
+
+# summary.json's names of the rewards, and the paper's test success (Table II's setting; §IV-C)
+KEYS = {"r_cam": "cam", "r_cart": "cart", "r_sparsePen": "sparse_pen", "r_cam_oracle": "cam_oracle"}
+PAPER = {"P1": {"cam": "100 %", "cart": "100 %", "sparse_pen": "≈ 0 (training)", "cam_oracle": "— (ours)"},
+         "P2": {"cam": "94.9 %", "cart": "95.4 %", "sparse_pen": "≈ 0 (training)", "cam_oracle": "— (ours)"}}
+PAPER_EPISODES = {"P1": (4000, 300), "P2": (40_000, 1000)}  # Table II: training, test
+
+def machine_info() -> dict:
+    """The machine a run ran on (for the results table): CPU, cores, GPU, versions."""
+    cpu = platform.processor() or ""
+    try:
+        cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                    if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
+    return {"platform": platform.platform(), "cpu": cpu, "cores": os.cpu_count(), "gpu": gpu,
+            "python": platform.python_version(), "torch": torch.__version__}
+
+
+def _nan_to_none(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _nan_to_none(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_nan_to_none(v) for v in x]
+    return x
+
+
+def _primary(tests: dict) -> str:
+    """The paper's test of a protocol: P1 from the exact pose, P2 from random initial joints."""
+    return "exact" if "exact" in tests else next(iter(tests))
+
+
+def load_runs(out_dir: str | Path) -> list[dict]:
+    """Every stage-3 run under ``out_dir``: its results.json, and the touch recipe's summary.json beside it."""
+    runs = []
+    for path in sorted(Path(out_dir).rglob("results.json")):
+        try:
+            res = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            log.warning("skipping %s: %s", path, err)
+            continue
+        if not all(k in res for k in ("reward", "protocol", "seed", "test")):
+            continue  # not a stage-3 result
+        summary_path = path.with_name("summary.json")
+        summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+        runs.append({"dir": str(path.parent), "results": res, "summary": summary})
+    return runs
+
+
+def _key(res: dict) -> str:
+    key = KEYS.get(res["reward"], res["reward"])
+    return key if res.get("algorithm", "ddpg") == "ddpg" else f"{key}_{res['algorithm']}"
+
+
+def _mean(xs: Sequence[float | None]) -> float | None:
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    return sum(xs) / len(xs) if xs else None
+
+
+def _std(xs: Sequence[float | None]) -> float | None:
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    if len(xs) < 2:
+        return 0.0 if xs else None
+    m = sum(xs) / len(xs)
+    return math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1))
+
+
+def _stage_wall(summary: dict) -> float | None:
+    """Wall time the run spent building stages 0-2 (None when it reused them or needed none)."""
+    stages = summary.get("stages", {})
+    built = [v.get("wall_s") for k, v in stages.items() if k in ("0", "1", "2") and not v.get("reused", True)]
+    return sum(w for w in built if w is not None) if built else None
+
+
+def summarise(runs: Sequence[dict]) -> dict:
+    """{protocol: {reward key: per-seed lists}}: the shape of results/summary.json."""
+    out: dict[str, dict[str, dict]] = {}
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for run in runs:
+        res = run["results"]
+        groups.setdefault((res["protocol"], _key(res)), []).append(run)
+    for (protocol, key), members in sorted(groups.items()):
+        members.sort(key=lambda r: r["results"]["seed"])
+        entry: dict[str, Any] = {"reward": members[0]["results"]["reward"],
+                                 "algorithm": members[0]["results"].get("algorithm", "ddpg"),
+                                 "seeds": [], "test_success": [], "test_success_last": [], "palm_facing_share": [],
+                                 "strict_touch_share": [],
+                                 "other_link_contact_rate": [], "random_policy_touch_rate": [], "wall_s": [],
+                                 "stages_wall_s": [], "run_wall_s": [], "train_episodes": [], "runs": []}
+        if protocol == "P1":
+            entry["test_success_perturbed"] = []
+        for run in members:
+            res = run["results"]
+            policy = "best" if "best" in res["test"] else "last"
+            tests = res["test"][policy]
+            main = tests[_primary(tests)]
+            entry["seeds"].append(res["seed"])
+            entry["test_success"].append(main["success_rate"])
+            last = res["test"]["last"]
+            entry["test_success_last"].append(last[_primary(last)]["success_rate"])
+            entry["palm_facing_share"].append(main.get("palm_facing_share"))
+            entry["strict_touch_share"].append(main.get("strict_touch_share"))
+            entry["other_link_contact_rate"].append(main.get("other_link_contact_rate"))
+            if protocol == "P1":
+                entry["test_success_perturbed"].append(tests.get("perturbed", {}).get("success_rate"))
+            entry["random_policy_touch_rate"].append(res.get("random_policy_touch_rate"))
+            entry["wall_s"].append(res.get("wall_s"))
+            entry["stages_wall_s"].append(_stage_wall(run["summary"]))
+            entry["run_wall_s"].append(run["summary"].get("wall_s"))
+            entry["train_episodes"].append(res.get("train_episodes"))
+            entry["runs"].append(run["dir"])
+        kept = ["best" in r["results"]["test"] for r in members]
+        entry["policy"] = "best" if all(kept) else "last" if not any(kept) else "best (last where no best was kept)"
+        entry["test_episodes"] = main["episodes"]
+        eps = entry["train_episodes"]
+        entry["episodes"] = eps[0] if len(set(eps)) == 1 else eps
+        entry["mean"], entry["std"] = _mean(entry["test_success"]), _std(entry["test_success"])
+        out.setdefault(protocol, {})[key] = entry
+    return out
+
+
+def _label(key: str, rewards: dict[str, str]) -> str:
+    """A table's reward cell: `r_cam`, or `r_cam` (td3) for another algorithm's runs (key cam_td3)."""
+    base, _, algorithm = key.rpartition("_")
+    if key not in rewards and base in rewards and algorithm in ALGORITHMS:
+        return f"`{rewards[base]}` ({algorithm})"
+    return f"`{rewards.get(key, key)}`"
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.1f} %"
+
+
+def success_cell(entry: dict | None) -> tuple[str, str]:
+    """A summary entry as table cells: "mean ± sd %" and the per-seed percentages."""
+    if not entry:
+        return "not run", ""
+    m, s = entry["mean"], entry["std"]
+    mean = "—" if m is None else f"{100 * m:.1f} ± {100 * (s or 0):.1f} %"
+    seeds = ", ".join(f"{100 * x:.0f}" if x is not None else "—" for x in entry["test_success"])
+    return mean, seeds
+
+
+def _minutes(xs: Sequence[float | None]) -> str:
+    xs = [x for x in xs if x is not None]
+    return "—" if not xs else f"{sum(xs) / len(xs) / 60:.1f} min"
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+                             text=True, timeout=10)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, command: str,
+                 multiruns: Sequence[str], out_dir: str, curves: Sequence[str], videos: Sequence[str]) -> None:
+    protocols = [p for p in ("P1", "P2") if p in summary] + [p for p in summary if p not in ("P1", "P2")]
+    keys = [k for k in KEYS.values() if any(k in summary[p] for p in protocols)]
+    keys += sorted({k for p in protocols for k in summary[p]} - set(keys))
+    rewards = {v: k for k, v in KEYS.items()}
+    lines = [f"# Results: the paper's experiment, grid `{name}`", "",
+             "Touching the ball with the palm after stage-wise learning (de La Bourdonnaye et al., 2018): "
+             "the test success of each reward in each protocol, per seed, beside the paper's (§IV-C, Table II).",
+             "", "## Test success", "",
+             "| reward | " + " | ".join(f"{p} ours (mean ± sd) | {p} per seed (%) | {p} paper" for p in protocols) + " |",
+             "|---|" + "---|---|---|" * len(protocols)]
+    for key in keys:
+        row = [_label(key, rewards)]
+        for p in protocols:
+            mean, seeds = success_cell(summary[p].get(key))
+            row += [mean, seeds, PAPER.get(p, {}).get(key, "—")]
+        lines.append("| " + " | ".join(row) + " |")
+    any_entry = next(iter(summary[protocols[0]].values())) if protocols else None
+    lines += ["", f"Policy tested: {any_entry['policy'] if any_entry else 'best'} (best: the policy of the best "
+              "noise-free evaluation during training; the last policy's success is `test_success_last` in summary.json), "
+              "noise-free, without the contact trick. P1: from the exact P1 pose (P1 is deterministic: "
+              "`test_success_perturbed` holds the test from U(±3°) perturbed initial joints); P2: uniform "
+              "initial joints. The paper gives no test number for r_sparsePen: its training touching "
+              "frequency stays ≈ 0 (Figs. 4-5). r_cam_oracle is our ablation (r_cam with analytic stages 1-2).", ""]
+    lines += ["### Palm facing the ball, strict touches, other-link contacts (share of test touches / episodes)", "",
+              "| reward | " + " | ".join(f"{p} palm facing | {p} strict touch | {p} other-link contact"
+                                       for p in protocols) + " |",
+              "|---|" + "---|---|---|" * len(protocols)]
+    for key in keys:
+        row = [_label(key, rewards)]
+        for p in protocols:
+            e = summary[p].get(key)
+            row += [_pct(_mean(e["palm_facing_share"])) if e else "—",
+                    _pct(_mean(e.get("strict_touch_share", []))) if e else "—",
+                    _pct(_mean(e["other_link_contact_rate"])) if e else "—"]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Palm facing: the palm's normal within 45° of the direction to the ball at the touch step; "
+              "strict touch: the pad's contact normal within 45° of the pad's normal (`touch_event=strict`'s "
+              "event); other-link contact: the share of test episodes in which another link touched the ball."]
+    lines += ["", "## Budgets", "",
+              "| protocol | training episodes (ours) | paper | test episodes (ours) | paper |", "|---|---|---|---|---|"]
+    for p in protocols:
+        eps = sorted({e for entry in summary[p].values() for e in (entry["train_episodes"] or []) if e is not None})
+        tests = sorted({entry["test_episodes"] for entry in summary[p].values()})
+        paper = PAPER_EPISODES.get(p, ("—", "—"))
+        lines.append(f"| {p} | {', '.join(map(str, eps))} | {paper[0]} | {', '.join(map(str, tests))} | {paper[1]} |")
+    cfg = next((r["summary"].get("config") for r in runs if r["summary"].get("config", {}).get("reward") == "r_cam"),
+               None) or next((r["summary"].get("config") for r in runs if r["summary"].get("config")), None)
+    if cfg and "stage0" in cfg:
+        lines += ["", f"Stages 0-2 (r_cam only, trained once per seed): stage 0 {cfg['stage0']['num_images']} "
+                      f"renders, {cfg['stage0']['epochs']} epoch(s), {cfg['image_size']}×{cfg['image_size']} images; "
+                      f"stages 1 and 2 {cfg['stage1']['total_frames']} and {cfg['stage2']['total_frames']} env steps "
+                      "(the paper: 200 000 iterations on a GPU)."]
+    lines += ["", "## Wall times, and the paper's budget projected from them", "",
+              "| protocol | reward, algorithm | stage 3 (mean over seeds) | per 1000 training episodes | at the paper's "
+              "episodes (linear) | stages 0-2 (per seed, the run that built them) | seeds |",
+              "|---|---|---|---|---|---|---|"]
+    grid_s = 0.0
+    for p in protocols:
+        paper_episodes = PAPER_EPISODES.get(p, (None,))[0]
+        for key, e in summary[p].items():
+            per_1000 = _mean([w / n * 1000 for w, n in zip(e["wall_s"], e["train_episodes"]) if w and n])
+            projected = per_1000 * paper_episodes / 1000 if per_1000 is not None and paper_episodes else None
+            if projected is not None and key in KEYS.values():  # the paper's grid (its algorithm, DDPG): 3 seeds
+                grid_s += projected * (1 if key == "sparse_pen" else 3)  # per reward, r_sparsePen once per protocol
+            lines.append(f"| {p} | `{e['reward']}` {e['algorithm']} | {_minutes(e['wall_s'])} | {_minutes([per_1000])} | "
+                         f"{_minutes([projected])} | {_minutes(e['stages_wall_s'])} | {', '.join(map(str, e['seeds']))} |")
+    stages_s = _mean([w for p in protocols for e in summary[p].values() for w in e["stages_wall_s"]])
+    if grid_s:
+        grid_s += 3 * (stages_s or 0.0)  # stages 0-2 once per seed
+        lines += ["", f"Projected wall time of the paper's grid (the DDPG rewards above × P1/P2 × 3 seeds, r_sparsePen "
+                      f"once per protocol, stages 0-2 once per seed) on this machine, one run at a time: "
+                      f"{grid_s / 3600:.1f} h; on N machines of this kind under the launcher ≈ {grid_s / 3600:.1f} h / N "
+                      "(runs are independent once a seed's stages exist). Linear in episodes: a learned policy "
+                      "touches within a few steps, so its later episodes are cheaper than the early ones measured "
+                      "here, and one that never touches runs every episode to its 100-step limit."]
+    machines = []
+    for r in runs:
+        m = r["summary"].get("machine")
+        if m and m not in machines:
+            machines.append(m)
+    here = machine_info()
+    lines += ["", "## Machine", ""]
+    for m in machines or [here]:
+        lines.append(f"- {m.get('cpu') or 'unknown CPU'}, {m.get('cores')} cores, GPU: {m.get('gpu')}; "
+                     f"{m.get('platform')}; Python {m.get('python')}, torch {m.get('torch')}"
+                     + ("" if machines else " (the aggregating machine: the runs recorded none)"))
+    lines += ["", "## How this was made", "", "```bash", command, "```", "",
+              "which ran (each a Hydra multirun; every run of a seed shares the stage cache "
+              f"`{out_dir}/seed<k>/stages`):", "", "```bash", *multiruns, "```", "",
+              f"Commit {git_commit()}; aggregated {time.strftime('%Y-%m-%d %H:%M %Z')} from {len(runs)} runs under "
+              f"`{out_dir}`. Offline wandb runs (group `{name}`) upload with:", "", "```bash",
+              f"find {shlex.quote(out_dir)} -type d -name 'offline-run-*' -exec wandb sync {{}} +", "```"]
+    if curves:
+        lines += ["", "## Touching frequency during training (Figs. 4-5)", ""]
+        lines += [f"![{Path(c).stem}]({Path(c).name})" for c in curves]
+        lines += ["", "Mean over seeds (line) and min-max over seeds (band) of the training touching frequency "
+                      "over a sliding window of episodes; dotted: the random policy's touch rate."]
+    if videos:
+        lines += ["", "## Test videos (best policy, first seed)", ""] + [f"- [{Path(v).name}](videos/{Path(v).name})"
+                                                                          for v in videos]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def aggregate(out_dir: str | Path, results_dir: str | Path, *, name: str = "grid", command: str = "",
+              multiruns: Sequence[str] = ()) -> dict:
+    """Read every stage-3 run under ``out_dir``; write summary.json, README.md, curves and videos to ``results_dir``."""
+    results_dir = Path(results_dir)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    runs = load_runs(out_dir)
+    if not runs:
+        raise FileNotFoundError(f"no stage-3 results.json under {out_dir}: run the grid first (run=true)")
+    summary = summarise(runs)
+    by: dict[str, dict[str, list[dict]]] = {}
+    for run in runs:
+        res = run["results"]
+        by.setdefault(res["protocol"], {}).setdefault(_key(res), []).append(run)
+    curves = plot_grid_curves(by, results_dir)
+    videos = []
+    for protocol, by_key in sorted(by.items()):
+        for key, members in by_key.items():
+            first = min(members, key=lambda r: r["results"]["seed"])
+            video = Path(first["dir"]) / "test_video.mp4"
+            if video.is_file():
+                dst = results_dir / "videos" / f"{protocol}_{key}_seed{first['results']['seed']}.mp4"
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(video, dst)
+                videos.append(str(dst))
+    atomic_write_text(results_dir / "summary.json", json.dumps(_nan_to_none(summary), indent=1, allow_nan=False))
+    write_readme(results_dir / "README.md", summary, runs, name=name, command=command or "(aggregation only)",
+                 multiruns=multiruns, out_dir=str(out_dir), curves=curves, videos=videos)
+    return summary

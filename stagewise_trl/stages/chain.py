@@ -1,0 +1,222 @@
+"""The whole chain, stage 0 to stage 3, as one config and one function: what ``recipes/touch.py`` runs.
+
+``TouchRecipeConfig`` nests every stage's own config (``stage0``, ``stage1``, ``stage2``, ``touch``) under
+shared top-level keys (seed, image size, reward, protocol, folders); ``BUDGETS`` are its sizes
+(``budget=laptop|paper|tiny``); ``register_touch_recipe()`` stores it in Hydra's ConfigStore as ``touch``
+(so ``hydra_config.compose("touch", overrides)`` builds it from Python), and ``run_chain(cfg)`` runs it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+
+import torch
+
+from stagewise_trl.artifacts import atomic_write_text
+from stagewise_trl.config import choice, node, param, require, to_dict
+from stagewise_trl.hydra_config import register
+from stagewise_trl.models import HandEyeMLP
+from stagewise_trl.report import machine_info
+from stagewise_trl.stages import autoencoder as stage0
+from stagewise_trl.stages.autoencoder import PretrainAutoencoderConfig
+from stagewise_trl.stages.fixation import (
+    HandFixationConfig,
+    ObjectFixationConfig,
+    run_hand_fixation,
+    run_object_fixation,
+)
+from stagewise_trl.stages.qfix import compute_q_fix, compute_q_fix_pool
+from stagewise_trl.stages.touch import (
+    ALGORITHMS,
+    REWARDS,
+    TouchConfig,
+    ball_positions,
+    needs_stages,
+    run_touch,
+)
+from stagewise_trl.tasks import PROTOCOLS
+
+__all__ = ["TouchRecipeConfig", "BUDGETS", "WIRING", "TOUCH_RECIPE", "register_touch_recipe", "run_chain"]
+
+
+@dataclasses.dataclass
+class TouchRecipeConfig:
+    """Stage-wise palm-touch learning (de La Bourdonnaye et al., 2018), stages 0-3.
+
+    The top-level keys are shared: every stage follows image_size, seed, threads, wandb and progress,
+    stage 3 follows reward, protocol, algorithm and ball_xy. The stage nodes (stage0, stage1, stage2,
+    touch) are the library's own configs; the budget (budget=laptop|paper|tiny) sets their sizes.
+    Build it with ``stagewise_trl.hydra_config.compose("touch", overrides)``: the folders and the shared
+    keys are wired by interpolations in the registered config, not by these Python defaults.
+    """
+
+    out_dir: str = param("runs/touch", "root folder of the run, or of a grid of runs")
+    budget: str = param("laptop", "the sizes of every stage: laptop | paper | tiny (see below); a key set on the "
+                                  "command line wins over the budget's")
+    reward: str = param("r_cam", "touch reward: " + " | ".join(REWARDS) + " (r_cam: the paper's method)")
+    protocol: str = param("P1", "touch protocol: " + " | ".join(PROTOCOLS) + " (paper)")
+    algorithm: str = param("ddpg", "stage-3 algorithm: " + " | ".join(ALGORITHMS) + " (paper: ddpg)")
+    seed: int = param(0, "seed of every stage; one stage cache per seed")
+    image_size: int = param(64, "camera image size of stages 0-2 (our choice)")
+    ball_xy: tuple[float, ...] = param((0.6, 0.1), "ball position on the table, m (our choice): q_fix and stage 3")
+    ball: str = param("fixed", "fixed: the ball at ball_xy (paper) | random: a new ball each episode, q_fix by "
+                               "stage 1 at every position of the pool (ours; see touch.ball)")
+    q_fix_starts: int = param(10, "q_fix: initial gazes the stage-1 policy fixates the ball from (our choice)")
+    threads: int = param(1, "torch threads per run (1 is fastest on a shared 2-core CPU)")
+    wandb_mode: str = param("offline", "wandb: offline | online | disabled (offline: wandb sync later)")
+    wandb_group: str = param("", "wandb group of every stage's run (a grid's name; our choice: none)")
+    progress: bool = param(True, "tqdm progress bars (our choice)")
+    stages_dir: str = param("???", "stage cache of stages 0-2, shared by every run of a seed "
+                                   "(default <out_dir>/seed<seed>/stages)")
+    run_dir: str = param("???", "this run's stage-3 folder, Hydra's .hydra/ and log included "
+                                "(default <out_dir>/seed<seed>/<reward>_<protocol>_<algorithm>)")
+    stage0: PretrainAutoencoderConfig = node(PretrainAutoencoderConfig, "stage 0: the autoencoder")
+    stage1: ObjectFixationConfig = node(ObjectFixationConfig, "stage 1: object fixation")
+    stage2: HandFixationConfig = node(HandFixationConfig, "stage 2: hand fixation and f_eta")
+    touch: TouchConfig = node(TouchConfig, "stage 3: touching")
+
+    def __post_init__(self):
+        choice("reward", self.reward, REWARDS)
+        choice("protocol", self.protocol, PROTOCOLS)
+        choice("algorithm", self.algorithm, ALGORITHMS)
+        require(self.q_fix_starts >= 1, f"q_fix_starts must be ≥ 1, got {self.q_fix_starts}")
+        require("???" not in (self.stages_dir, self.run_dir),
+                "stages_dir and run_dir are unset: build this config with "
+                "stagewise_trl.hydra_config.compose('touch', overrides) or from the command line")
+        # the nested stages follow the top-level keys (interpolations); an override of one stage's copy
+        # alone would split the chain (stage 1 on another image size than stage 0, a folder named after
+        # another seed): refuse it, naming the top-level key to set instead
+        shared = [(f"stage{i}.{k}", getattr(s, k), k) for i, s in enumerate((self.stage0, self.stage1, self.stage2))
+                  for k in ("image_size", "seed")]
+        shared += [(f"touch.{k}", getattr(self.touch, k), k)
+                   for k in ("reward", "protocol", "algorithm", "seed", "ball")]
+        shared.append(("touch.ball_xy", list(self.touch.ball_xy), "ball_xy"))
+        for name, value, key in shared:
+            top = getattr(self, key)
+            top = list(top) if isinstance(top, (tuple, list)) else top
+            require(value == top, f"{name}={value!r} differs from {key}={top!r}: set {key}=... at the top level, "
+                                  f"which every stage follows")
+
+
+# The registered config: the folders, and the stage keys tied to the top-level ones.
+_SHARED = {"seed": "${seed}", "threads": "${threads}", "progress": "${progress}"}
+_FIXATION = {**_SHARED, "image_size": "${image_size}", "wandb_mode": "${wandb_mode}", "wandb_group": "${wandb_group}",
+             # evaluations every 1/8 and checkpoints every 1/4 of the stage, on multiples of frames_per_batch
+             "eval_every_frames": "${every:${.total_frames},${.frames_per_batch},8}",
+             "checkpoint_every_frames": "${every:${.total_frames},${.frames_per_batch},4}"}
+WIRING = {
+    "stages_dir": "${out_dir}/seed${seed}/stages",
+    "run_dir": "${out_dir}/seed${seed}/${reward}_${protocol}_${algorithm}",
+    "stage0": {**_SHARED, "image_size": "${image_size}", "out": "${stages_dir}/autoencoder_${image_size}.pt",
+               "log_dir": "${stages_dir}/logs"},
+    "stage1": {**_FIXATION, "out_dir": "${stages_dir}/stage1"},
+    "stage2": {**_FIXATION, "out_dir": "${stages_dir}/stage2"},
+    "touch": {**_SHARED, "out_dir": "${run_dir}", "reward": "${reward}", "protocol": "${protocol}",
+              "algorithm": "${algorithm}", "ball_xy": "${ball_xy}", "ball": "${ball}", "wandb_mode": "${wandb_mode}",
+              "wandb_group": "${wandb_group}"},
+}
+
+# budget=...: the sizes of every stage (training episodes of stage 3 per protocol, paper Table II)
+BUDGETS = {
+    # laptop: stage 0 at the recipe's defaults, since stage 1 needs a good detector (2400 x 40 and
+    # 6000 x 20 renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed)
+    "laptop": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 24_000},
+               "stage2": {"total_frames": 24_000}, "touch": {"train_episodes": 600}},
+    "paper": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 48_000},
+              "stage2": {"total_frames": 48_000},
+              "touch": {"train_episodes": {"by": "protocol", "P1": 4000, "P2": 40_000}}},
+    # tiny: seconds per stage (CI); small replay buffers, since a checkpoint holds the buffer's capacity
+    "tiny": {"image_size": 32, "q_fix_starts": 2, "progress": False, "wandb_mode": "disabled",
+             "stage0": {"num_images": 40, "epochs": 1, "steps_per_episode": 2},
+             "stage1": {"total_frames": 240, "test_scenes": 4, "eval_episodes": 4, "buffer_size": 1000},
+             "stage2": {"total_frames": 240, "test_scenes": 4, "eval_episodes": 4, "buffer_size": 1000,
+                        "hand_eye_final_steps": 100, "hand_eye_test_poses": 4},
+             "touch": {"train_episodes": 4, "test_episodes": 4, "eval_episodes": 4, "buffer_size": 10_000,
+                       "video_episodes": 0}},
+}
+BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 50 epochs, stages 1-2 24 000 steps, 600 touch "
+               "episodes; ≈1 h on 2 cores) | paper (stage 0 12 000 x 50, stages 1-2 48 000, touch P1 4000 / "
+               "P2 40 000 episodes: paper Table II) | tiny (a smoke run of seconds: CI)")
+
+# Hydra's registration of the chain: single runs write to run_dir, a multirun's jobs to their run_dir too
+TOUCH_RECIPE = {"values": WIRING, "presets": {"budget": BUDGETS}, "run_dir": "${run_dir}", "sweep_dir": "${out_dir}",
+                "sweep_subdir": "${relpath:${run_dir},${out_dir}}"}
+
+
+def register_touch_recipe() -> None:
+    """Store the chain's config as Hydra config ``touch`` (what ``recipes/touch.py`` registers on import)."""
+    register("touch", TouchRecipeConfig, description=(TouchRecipeConfig.__doc__ or "") + "\n" + BUDGET_HELP,
+             **TOUCH_RECIPE)
+
+
+def _print_fixation_test(test: dict) -> None:
+    p = test["policy"]
+    lost = test.get("lost_share")  # artifacts from before the lost-target count have none
+    verdict = "FAILED: " if test.get("failed") else ""
+    print(f"        {verdict}test median {p['final_median_px_left']:.2f} / {p['final_median_px_right']:.2f} px, "
+          f"p90 {p['final_p90_px_left']:.1f} / {p['final_p90_px_right']:.1f} px (left / right) on {test['scenes']} "
+          f"scenes" + (f", target lost in {lost:.0%}" if lost is not None else ""))
+
+
+def run_chain(cfg: TouchRecipeConfig) -> dict:
+    """Stages 0 → 1 → 2 → q_fix → 3 (stages 0-2 only for r_cam), each reused when cached; returns the summary."""
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    torch.set_num_threads(cfg.threads)
+    summary: dict = {"config": to_dict(cfg), "machine": machine_info(), "stages": {}}
+    out = Path(cfg.run_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    q_fix = f_eta = None
+    if needs_stages(cfg.reward):
+        print(f"[stage 0] autoencoder of the object-free scene -> {cfg.stages_dir}")
+        t = time.perf_counter()
+        s0 = stage0.run(cfg.stage0)
+        summary["stages"]["0"] = {"artifact": s0["artifact"], "reused": s0["reused"], "val_loss": s0.get("val_loss"),
+                                  "wall_s": time.perf_counter() - t}  # wall_s: building, or waiting and reusing
+        print("[stage 1] object fixation from pixels")
+        t = time.perf_counter()
+        s1 = run_object_fixation(cfg.stage1, s0["artifact"])
+        summary["stages"]["1"] = {"artifact": s1["artifact"], "reused": s1["reused"], "test": s1["test"]["policy"],
+                                  "wall_s": time.perf_counter() - t}
+        _print_fixation_test(s1["test"])
+        print("[stage 2] hand fixation from pixels, D and f_eta")
+        t = time.perf_counter()
+        s2 = run_hand_fixation(cfg.stage2)
+        hand_eye = {k: v for k, v in s2["hand_eye"].items() if k not in ("model", "dataset")}
+        summary["stages"]["2"] = {"artifact": s2["artifact"], "reused": s2["reused"], "test": s2["test"]["policy"],
+                                  "hand_eye": hand_eye, "wall_s": time.perf_counter() - t}
+        _print_fixation_test(s2["test"])
+        print("[q_fix] stage-1 policy fixating the ball on the touch scene")
+        f_eta = HandEyeMLP(activation=s2["hand_eye"].get("activation", "relu"))  # artifacts without it: ReLU
+        f_eta.load_state_dict(s2["hand_eye"]["model"])
+        positions = ball_positions(cfg.touch)
+        if positions is None:
+            fix = compute_q_fix(s1["artifact"], ball_xy=tuple(cfg.ball_xy), starts=cfg.q_fix_starts, seed=cfg.seed)
+            q_fix = torch.tensor(fix["q_fix"])
+            print(f"        q_fix = {[round(v, 2) for v in fix['q_fix_deg']]} deg, {fix['error_deg']:.2f} deg from "
+                  "the analytic fixation", end="")
+        else:  # one q_fix per ball of the training pool and of the held-out test positions
+            fix = {part: compute_q_fix_pool(s1["artifact"], xy, starts=cfg.q_fix_starts, seed=cfg.seed,
+                                            progress=cfg.progress) for part, xy in positions.items()}
+            q_fix = {part: torch.tensor(f["q_fix"]) for part, f in fix.items()}
+            print(f"        q_fix at {len(positions['train'])} + {len(positions['test'])} ball positions, median "
+                  f"{fix['train']['median_error_deg']:.2f} deg from the analytic fixations", end="")
+        summary["stages"]["q_fix"] = fix
+        print(f"; f_eta median error {hand_eye['error']['median_deg']:.2f} deg")
+    print(f"[stage 3] touching with {cfg.reward}, protocol {cfg.protocol}, {cfg.algorithm}")
+    results = run_touch(cfg.touch, q_fix=q_fix, f_eta=f_eta)
+    summary["stages"]["3"] = {k: results[k] for k in ("test", "train_episodes", "wall_s", "random_policy_touch_rate")}
+    summary["wall_s"] = time.perf_counter() - t0
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
+    print(f"\ntest success ({cfg.reward}, {cfg.protocol}; random policy "
+          f"{results['random_policy_touch_rate']:.1%}):")
+    for which, tests in results["test"].items():
+        for name, t in tests.items():
+            print(f"  {which:>4} policy, {name:>14}: {t['success_rate']:6.1%} of {t['episodes']} episodes "
+                  f"(palm facing {t['palm_facing_share']:.0%} of touches, other-link contact {t['other_link_contact_rate']:.0%})")
+    print(f"summary: {out / 'summary.json'}  ({summary['wall_s'] / 60:.1f} min)")
+    return summary
