@@ -41,6 +41,14 @@ class ArtifactError(RuntimeError):
     """An artifact is missing, corrupt, of the wrong kind or from another configuration."""
 
 
+class ConfigMismatchError(ArtifactError):
+    """An artifact was made with another configuration; ``differences`` names each key that differs."""
+
+    def __init__(self, message: str, differences: list[str]) -> None:
+        super().__init__(message)
+        self.differences = differences
+
+
 def _file_mode() -> int:
     mask = os.umask(0)  # read the umask (set back at once): mkstemp's 0600 would hide results from other users
     os.umask(mask)
@@ -146,7 +154,8 @@ def load_artifact(path: str | os.PathLike, *, kind: str, expected_config: dict[s
     if expected_config is not None:
         diff = config_diff(blob["config"], expected_config, ignore=ignore_config_keys)
         if diff:
-            raise ArtifactError(f"{kind} artifact {path} was made with another configuration: " + "; ".join(diff))
+            raise ConfigMismatchError(f"{kind} artifact {path} was made with another configuration: "
+                                      + "; ".join(diff), diff)
     return {"config": blob["config"], "payload": blob["payload"]}
 
 

@@ -25,6 +25,8 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import functools
+import hashlib
+import json
 import logging
 import os
 import sys
@@ -32,9 +34,10 @@ import typing
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from stagewise_trl.config import ConfigError
+from stagewise_trl.artifacts import ConfigMismatchError
+from stagewise_trl.config import ConfigError, affects_result
 
 __all__ = ["recipe", "register", "compose", "to_config", "field_help", "check_overrides", "cpu_jobs", "DEFAULT_LAUNCHER"]
 
@@ -88,7 +91,72 @@ def _preset(recipe: str, name: str, key: str, *, _root_: Any) -> Any:
     return value
 
 
-_RESOLVERS = {"cpu_jobs": cpu_jobs, "every": _every, "relpath": _relpath, "preset": _preset}
+def _plain(value: Any) -> Any:
+    """A config value as plain JSON data (tuples and OmegaConf containers as lists and dicts)."""
+    if isinstance(value, (DictConfig, ListConfig)):
+        value = OmegaConf.to_container(value, resolve=True)
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _result_leaves(schema: type, prefix: str = "") -> list[str]:
+    """The dotted keys of every scalar field of ``schema`` a result depends on (``param``'s mark)."""
+    hints = typing.get_type_hints(schema)
+    out: list[str] = []
+    for f in dataclasses.fields(schema):
+        if affects_result(f):
+            nested = dataclasses.is_dataclass(hints[f.name])
+            out += _result_leaves(hints[f.name], f"{prefix}{f.name}.") if nested else [prefix + f.name]
+    return out
+
+
+# result tags: recipe -> {dotted key: schema default} of the result-affecting fields that no wiring sets
+# (a wired field follows a top-level key, which is tagged in its place), and the presets' default options
+_TAG_LEAVES: dict[str, dict[str, Any]] = {}
+_PRESET_DEFAULT_OPTIONS: dict[str, dict[str, str]] = {}
+
+
+def _option_value(recipe: str, field: str, option: str, key: str, root: Any, default: Any = None) -> Any:
+    """What preset ``field``'s ``option`` sets ``key`` to (``default`` if it sets nothing there)."""
+    value = _PRESETS[recipe][field].get(option, {}).get(key, default)
+    if isinstance(value, Mapping) and "by" in value:
+        value = value.get(root[value["by"]], default)
+    return _plain(value)
+
+
+def _result_tag(recipe: str, *paths: str, _root_: Any) -> str:
+    """A folder-name suffix that tells apart every setting under ``paths`` that changes a result.
+
+    Empty for the defaults; ``_<option>`` for a preset at another option than its default that sets
+    a key under ``paths`` (``budget=tiny``: ``_tiny``); then ``-<8 hex>``, a hash of the keys under
+    ``paths`` whose values differ from their defaults under the chosen presets (``touch.batch_size=64``).
+    So a sweep over any result-changing field never shares a folder, and runs at the defaults keep
+    their plain names.
+    """
+    covered = [k for k in _TAG_LEAVES[recipe] if any(k == p or k.startswith(p + ".") for p in paths)]
+    presets = _PRESETS.get(recipe, {})
+    tag, differ = "", {}
+    for field, options in presets.items():
+        option, default_option = _root_[field], _PRESET_DEFAULT_OPTIONS[recipe][field]
+        if option != default_option and any(_option_value(recipe, field, option, k, _root_)
+                                            != _option_value(recipe, field, default_option, k, _root_)
+                                            for k in covered):
+            tag += f"_{option}"
+    for key in covered:
+        default = _TAG_LEAVES[recipe][key]
+        for field in presets:
+            default = _option_value(recipe, field, _root_[field], key, _root_, default)
+        value = _plain(OmegaConf.select(_root_, key))
+        if value != default:
+            differ[key] = value
+    if differ:
+        tag += "-" + hashlib.sha1(json.dumps(differ, sort_keys=True).encode()).hexdigest()[:8]
+    return tag
+
+
+_RESOLVERS = {"cpu_jobs": cpu_jobs, "every": _every, "relpath": _relpath, "preset": _preset,
+              "result_tag": _result_tag}
 for _name, _fn in _RESOLVERS.items():
     if not OmegaConf.has_resolver(_name):
         OmegaConf.register_new_resolver(_name, _fn)
@@ -207,6 +275,10 @@ def register(name: str, schema: type, *, run_dir: str, sweep_dir: str | None = N
     cs = ConfigStore.instance()
     _register_launchers()
     values = dict(values or {})
+    wired = set(_flatten(values))
+    defaults = OmegaConf.structured(schema)  # a nested node's defaults are its factory's, not its class's
+    _TAG_LEAVES[name] = {k: _plain(OmegaConf.select(defaults, k)) for k in _result_leaves(schema) if k not in wired}
+    _PRESET_DEFAULT_OPTIONS[name] = {field: getattr(schema, field, None) for field in presets or {}}
     if presets:
         defaults = OmegaConf.structured(schema)
         fields = typing.get_type_hints(schema)
@@ -297,6 +369,54 @@ def compose(name: str, overrides: Sequence[str] = (), *, validate: bool = True) 
     return to_config(cfg) if validate else cfg
 
 
+def _sweep_jobs(overrides: Sequence[str]) -> list[list[str]]:
+    """The single-run overrides each job of a ``-m`` sweep gets (Hydra's basic sweeper's expansion)."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(list(overrides))
+    return BasicSweeper.split_arguments(parsed, None)[0]
+
+
+def _check_launcher(overrides: Sequence[str]) -> None:
+    """``hydra/launcher=submitit_*`` without its plugin: say which extra brings it (Hydra's own error does not)."""
+    import importlib.util
+
+    for override in overrides:
+        key, _, value = override.lstrip("+~").partition("=")
+        if key == "hydra/launcher" and value.startswith("submitit_"):
+            try:
+                found = importlib.util.find_spec("hydra_plugins.hydra_submitit_launcher") is not None
+            except ModuleNotFoundError:
+                found = False
+            if not found:
+                raise SystemExit(f"hydra/launcher={value} needs Hydra's submitit launcher, which is not installed: "
+                                 "pip install -e .[sweep]")
+
+
+class _RecipeTables:
+    """A registered recipe's preset and tag tables, installed wherever they are unpickled.
+
+    A multirun's job resolves its folder (``${result_tag:...}``) before the task runs; in a worker
+    process the registration never ran, so unpickling the task's copy of the tables installs them.
+    """
+
+    _TABLES = ("_PRESETS", "_PRESET_DEFAULTS", "_TAG_LEAVES", "_PRESET_DEFAULT_OPTIONS")
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.tables = {t: globals()[t].get(name) for t in self._TABLES}
+
+    def install(self) -> None:
+        for table, value in self.tables.items():  # a class pickled by reference: its module's own globals
+            if value is not None:
+                globals()[table].setdefault(self.name, value)
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.install()
+
+
 def recipe(name: str, schema: type[T], **register_kwargs: Any) -> Callable[[Callable[[T], Any]], Callable[[], Any]]:
     """Register recipe ``name`` (see :func:`register`) and make ``main(cfg: schema)`` its Hydra entry point.
 
@@ -305,9 +425,9 @@ def recipe(name: str, schema: type[T], **register_kwargs: Any) -> Callable[[Call
     """
     register(name, schema, **register_kwargs)
 
-    # the preset tables travel with the task: a launcher's worker process (joblib, submitit) unpickles the
-    # task without running the recipe's registration, and resolves the config there
-    tables = (_PRESETS.get(name), _PRESET_DEFAULTS.get(name))
+    # the recipe's tables travel with the task: a launcher's worker process (joblib, submitit) unpickles
+    # the task without running the recipe's registration, and resolves the config (its folder first) there
+    tables = _RecipeTables(name)
 
     def wrap(main: Callable[[T], Any]) -> Callable[[], Any]:
         import hydra
@@ -316,20 +436,22 @@ def recipe(name: str, schema: type[T], **register_kwargs: Any) -> Callable[[Call
             from hydra.core.hydra_config import HydraConfig
             from hydra.types import RunMode
 
-            # a worker imports this module here (registering the resolvers); through the module, since a
-            # pickled task carries copies of its globals
-            from stagewise_trl import hydra_config as module
-
-            if tables[0] is not None:
-                module._PRESETS.setdefault(name, tables[0])
-                module._PRESET_DEFAULTS.setdefault(name, tables[1])
+            tables.install()  # done already where the task was unpickled; here for a task run in place
             try:
                 obj = to_config(cfg)
             except ValueError as err:  # ConfigError, or a library check (make_env's) run by __post_init__
                 if HydraConfig.get().mode == RunMode.RUN:
                     raise SystemExit(f"{name}: invalid configuration: {err}") from None
                 raise
-            return main(obj)
+            try:
+                return main(obj)
+            except ConfigMismatchError as err:  # another configuration's run in this folder: one line, no traceback
+                if HydraConfig.get().mode != RunMode.RUN:
+                    raise
+                where = register_kwargs["run_dir"]  # "${run_dir}": the field that names the folder
+                field = where[2:-1] if where.startswith("${") and where.count("$") == 1 else "hydra.run.dir"
+                raise SystemExit(f"{name}: {err}. Give this run its own folder ({field}=...), "
+                                 "or remove that one to start over") from None
 
         hydra_main = hydra.main(version_base=None, config_path=None, config_name=name)(task)
 
@@ -344,15 +466,19 @@ def recipe(name: str, schema: type[T], **register_kwargs: Any) -> Callable[[Call
                 raise SystemExit(f"{name}: {err}") from None
             except Exception:  # a syntax error: Hydra's own parser reports it below
                 pass
-            if not (args.multirun or args.help or args.hydra_help or args.cfg or args.info or args.shell_completion):
-                # a single run: validate before Hydra makes the run folder, so a rejected value leaves nothing
+            _check_launcher(args.overrides)
+            if not (args.help or args.hydra_help or args.cfg or args.info or args.shell_completion):
+                # validate every run (each job of a sweep) before Hydra makes a folder or launches a job,
+                # so a rejected value leaves nothing and a sweep with one bad value launches none
                 app = [o for o in args.overrides if not o.lstrip("+~").startswith(("hydra.", "hydra/"))]
-                try:
-                    compose(name, app)
-                except ValueError as err:  # ConfigError, a library check run by __post_init__
-                    raise SystemExit(f"{name}: invalid configuration: {err}") from None
-                except Exception:  # noqa: BLE001 (a type or syntax error: Hydra reports it, creating nothing)
-                    pass
+                for job in _sweep_jobs(app) if args.multirun else [app]:
+                    try:
+                        compose(name, job)
+                    except ValueError as err:  # ConfigError, a library check run by __post_init__
+                        which = f" (sweep job {' '.join(job)}; no job was launched)" if args.multirun else ""
+                        raise SystemExit(f"{name}: invalid configuration{which}: {err}") from None
+                    except Exception:  # noqa: BLE001 (a type or syntax error: Hydra reports it, creating nothing)
+                        break
             return hydra_main()
 
         return entry

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -50,10 +51,10 @@ def test_overrides_reach_the_library_dataclasses_of_every_stage(touch):
         PretrainAutoencoderConfig, ObjectFixationConfig, HandFixationConfig, TouchConfig)
     assert (cfg.touch.reward, cfg.touch.protocol, cfg.touch.seed, cfg.touch.batch_size) == ("r_cart", "P2", 1, 64)
     assert cfg.stage0.seed == cfg.stage1.seed == cfg.stage2.seed == 1
-    assert cfg.stages_dir == "runs/x/seed1/stages" and cfg.run_dir == "runs/x/seed1/r_cart_P2_ddpg"
+    assert cfg.stages_dir == "runs/x/seed1/stages" and cfg.run_dir.startswith("runs/x/seed1/r_cart_P2_ddpg-")
     assert cfg.stage0.out == "runs/x/seed1/stages/autoencoder_64.pt"
     assert (cfg.stage1.out_dir, cfg.stage2.out_dir, cfg.touch.out_dir) == (
-        "runs/x/seed1/stages/stage1", "runs/x/seed1/stages/stage2", "runs/x/seed1/r_cart_P2_ddpg")
+        "runs/x/seed1/stages/stage1", "runs/x/seed1/stages/stage2", cfg.run_dir)
     assert list(cfg.touch.ball_xy) == [0.6, 0.1]
     # the laptop budget, and the fixation schedule that follows total_frames (1/8 evals, 1/4 checkpoints)
     assert (cfg.stage0.num_images, cfg.stage1.total_frames, cfg.touch.train_episodes) == (12_000, 24_000, 600)
@@ -116,12 +117,35 @@ def test_field_help_keeps_each_fields_documentation(touch):
     assert "reward" in rows and "stage2.sample_threshold" in rows
 
 
+def _folders(overrides):
+    cfg = compose("touch", ["out_dir=r", *overrides])
+    return (cfg.run_dir, cfg.stage0.out, cfg.stage1.out_dir, cfg.stage2.out_dir)
+
+
+def test_every_folder_tells_apart_the_settings_that_change_its_result(touch):
+    plain = ("r/seed0/r_cam_P1_ddpg", "r/seed0/stages/autoencoder_64.pt", "r/seed0/stages/stage1",
+             "r/seed0/stages/stage2")
+    assert _folders([]) == plain
+    assert _folders(["threads=2", "progress=false", "wandb_mode=disabled", "touch.train_episodes=600"]) == plain
+    assert _folders(["budget=tiny"]) == ("r/seed0/r_cam_P1_ddpg_tiny", "r/seed0/stages/autoencoder_32_tiny.pt",
+                                         "r/seed0/stages/stage1_tiny", "r/seed0/stages/stage2_tiny")
+    run, *stages = _folders(["touch.batch_size=64"])  # a stage-3 setting: only stage 3's folder
+    assert re.fullmatch(r"r/seed0/r_cam_P1_ddpg-[0-9a-f]{8}", run) and stages == list(plain[1:])
+    assert _folders(["touch.batch_size=64", "budget=tiny"])[0] == "r/seed0/r_cam_P1_ddpg_tiny" + run[-9:]
+    assert _folders(["touch.batch_size=48"])[0] != run
+    tagged = _folders(["stage1.total_frames=48000"])  # stage 1 and what follows it, not stages 0 and 2
+    assert tagged[0] != plain[0] and tagged[2] != plain[2] and (tagged[1], tagged[3]) == (plain[1], plain[3])
+    # the paper's budget trains stage 0 as the laptop's does: one autoencoder for both
+    paper = _folders(["budget=paper"])
+    assert paper[1] == plain[1] and paper[0] == "r/seed0/r_cam_P1_ddpg_paper" and paper[2].endswith("stage1_paper")
+
+
 # -- Hydra's settings: folders, launchers ------------------------------------------------------------------------
 def test_hydra_writes_into_the_run_folder_and_keeps_the_working_directory(touch):
     cfg = _hydra_cfg("touch", ["out_dir=runs/g", "seed=2", "reward=r_cart"])
     h = cfg.hydra
     assert h.job.chdir is False and h.job.name == "touch"
-    assert h.run.dir == "runs/g/seed2/r_cart_P1_ddpg"
+    assert h.run.dir == "runs/g/seed2/r_cart_P1_ddpg"  # at the defaults: no result tag
     assert (h.sweep.dir, h.sweep.subdir) == ("runs/g", "seed2/r_cart_P1_ddpg")  # multirun: the same folder
 
 

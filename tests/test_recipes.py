@@ -33,11 +33,11 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, capsy
     cfg = compose("touch", [f"out_dir={tmp_path}", *TINY_CHAIN])
     summary = touch.main(cfg)
     assert isinstance(stage0_calls[0], stage0.PretrainAutoencoderConfig) and stage0_calls[0].num_images == 40
-    run_dir = tmp_path / "seed0" / "r_cam_P1_ddpg"
+    run_dir = tmp_path / "seed0" / "r_cam_P1_ddpg_tiny"
     written = json.loads((run_dir / "summary.json").read_text())
     assert set(written["stages"]) == {"0", "1", "2", "q_fix", "3"}
-    for name in ("seed0/stages/autoencoder_32.pt", "seed0/stages/stage1/object_fixation.pt",
-                 "seed0/stages/stage2/hand_fixation.pt", "seed0/r_cam_P1_ddpg/results.json"):
+    for name in ("seed0/stages/autoencoder_32_tiny.pt", "seed0/stages/stage1_tiny/object_fixation.pt",
+                 "seed0/stages/stage2_tiny/hand_fixation.pt", "seed0/r_cam_P1_ddpg_tiny/results.json"):
         assert (tmp_path / name).is_file(), name
     test = summary["stages"]["3"]["test"]["last"]
     assert set(test) == {"exact", "perturbed"} and all(0 <= t["success_rate"] <= 1 for t in test.values())
@@ -65,7 +65,7 @@ def test_touch_recipe_baselines_need_no_learned_stage(tmp_path):
     touch = _load("touch")
     summary = touch.main(compose("touch", [f"out_dir={tmp_path}", "reward=r_cart", *TINY_CHAIN]))
     assert set(summary["stages"]) == {"3"} and not (tmp_path / "seed0" / "stages").exists()
-    assert (tmp_path / "seed0" / "r_cart_P1_ddpg" / "results.json").is_file()
+    assert (tmp_path / "seed0" / "r_cart_P1_ddpg_tiny" / "results.json").is_file()
 
 
 def test_strict_touch_event_is_the_terminal_event_the_sparse_reward_and_the_success(tmp_path):
@@ -74,9 +74,9 @@ def test_strict_touch_event_is_the_terminal_event_the_sparse_reward_and_the_succ
     shaping = make_reward("r_cart", touch_key="palm_touch_strict")[-1]
     assert "palm_touch_strict" in shaping.in_keys
     touch = _load("touch")
-    touch.main(compose("touch", [f"out_dir={tmp_path}", "reward=r_sparsePen", "touch.touch_event=strict",
-                                 *TINY_CHAIN]))
-    results = json.loads((tmp_path / "seed0" / "r_sparsePen_P1_ddpg" / "results.json").read_text())
+    cfg = compose("touch", [f"out_dir={tmp_path}", "reward=r_sparsePen", "touch.touch_event=strict", *TINY_CHAIN])
+    touch.main(cfg)
+    results = json.loads((Path(cfg.run_dir) / "results.json").read_text())
     assert results["touch_event"] == "strict" and results["config"]["touch_event"] == "strict"
     assert all("strict_touch_share" in t for t in results["test"]["last"].values())
 
@@ -91,7 +91,7 @@ def test_random_ball_baseline_holds_the_head_at_the_analytic_gaze_of_each_ball(t
     cfg = compose("touch", [f"out_dir={tmp_path}", "reward=r_cart", "ball=random", "touch.ball_pool_size=4",
                             "touch.test_ball_positions=2", *TINY_CHAIN])
     touch.main(cfg)
-    results = json.loads((tmp_path / "seed0" / "r_cart_P1_ddpg" / "results.json").read_text())
+    results = json.loads((Path(cfg.run_dir) / "results.json").read_text())
     for part in ("train", "test"):
         xy = np.array(results["ball_positions"][part])
         assert ((xy >= [BALL_REGION[0][0], BALL_REGION[1][0]]) & (xy <= [BALL_REGION[0][1], BALL_REGION[1][1]])).all()
@@ -134,10 +134,11 @@ def test_stage_3_trains_and_tests_alike_on_the_vectorized_and_the_dm_control_env
     results = {}
     for vectorized in (True, False):
         run = tmp_path / str(vectorized)
-        touch.main(compose("touch", [f"out_dir={run}", "reward=r_cart", "protocol=P2", *TINY_CHAIN,
-                                     f"touch.vectorized={str(vectorized).lower()}", "touch.video_episodes=0",
-                                     "touch.init_random_episodes=1"]))
-        run_dir = run / "seed0" / "r_cart_P2_ddpg"
+        cfg = compose("touch", [f"out_dir={run}", "reward=r_cart", "protocol=P2", *TINY_CHAIN,
+                                f"touch.vectorized={str(vectorized).lower()}", "touch.video_episodes=0",
+                                "touch.init_random_episodes=1"])
+        touch.main(cfg)
+        run_dir = Path(cfg.run_dir)
         checkpoint = load_artifact(run_dir / "train" / "checkpoint.pt", kind="checkpoint")["payload"]
         results[vectorized] = (json.loads((run_dir / "results.json").read_text()), checkpoint)
     (fast, fast_ckpt), (slow, slow_ckpt) = results[True], results[False]
@@ -149,3 +150,54 @@ def test_stage_3_trains_and_tests_alike_on_the_vectorized_and_the_dm_control_env
     fast_params, slow_params = fast_ckpt["update"]["loss"], slow_ckpt["update"]["loss"]
     assert fast_params.keys() == slow_params.keys()
     assert all(torch.equal(fast_params[k], slow_params[k]) for k in fast_params)
+
+
+def test_a_parallel_sweep_over_a_result_setting_gives_each_job_its_own_folder_and_record(tmp_path):
+    """`-m touch.batch_size=32,64`, two jobs at once: two folders, each whose Hydra config matches its results."""
+    import subprocess
+    import sys
+
+    import yaml
+
+    cmd = [sys.executable, str(RECIPES / "touch.py"), "-m", "budget=tiny", "reward=r_cart", "touch.batch_size=32,64",
+           f"out_dir={tmp_path}", "hydra.launcher.n_jobs=2"]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=RECIPES.parent)
+    assert run.returncode == 0, run.stderr[-3000:]
+    folders = sorted(p.parent for p in tmp_path.glob("seed0/*/results.json"))
+    assert [f.name for f in folders][0] == "r_cart_P1_ddpg_tiny"  # batch 32 is the default: the plain name
+    assert len(folders) == 2 and folders[1].name.startswith("r_cart_P1_ddpg_tiny-")
+    sizes = set()
+    for folder in folders:
+        hydra_cfg = yaml.safe_load((folder / ".hydra" / "config.yaml").read_text())
+        results = json.loads((folder / "results.json").read_text())
+        assert results["config"]["batch_size"] == hydra_cfg["touch"]["batch_size"]
+        hydra_run = yaml.safe_load((folder / ".hydra" / "hydra.yaml").read_text())["hydra"]["runtime"]
+        assert hydra_run["output_dir"] == str(folder)
+        sizes.add(results["config"]["batch_size"])
+    assert sizes == {32, 64}
+
+
+def test_a_run_that_meets_another_configurations_checkpoint_says_so_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    base = [sys.executable, str(RECIPES / "touch.py"), "budget=tiny", "reward=r_cart", f"out_dir={tmp_path}",
+            f"run_dir={tmp_path / 'one'}"]
+    assert subprocess.run(base, capture_output=True, timeout=600, cwd=RECIPES.parent).returncode == 0
+    run = subprocess.run([*base, "touch.batch_size=64"], capture_output=True, text=True, timeout=600,
+                         cwd=RECIPES.parent)
+    assert run.returncode == 1 and "Traceback" not in run.stderr
+    last = run.stderr.strip().splitlines()[-1]
+    assert "made with another configuration" in last and "batch_size: saved=32 current=64" in last
+    assert "run_dir=" in last
+
+
+def test_a_sweep_with_one_invalid_value_launches_no_job(tmp_path):
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, str(RECIPES / "touch.py"), "-m", "budget=tiny", "reward=r_cart", "touch.batch_size=32,0",
+           f"out_dir={tmp_path / 'grid'}"]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=RECIPES.parent)
+    assert run.returncode == 1 and "touch.batch_size=0" in run.stderr and "no job was launched" in run.stderr
+    assert not (tmp_path / "grid").exists()

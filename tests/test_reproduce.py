@@ -132,14 +132,14 @@ def test_a_tiny_grid_shares_one_stage_cache_and_is_aggregated(tmp_path):
     wall = time.perf_counter() - t0
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-5000:]
     assert "python recipes/touch.py -m" in run.stdout and "hydra.launcher.n_jobs=2" in run.stdout
-    summaries = [json.loads((grid / "seed0" / f"r_cam_{p}_ddpg" / "summary.json").read_text()) for p in ("P1", "P2")]
+    summaries = [json.loads((grid / "seed0" / f"r_cam_{p}_ddpg_tiny" / "summary.json").read_text()) for p in ("P1", "P2")]
     for k in ("0", "1", "2"):  # one run trained each stage, the other waited for it and reused it
         assert sorted(s["stages"][k]["reused"] for s in summaries) == [False, True], k
     stages = grid / "seed0" / "stages"
     assert sorted(p.name for p in stages.glob("**/*.pt") if p.parent.name != "train") == [
-        "autoencoder_32.pt", "hand_fixation.pt", "object_fixation.pt"]
+        "autoencoder_32_tiny.pt", "hand_fixation.pt", "object_fixation.pt"]
     for p in ("P1", "P2"):
-        run_dir = grid / "seed0" / f"r_cam_{p}_ddpg"
+        run_dir = grid / "seed0" / f"r_cam_{p}_ddpg_tiny"
         assert (run_dir / ".hydra" / "config.yaml").is_file() and (run_dir / "results.json").is_file()
     summary = json.loads((results / "summary.json").read_text())
     assert set(summary) == {"P1", "P2"} and all(set(summary[p]) == {"cam"} for p in summary)
@@ -168,4 +168,4 @@ def test_the_chain_config_composes_from_the_package_alone():
             "print(cfg.stage1.total_frames, cfg.touch.seed, cfg.run_dir)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["240", "3", "runs/touch/seed3/r_cam_P1_ddpg"]
+    assert out.stdout.split() == ["240", "3", "runs/touch/seed3/r_cam_P1_ddpg_tiny"]

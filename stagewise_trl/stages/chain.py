@@ -108,13 +108,16 @@ _FIXATION = {**_SHARED, "image_size": "${image_size}", "wandb_mode": "${wandb_mo
              # evaluations every 1/8 and checkpoints every 1/4 of the stage, on multiples of frames_per_batch
              "eval_every_frames": "${every:${.total_frames},${.frames_per_batch},8}",
              "checkpoint_every_frames": "${every:${.total_frames},${.frames_per_batch},4}"}
+# Every folder ends in a result tag (hydra_config's ${result_tag:...}): empty at the defaults, else the
+# non-default budget and a hash of the settings that differ, so runs that differ in result never share one.
 WIRING = {
     "stages_dir": "${out_dir}/seed${seed}/stages",
-    "run_dir": "${out_dir}/seed${seed}/${reward}_${protocol}_${algorithm}",
-    "stage0": {**_SHARED, "image_size": "${image_size}", "out": "${stages_dir}/autoencoder_${image_size}.pt",
-               "log_dir": "${stages_dir}/logs"},
-    "stage1": {**_FIXATION, "out_dir": "${stages_dir}/stage1"},
-    "stage2": {**_FIXATION, "out_dir": "${stages_dir}/stage2"},
+    "run_dir": "${out_dir}/seed${seed}/${reward}_${protocol}_${algorithm}"
+               "${result_tag:touch,touch,stage0,stage1,stage2,image_size,ball_xy,ball,q_fix_starts}",
+    "stage0": {**_SHARED, "image_size": "${image_size}", "log_dir": "${stages_dir}/logs",
+               "out": "${stages_dir}/autoencoder_${image_size}${result_tag:touch,stage0}.pt"},
+    "stage1": {**_FIXATION, "out_dir": "${stages_dir}/stage1${result_tag:touch,stage0,stage1,image_size}"},
+    "stage2": {**_FIXATION, "out_dir": "${stages_dir}/stage2${result_tag:touch,stage2,image_size}"},
     "touch": {**_SHARED, "out_dir": "${run_dir}", "reward": "${reward}", "protocol": "${protocol}",
               "algorithm": "${algorithm}", "ball_xy": "${ball_xy}", "ball": "${ball}", "wandb_mode": "${wandb_mode}",
               "wandb_group": "${wandb_group}"},
