@@ -137,7 +137,7 @@ def _result_tag(recipe: str, *paths: str, _root_: Any) -> str:
     covered = [k for k in _TAG_LEAVES[recipe] if any(k == p or k.startswith(p + ".") for p in paths)]
     presets = _PRESETS.get(recipe, {})
     tag, differ = "", {}
-    for field, options in presets.items():
+    for field in presets:
         option, default_option = _root_[field], _PRESET_DEFAULT_OPTIONS[recipe][field]
         if option != default_option and any(_option_value(recipe, field, option, k, _root_)
                                             != _option_value(recipe, field, default_option, k, _root_)

@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 from recipe_loader import load_recipe
 
-from stagewise_trl.config import ConfigError
 from stagewise_trl import report
+from stagewise_trl.config import ConfigError
 from stagewise_trl.hydra_config import compose
 
 ROOT = Path(__file__).resolve().parents[1]
