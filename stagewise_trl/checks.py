@@ -13,12 +13,13 @@ without importing the simulator (``stagewise_trl.tasks`` imports mujoco and dm_c
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-__all__ = ["FLOAT32_MAX", "is_bool", "is_finite_number", "check_int", "check_real", "check_float32",
+__all__ = ["torchrl_keys", "FLOAT32_MAX", "is_bool", "is_finite_number", "check_int", "check_real", "check_float32",
            "check_choice", "check_bool", "check_vector", "check_key", "check_keys", "check_device"]
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)  # the largest finite float32 (≈ 3.40282e+38)
@@ -130,6 +131,34 @@ def check_keys(name: str, keys: Any) -> list:
     if not (isinstance(keys, (list, tuple)) and keys and all(_is_key(k) for k in keys)):
         raise ValueError(f"{name} must be a non-empty list or tuple, each item {_KEY}, got {keys!r}")
     return list(keys)
+
+
+def torchrl_keys(owner: str, which: str, given: Any, named: Sequence[tuple[str, Any, Any]]) -> list:
+    """TorchRL's ``in_keys=`` / ``out_keys=`` mapped onto a transform's own key arguments.
+
+    ``named`` lists the arguments ``which`` stands for, in order: (name, value given, its default);
+    a value is a key or a list of keys (a group, e.g. one per camera). Without ``given`` the values
+    are returned as they are; with it, ``given`` (a key, or a list of them: TorchRL reads a str or a
+    tuple as one key) is split over the arguments by their sizes, and an argument also set by name
+    is refused, so the two spellings never disagree.
+    """
+    if given is None:
+        return [value for _, value, _ in named]
+    keys = [given] if isinstance(given, (str, tuple)) else list(given)
+    sizes = [len(value) if isinstance(value, list) else 1 for _, value, _ in named]
+    layout = ", ".join(f"{name} ({size})" if isinstance(value, list) else name
+                       for (name, value, _), size in zip(named, sizes))
+    if len(keys) != sum(sizes):
+        raise ValueError(f"{owner}: {which} holds {len(keys)} key(s), expected {sum(sizes)}: {layout}")
+    both = [name for name, value, default in named if value != default]
+    if both:
+        raise ValueError(f"{owner}: give the keys as {which}=[...] or by name ({', '.join(both)}=...), not both")
+    out, start = [], 0
+    for (name, value, _), size in zip(named, sizes):
+        part = keys[start:start + size]
+        out.append(check_keys(f"{which} ({name})", part) if isinstance(value, list) else check_key(which, part[0]))
+        start += size
+    return out
 
 
 # -- devices -------------------------------------------------------------------------------------------------

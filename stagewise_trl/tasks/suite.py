@@ -60,6 +60,15 @@ def make_env(name: str, num_envs: int = 1, seed: int | None = None, device: str 
     robot's dm_control environment (``dm_envs``: physics, task) to callers and tests that reach
     into it, and renders; the vectorised env has one ``mujoco.batch.Batch`` instead (``batch``).
     Every argument is validated before anything is built.
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> env = make_env("touch", num_envs=2, seed=0, protocol="P2")
+        >>> env.batch_size, env.action_spec.shape
+        (torch.Size([2]), torch.Size([2, 7]))
+        >>> check_env_specs(env)
+        >>> make_env("object_fixation", image_size=32).reset()["pixels_left"].shape  # one robot: batch []
+        torch.Size([32, 32, 3])
     """
     task_class(name).validate_options(options)
     num_envs = check_int("num_envs", num_envs, 1)

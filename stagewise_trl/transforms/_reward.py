@@ -36,7 +36,10 @@ class RewardTransform(Transform):
     specs are built (start-up) and on a TensorDict.
     """
 
-    #: appended to the missing-key error: what usually provides the inputs (subclasses set it)
+    #: appended to the missing-key error: what usually provides an input, per default input key (a
+    #: hint is shown only while that key is one of the inputs)
+    input_hints: dict = {}
+    #: a hint shown whatever the inputs
     input_hint: str = ""
 
     def __init__(self, in_keys: Sequence[NestedKey], out_key: NestedKey = "reward"):
@@ -60,7 +63,9 @@ class RewardTransform(Transform):
 
     @property
     def _what(self) -> str:
-        return f"{type(self).__name__}{f' ({self.input_hint})' if self.input_hint else ''}"
+        hints = [hint for key, hint in self.input_hints.items() if key in self.in_keys] + [self.input_hint]
+        hints = "; ".join(dict.fromkeys(h for h in hints if h))
+        return f"{type(self).__name__} ({hints})" if hints else type(self).__name__
 
     def _write(self, tensordict: TensorDictBase) -> TensorDictBase:
         require_keys(tensordict, self.in_keys, self._what)
@@ -96,7 +101,10 @@ class RewardTransform(Transform):
         return reward_spec
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        require_spec_keys(observation_spec, self.in_keys, self._what)  # every input is an observation
+        # every input is an observation or a done flag (a touch that ends the episode: "terminated")
+        done = self.parent.full_done_spec if self.parent is not None else Composite()
+        inputs = [k for k in self.in_keys if k not in done.keys(include_nested=True)]
+        require_spec_keys(observation_spec, inputs, self._what)
         if not self._is_reward:
             observation_spec[self.out_key] = self._spec(observation_spec)
         return observation_spec

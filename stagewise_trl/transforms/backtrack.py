@@ -8,6 +8,8 @@ action with the policy").
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
@@ -15,7 +17,7 @@ from torchrl.data import Categorical, Composite
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from stagewise_trl.checks import check_bool, check_int, check_key
+from stagewise_trl.checks import check_bool, check_int, check_key, torchrl_keys
 from stagewise_trl.transforms._offline import require_keys, require_spec_keys
 
 __all__ = ["DEFAULT_BUFFER_SIZE", "ContactBacktrack"]
@@ -64,12 +66,29 @@ class ContactBacktrack(Transform):
         q_key: arm joints (default ``"q_robot"``); blocked_key: bool (1,) "blocked by a contact
             other than the palm's touch" (default ``"blocked"``); action_key: Δq_robot.
         flag_key: the bool observation saying an action was replaced.
+        in_keys / out_keys: TorchRL's spelling: ``[q_key, blocked_key]`` / ``[flag_key]``.
+
+    ``clone()`` gives a transform with its own (empty) buffers, allocated at its env's first reset,
+    so an evaluation env built from a clone never touches the training env's buffers.
+
+    Examples:
+        >>> import torch
+        >>> from stagewise_trl.tasks import make_env
+        >>> from torchrl.envs import TransformedEnv
+        >>> env = TransformedEnv(make_env("touch", num_envs=2), ContactBacktrack())
+        >>> td = env.rollout(4)
+        >>> td["next", "backtracked"].dtype, env.transform.counts.tolist()
+        (torch.bool, [5, 5])
     """
 
     def __init__(self, buffer_size: int = DEFAULT_BUFFER_SIZE, *, enabled: bool = True,
                  q_key: NestedKey = "q_robot", blocked_key: NestedKey = "blocked",
-                 action_key: NestedKey = "action", flag_key: NestedKey = "backtracked"):
+                 action_key: NestedKey = "action", flag_key: NestedKey = "backtracked",
+                 in_keys: Sequence[NestedKey] | None = None, out_keys: Sequence[NestedKey] | None = None):
         buffer_size = check_int("buffer_size", buffer_size, 1)
+        q_key, blocked_key = torchrl_keys("ContactBacktrack", "in_keys", in_keys,
+                                          [("q_key", q_key, "q_robot"), ("blocked_key", blocked_key, "blocked")])
+        (flag_key,) = torchrl_keys("ContactBacktrack", "out_keys", out_keys, [("flag_key", flag_key, "backtracked")])
         enabled = check_bool("enabled", enabled)
         q_key, blocked_key = check_key("q_key", q_key), check_key("blocked_key", blocked_key)
         action_key, flag_key = check_key("action_key", action_key), check_key("flag_key", flag_key)
@@ -84,6 +103,13 @@ class ContactBacktrack(Transform):
         # setting to restore from a checkpoint.
         for name in ("_poses", "_count", "_head", "_low", "_high"):
             self.register_buffer(name, None, persistent=False)
+
+    def clone(self) -> ContactBacktrack:
+        # TorchRL's clone is shallow: the copy would share the buffer table, so a reset of the
+        # clone's env would reallocate (or clear) the original's ring buffers
+        copy = super().clone()
+        copy._buffers = {name: None for name in self._buffers}
+        return copy
 
     @property
     def active(self) -> bool:

@@ -30,7 +30,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
-from stagewise_trl.checks import check_bool, check_int, check_keys, check_real
+from stagewise_trl.checks import check_bool, check_int, check_keys, check_real, torchrl_keys
 from stagewise_trl.models.autoencoder import ConvAutoencoder, load_autoencoder, to_float_image
 from stagewise_trl.transforms._offline import (
     require_keys,
@@ -285,6 +285,15 @@ class _PeakDetector(Transform):
 UNCALIBRATED_REFERENCE_MASS = 6.0
 
 
+def _output_keys(owner: str, out_keys, position_keys, confidence_keys, default_positions, default_confidences):
+    """A detector's outputs from TorchRL's ``out_keys=[*position_keys, *confidence_keys]`` or by name."""
+    if out_keys is None:
+        return position_keys, confidence_keys
+    return tuple(torchrl_keys(owner, "out_keys", out_keys,
+                              [("position_keys", list(position_keys), list(default_positions)),
+                               ("confidence_keys", list(confidence_keys), list(default_confidences))]))
+
+
 class AnomalyDetector(_PeakDetector):
     """Object position per camera as the anomaly of the object-free autoencoder (paper §III-C).
 
@@ -305,6 +314,16 @@ class AnomalyDetector(_PeakDetector):
         opening_radius: grey morphological opening of the error map before the KDE (our choice,
             1 = 3x3 square; 0 = the paper's plain |I - AE(I)|): a blurry autoencoder leaves 1-2 px
             wide error lines along every edge of the scene, an object is a blob of >= 4 px.
+        out_keys: TorchRL's spelling of the outputs: ``[*position_keys, *confidence_keys]``.
+
+    Examples:
+        >>> from stagewise_trl.models import ConvAutoencoder
+        >>> from stagewise_trl.tasks import make_env
+        >>> from torchrl.envs import TransformedEnv
+        >>> env = TransformedEnv(make_env("object_fixation", num_envs=2, image_size=32),
+        ...                      AnomalyDetector(ConvAutoencoder(image_size=32)))
+        >>> env.reset()["object_px_left"].shape  # (x, y) pixels per robot
+        torch.Size([2, 2])
     """
 
     input_hint = "camera images: the fixation envs render them, touch with render=True"
@@ -314,7 +333,10 @@ class AnomalyDetector(_PeakDetector):
                  position_keys: Sequence[str] = ("object_px_left", "object_px_right"),
                  confidence_keys: Sequence[str] = ("object_conf_left", "object_conf_right"), *,
                  bandwidth: float = 2.5, iterations: int = 20, reference_mass: float | None = None,
-                 opening_radius: int = 1, channels_last: bool = True):
+                 opening_radius: int = 1, channels_last: bool = True, out_keys: Sequence[str] | None = None):
+        position_keys, confidence_keys = _output_keys("AnomalyDetector", out_keys, position_keys, confidence_keys,
+                                                      ("object_px_left", "object_px_right"),
+                                                      ("object_conf_left", "object_conf_right"))
         if isinstance(autoencoder, (str, Path)):
             autoencoder = load_autoencoder(autoencoder)
         elif not isinstance(autoencoder, ConvAutoencoder):
@@ -379,6 +401,15 @@ class DifferenceDetector(_PeakDetector):
             pixel fully changed; the renders are deterministic, so nothing but the fingers changes
             and a visible finger move measures >= 3.5 at 64x64).
         opening_radius: as for :class:`AnomalyDetector`, default 0: fingers are only 1-2 px wide.
+        in_keys / out_keys: TorchRL's spelling: ``[*before_keys, *after_keys]`` /
+            ``[*position_keys, *confidence_keys]``.
+
+    Examples:
+        >>> from stagewise_trl.tasks import make_env
+        >>> from torchrl.envs import TransformedEnv
+        >>> env = TransformedEnv(make_env("hand_fixation", num_envs=2, image_size=32), DifferenceDetector(bandwidth=3.0))
+        >>> env.reset()["hand_conf_right"].shape
+        torch.Size([2, 1])
     """
 
     input_hint = "images before and after the finger move: the hand_fixation env renders them"
@@ -389,7 +420,16 @@ class DifferenceDetector(_PeakDetector):
                  position_keys: Sequence[str] = ("hand_px_left", "hand_px_right"),
                  confidence_keys: Sequence[str] = ("hand_conf_left", "hand_conf_right"), *,
                  bandwidth: float = 6.0, iterations: int = 20, reference_mass: float = 1.0,
-                 opening_radius: int = 0, channels_last: bool = True):
+                 opening_radius: int = 0, channels_last: bool = True, in_keys: Sequence[str] | None = None,
+                 out_keys: Sequence[str] | None = None):
+        position_keys, confidence_keys = _output_keys("DifferenceDetector", out_keys, position_keys, confidence_keys,
+                                                      ("hand_px_left", "hand_px_right"),
+                                                      ("hand_conf_left", "hand_conf_right"))
+        if in_keys is not None:  # TorchRL's spelling: the 'before' images, then the 'after' ones
+            before_keys, after_keys = torchrl_keys(
+                "DifferenceDetector", "in_keys", in_keys,
+                [("before_keys", list(before_keys), ["pixels_left", "pixels_right"]),
+                 ("after_keys", list(after_keys), ["pixels_left_after", "pixels_right_after"])])
         before_keys, after_keys = check_keys("before_keys", before_keys), check_keys("after_keys", after_keys)
         if len(before_keys) != len(after_keys):
             raise ValueError(f"one 'after' key per 'before' key: {before_keys} vs {after_keys}")

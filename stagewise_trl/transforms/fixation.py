@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import unravel_key
 
-from stagewise_trl.checks import check_int, check_keys, check_real
+from stagewise_trl.checks import check_int, check_keys, check_real, torchrl_keys
 from stagewise_trl.transforms._offline import require_shape
 from stagewise_trl.transforms._reward import RewardTransform
 
@@ -70,16 +70,27 @@ class FixationReward(RewardTransform):
             observation (a second reward key would make ``env.reward_key`` ambiguous).
         min_confidence: below it a camera counts as "target not seen" (our choice, 0.5).
         fallback: that camera's reward then, in [-1, 1] (our choice: -1, the minimum).
+        in_keys / out_keys: TorchRL's spelling: ``[*position_keys, *confidence_keys]`` / ``[out_key]``.
 
     The reward spec is ``Bounded`` [-n, n] for n cameras, [-2, 2] for the two (paper: each camera's
     term lies in [-1, 1]).
+
+    Examples:
+        >>> from stagewise_trl.tasks import make_env
+        >>> from stagewise_trl.transforms import DifferenceDetector
+        >>> from torchrl.envs import Compose, TransformedEnv
+        >>> env = TransformedEnv(make_env("hand_fixation", num_envs=2, image_size=32),
+        ...                      Compose(DifferenceDetector(bandwidth=3.0), FixationReward(32, target="hand")))
+        >>> env.reward_spec.space.low.flatten().tolist(), env.rollout(2)["next", "reward"].shape
+        ([-2.0, -2.0], torch.Size([2, 2, 1]))
     """
 
     input_hint = "run the detector first"
 
     def __init__(self, image_size: int | Sequence[int], position_keys: Sequence[str] | None = None,
                  confidence_keys: Sequence[str] | None | str = "auto", *, target: str = "object",
-                 out_key: str = "reward", min_confidence: float = 0.5, fallback: float = -1.0):
+                 out_key: str = "reward", min_confidence: float = 0.5, fallback: float = -1.0,
+                 in_keys: Sequence[str] | None = None, out_keys: Sequence[str] | None = None):
         # every argument is checked first: a bad one otherwise fails later, in a comparison or in tensordict
         if not (isinstance(target, str) and target in ("object", "hand")):
             raise ValueError(f"unknown target {target!r}; valid: 'object', 'hand'")
@@ -92,6 +103,14 @@ class FixationReward(RewardTransform):
             confidence_keys = check_keys("confidence_keys", confidence_keys)
         if confidence_keys is not None and len(confidence_keys) != len(position_keys):
             raise ValueError(f"one confidence key per position key: {position_keys} vs {confidence_keys}")
+        if in_keys is not None:  # TorchRL's spelling: positions, then confidences (if any), per camera
+            default_positions = [f"{target}_px_left", f"{target}_px_right"]
+            named = [("position_keys", list(position_keys), default_positions)]
+            if confidence_keys is not None:
+                named.append(("confidence_keys", list(confidence_keys), [_confidence_key(k) for k in default_positions]))
+            position_keys, *rest = torchrl_keys("FixationReward", "in_keys", in_keys, named)
+            confidence_keys = rest[0] if rest else None
+        (out_key,) = torchrl_keys("FixationReward", "out_keys", out_keys, [("out_key", out_key, "reward")])
         fallback = check_real("fallback", fallback, ge=-1.0, le=1.0, note="the range of one camera's reward")
         min_confidence = check_real("min_confidence", min_confidence, ge=0.0, le=1.0)
         super().__init__(list(position_keys) + list(confidence_keys or ()), out_key)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -9,7 +11,7 @@ from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from stagewise_trl.checks import check_key
+from stagewise_trl.checks import check_key, torchrl_keys
 from stagewise_trl.transforms._offline import (
     require_keys,
     require_shape,
@@ -38,11 +40,23 @@ class HandEyeLookup(Transform):
             ``stagewise_trl.models.HandEyeMLP``.
         in_key: arm joints (default ``"q_robot"``).
         out_key: the virtual camera angles (default ``"q_virt"``).
+        in_keys / out_keys: TorchRL's spelling of the same keys (``[in_key]`` / ``[out_key]``).
+
+    Examples:
+        >>> from stagewise_trl.models import HandEyeMLP
+        >>> from stagewise_trl.tasks import make_env
+        >>> from torchrl.envs import TransformedEnv
+        >>> env = TransformedEnv(make_env("touch", num_envs=2), HandEyeLookup(HandEyeMLP()))
+        >>> env.reset()["q_virt"].shape
+        torch.Size([2, 3])
     """
 
-    def __init__(self, hand_eye: nn.Module, in_key: NestedKey = "q_robot", out_key: NestedKey = "q_virt"):
+    def __init__(self, hand_eye: nn.Module, in_key: NestedKey = "q_robot", out_key: NestedKey = "q_virt", *,
+                 in_keys: Sequence[NestedKey] | None = None, out_keys: Sequence[NestedKey] | None = None):
         if not isinstance(hand_eye, nn.Module):
             raise TypeError(f"hand_eye must be an nn.Module mapping (..., 7) -> (..., 3), got {type(hand_eye).__name__}")
+        (in_key,) = torchrl_keys("HandEyeLookup", "in_keys", in_keys, [("in_key", in_key, "q_robot")])
+        (out_key,) = torchrl_keys("HandEyeLookup", "out_keys", out_keys, [("out_key", out_key, "q_virt")])
         super().__init__(in_keys=[check_key("in_key", in_key)], out_keys=[check_key("out_key", out_key)])
         self.in_key, self.out_key = self.in_keys[0], self.out_keys[0]
         self.hand_eye = hand_eye.eval().requires_grad_(False)

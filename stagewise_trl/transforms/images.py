@@ -25,14 +25,28 @@ class DownsampleImages(Transform):
     """uint8 (..., H, W, 3) -> uint8 (..., H/f, W/f, 3): the mean of each f x f block, rounded.
 
     Args:
-        in_keys: image keys, replaced in place (default both head cameras).
+        in_keys: image keys (default both head cameras).
         factor: integer downsampling factor; H and W must be multiples of it.
+        out_keys: where the small images go (default: ``in_keys``, replaced in place).
+
+    Examples:
+        >>> from stagewise_trl.tasks import make_env
+        >>> from torchrl.envs import TransformedEnv
+        >>> env = TransformedEnv(make_env("object_fixation", num_envs=2, image_size=32),
+        ...                      DownsampleImages(out_keys=["small_left", "small_right"]))
+        >>> td = env.reset()
+        >>> td["pixels_left"].shape, td["small_left"].shape
+        (torch.Size([2, 32, 32, 3]), torch.Size([2, 16, 16, 3]))
     """
 
-    def __init__(self, in_keys: Sequence[str] = ("pixels_left", "pixels_right"), factor: int = 2) -> None:
+    def __init__(self, in_keys: Sequence[str] = ("pixels_left", "pixels_right"), factor: int = 2,
+                 out_keys: Sequence[str] | None = None) -> None:
         factor = check_int("factor", factor, 1)
         in_keys = check_keys("in_keys", in_keys)
-        super().__init__(in_keys=in_keys, out_keys=list(in_keys))
+        out_keys = list(in_keys) if out_keys is None else check_keys("out_keys", out_keys)
+        if len(out_keys) != len(in_keys):
+            raise ValueError(f"DownsampleImages: one out_key per in_key: {in_keys} vs {out_keys}")
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.factor = factor
 
     def _call(self, next_tensordict):
@@ -62,7 +76,7 @@ class DownsampleImages(Transform):
         return write_root_and_next(tensordict, self.in_keys, self._call, root=True, what="DownsampleImages")
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        for key in self.in_keys:
+        for key, out_key in zip(self.in_keys, self.out_keys):
             if key not in observation_spec.keys(True):
                 raise KeyError(f"DownsampleImages: no {key!r} in the observation spec; keys: "
                                f"{sorted(map(str, observation_spec.keys(True, True)))}")
@@ -71,5 +85,5 @@ class DownsampleImages(Transform):
             if h % self.factor or w % self.factor:
                 raise ValueError(f"{key}: {h}x{w} px is not a multiple of factor {self.factor}")
             shape = (*src.shape[:-3], h // self.factor, w // self.factor, c)
-            observation_spec[key] = Bounded(low=0, high=255, shape=shape, dtype=torch.uint8, device=src.device)
+            observation_spec[out_key] = Bounded(low=0, high=255, shape=shape, dtype=torch.uint8, device=src.device)
         return observation_spec

@@ -22,7 +22,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite
 
-from stagewise_trl.checks import check_key, check_real
+from stagewise_trl.checks import check_key, check_real, torchrl_keys
 from stagewise_trl.transforms._offline import require_shape
 from stagewise_trl.transforms._reward import RewardTransform
 
@@ -52,15 +52,28 @@ class SparsePenalty(RewardTransform):
         penalty: the reward of a step without a palm touch (paper: -0.0125, which "penalizes each
             unsuccessful movement"); 0 gives the pure sparse reward r_sparse (eq. 8), an ablation.
         out_key: ``"reward"`` or an observation key (see :class:`RewardTransform`).
+        in_keys / out_keys: TorchRL's spelling: ``[touch_key]`` / ``[out_key]``.
+
+    The flag may live in the done spec (``touch_key="terminated"``: a touch ends the episode).
 
     Spec: ``Bounded`` [penalty, 1], float32 (1,).
+
+    Examples:
+        >>> from stagewise_trl.tasks import make_env
+        >>> from torchrl.envs import TransformedEnv
+        >>> env = TransformedEnv(make_env("touch", num_envs=2), SparsePenalty())
+        >>> env.rollout(3)["next", "reward"].shape
+        torch.Size([2, 3, 1])
     """
 
-    input_hint = "the touch env emits 'palm_touch'"
+    input_hints = {"palm_touch": "the touch env emits 'palm_touch'"}
 
     def __init__(self, touch_key: NestedKey = "palm_touch", *, penalty: float = SPARSE_PENALTY,
-                 out_key: NestedKey = "reward"):
+                 out_key: NestedKey = "reward", in_keys: Sequence[NestedKey] | None = None,
+                 out_keys: Sequence[NestedKey] | None = None):
         penalty = check_real("penalty", penalty, le=0.0, note=f"paper: {SPARSE_PENALTY}")
+        (touch_key,) = torchrl_keys("SparsePenalty", "in_keys", in_keys, [("touch_key", touch_key, "palm_touch")])
+        (out_key,) = torchrl_keys("SparsePenalty", "out_keys", out_keys, [("out_key", out_key, "reward")])
         super().__init__([check_key("touch_key", touch_key)], out_key)
         self.touch_key = self.in_keys[0]
         self.penalty = penalty
@@ -158,20 +171,39 @@ class CameraSpaceShaping(_DistanceShaping):
         q_virt_key: the hand's virtual camera angles (default ``"q_virt"``). The ``r_cam_oracle``
             ablation uses ``("privileged", "hand_fixation_q_camera")`` with q_fix the analytic ball
             fixation (e.g. ``q_fix_key=("privileged", "object_fixation_q_camera")``).
-        touch_key: bool (1,) palm-touch flag.
+        touch_key: bool (1,) palm-touch flag (an observation, or a done key such as ``"terminated"``).
         out_key: ``"reward"`` or an observation key.
+        in_keys / out_keys: TorchRL's spelling: ``[q_virt_key, touch_key]`` with a constant q_fix,
+            ``[q_virt_key, q_fix_key, touch_key]`` without one / ``[out_key]``.
 
     Spec: ``Unbounded`` float32 (1,) (at most 1; no lower bound since q_virt is unbounded).
+
+    Examples:
+        >>> from stagewise_trl.models import HandEyeMLP
+        >>> from stagewise_trl.tasks import make_env
+        >>> from stagewise_trl.transforms import HandEyeLookup
+        >>> from torchrl.envs import Compose, TransformedEnv
+        >>> env = TransformedEnv(make_env("touch", num_envs=2),
+        ...                      Compose(HandEyeLookup(HandEyeMLP()), CameraSpaceShaping(q_fix=[0.5, 0.1, -0.1])))
+        >>> env.rollout(3)["next", "reward"].shape
+        torch.Size([2, 3, 1])
     """
 
     slope_name = "c_cam"
     paper_slope = C_CAM
     key_names = ("q_virt_key", "q_fix_key")
-    input_hint = "put HandEyeLookup before it for 'q_virt'"
+    input_hints = {"q_virt": "put HandEyeLookup before it for 'q_virt'",
+                   "palm_touch": "the touch env emits 'palm_touch'"}
 
     def __init__(self, q_fix: torch.Tensor | Sequence[float] | None = None, *, q_fix_key: NestedKey | None = None,
                  c_cam: float = C_CAM, q_virt_key: NestedKey = "q_virt", touch_key: NestedKey = "palm_touch",
-                 out_key: NestedKey = "reward"):
+                 out_key: NestedKey = "reward", in_keys: Sequence[NestedKey] | None = None,
+                 out_keys: Sequence[NestedKey] | None = None):
+        named = [("q_virt_key", q_virt_key, "q_virt")] + ([("q_fix_key", q_fix_key, None)] if q_fix is None else [])
+        keys = torchrl_keys("CameraSpaceShaping", "in_keys", in_keys, [*named, ("touch_key", touch_key, "palm_touch")])
+        q_virt_key, touch_key = keys[0], keys[-1]
+        q_fix_key = keys[1] if len(keys) == 3 else q_fix_key
+        (out_key,) = torchrl_keys("CameraSpaceShaping", "out_keys", out_keys, [("out_key", out_key, "reward")])
         if (q_fix is None) == (q_fix_key is None):
             raise ValueError("give exactly one of q_fix (a (3,) constant) and q_fix_key (an observation key); "
                              f"got q_fix={q_fix!r}, q_fix_key={q_fix_key!r}")
@@ -216,20 +248,35 @@ class CartesianShaping(_DistanceShaping):
             distance stays at least a ball radius, 0.045 m, and the term below c_cart * 0.045).
         c_cart: slope, < 0 (paper Table I: -1/40, chosen so the term takes about the values of
             r_cam's).
-        touch_key: bool (1,) palm-touch flag.
+        touch_key: bool (1,) palm-touch flag (an observation, or a done key such as ``"terminated"``).
         out_key: ``"reward"`` or an observation key.
+        in_keys / out_keys: TorchRL's spelling: ``[palm_key, target_key, touch_key]`` / ``[out_key]``.
 
     Spec: ``Unbounded`` float32 (1,) (at most 1).
+
+    Examples:
+        >>> from stagewise_trl.tasks import make_env
+        >>> from torchrl.envs import TransformedEnv
+        >>> env = TransformedEnv(make_env("touch", num_envs=2), CartesianShaping())
+        >>> bool((env.rollout(3)["next", "reward"] < 0).all())  # no touch: minus a slope times a distance
+        True
     """
 
     slope_name = "c_cart"
     paper_slope = C_CART
     key_names = ("palm_key", "target_key")
-    input_hint = "the touch env emits them under 'privileged'"
+    input_hints = {("privileged", "palm_pos"): "the touch env emits them under 'privileged'",
+                   "palm_touch": "the touch env emits 'palm_touch'"}
 
     def __init__(self, palm_key: NestedKey = ("privileged", "palm_pos"),
                  target_key: NestedKey = ("privileged", "object_pos"), *, c_cart: float = C_CART,
-                 touch_key: NestedKey = "palm_touch", out_key: NestedKey = "reward"):
+                 touch_key: NestedKey = "palm_touch", out_key: NestedKey = "reward",
+                 in_keys: Sequence[NestedKey] | None = None, out_keys: Sequence[NestedKey] | None = None):
+        palm_key, target_key, touch_key = torchrl_keys(
+            "CartesianShaping", "in_keys", in_keys,
+            [("palm_key", palm_key, ("privileged", "palm_pos")), ("target_key", target_key, ("privileged", "object_pos")),
+             ("touch_key", touch_key, "palm_touch")])
+        (out_key,) = torchrl_keys("CartesianShaping", "out_keys", out_keys, [("out_key", out_key, "reward")])
         super().__init__(palm_key, target_key, slope=c_cart, touch_key=touch_key, out_key=out_key)
 
     palm_key = property(lambda self: self.point_key)
