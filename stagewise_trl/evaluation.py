@@ -313,17 +313,22 @@ class TrainSuccessCounter:
 
 @torch.no_grad()
 def touch_test(policy, env_fn: Callable[[], EnvBase], *, episodes: int, seed: int, max_steps: int = 100,
-               success_key: str = "palm_touch") -> dict[str, float]:
+               success_key: str = "palm_touch", progress: str | None = None) -> dict[str, float]:
     """Test episodes of a touch policy (run as given; wrap in DETERMINISTIC for noise-free tests).
 
     Per episode (the first of each robot in a rollout): success = ``success_key`` (the palm touch, or
     ``palm_touch_strict`` for the strict event) at some step; of the touches, the share with the palm
     facing the ball (``privileged/palm_facing_object`` at the touch step) and the share that were
     strict touches (pad contact normal within 45° of the pad's); and the share of episodes in which
-    another link touched the ball.
+    another link touched the ball. ``progress``: the label of a progress bar over the episodes (none if None).
     """
     env = env_fn()
     env.set_seed(seed)
+    bar = None
+    if progress is not None:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=episodes, desc=progress, unit="episode", dynamic_ncols=True, leave=False)
     succ, facing, strict, other, lengths = [], [], [], [], []
     while len(succ) < episodes:
         roll, before_end = first_episodes(env.rollout(max_steps, policy, break_when_any_done=False))
@@ -337,6 +342,10 @@ def touch_test(policy, env_fn: Callable[[], EnvBase], *, episodes: int, seed: in
         strict += [bool(f[t].any()) if t.any() else None for f, t in zip(true_palm, touch)]
         other += contact.any(-1).tolist()
         lengths += before_end.sum(-1).tolist()
+        if bar is not None:
+            bar.update(min(len(succ), episodes) - bar.n)
+    if bar is not None:
+        bar.close()
     env.close()
     succ, other, lengths = succ[:episodes], other[:episodes], lengths[:episodes]
     facing = [f for f in facing[:episodes] if f is not None]

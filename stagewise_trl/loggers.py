@@ -38,6 +38,7 @@ class RunLoggers:
             loggers.append(WandbLogger(config.wandb_name or f"{config.exp_name}/seed{config.seed}",
                                        offline=config.wandb_mode == "offline", save_dir=str(out_dir),
                                        project=config.wandb_project, group=config.wandb_group or None,
+                                       entity=getattr(config, "wandb_entity", "") or None,
                                        log_env_packages=False, config=dict(full_config)))
         if new_run:
             for lg in loggers:
@@ -48,6 +49,28 @@ class RunLoggers:
         for lg in self.loggers:
             for name, value in metrics.items():
                 lg.log_scalar(name, float(value), step=step)
+
+    def summarize(self, values: Mapping[str, float | None]) -> None:
+        """Put a run's results (its tests) in the wandb run's summary, where a dashboard's table reads them."""
+        for exp in self._wandb_runs():
+            exp.summary.update({k: v for k, v in values.items() if v is not None})
+
+    def log_files(self, *, video: str | Path | None = None, image: str | Path | None = None,
+                  step: int | None = None) -> None:
+        """Attach a test video (mp4) and a curve (png) to the wandb run (``test/video``, ``test/curve``)."""
+        import wandb
+
+        media = {}
+        if video is not None and Path(video).is_file():
+            media["test/video"] = wandb.Video(str(video), format="mp4")
+        if image is not None and Path(image).is_file():
+            media["test/curve"] = wandb.Image(str(image))
+        for exp in self._wandb_runs():
+            if media:
+                exp.log(media, step=step)
+
+    def _wandb_runs(self) -> list[Any]:
+        return [lg.experiment for lg in self.loggers if hasattr(getattr(lg, "experiment", None), "summary")]
 
     def close(self) -> None:
         for lg in self.loggers:

@@ -91,6 +91,8 @@ class TrainerConfig:
     wandb_mode: str = param("offline", "wandb: offline | online | disabled (our choice: offline, no account needed)",
                             affects_result=False)
     wandb_project: str = param("stagewise_trl", "wandb project (our choice)", affects_result=False)
+    wandb_entity: str = param("", "wandb entity: a user or team (our choice: empty = wandb's default)",
+                              affects_result=False)
     wandb_group: str = param("", "wandb run group, e.g. one grid of runs (our choice: none)",
                              affects_result=False)
     wandb_name: str = param("", "wandb run name (our choice: empty = '<exp_name>/seed<seed>')",
@@ -335,7 +337,7 @@ class OffPolicyTrainer:
                 bar.close()
             if collector is not None:
                 collector.shutdown()
-            self.loggers.close()
+        # the loggers stay open for the caller's results (RunLoggers.summarize, log_files) until close()
         return self._write_summary()
 
     # -- the loop's steps -------------------------------------------------------------------
@@ -409,10 +411,14 @@ class OffPolicyTrainer:
     def _progress_bar(self):
         from tqdm.auto import tqdm
 
+        if self.config.total_episodes:  # an episode budget (stage 3): count what ends the run
+            return tqdm(total=self.config.total_episodes, initial=min(self.episodes, self.config.total_episodes),
+                        unit="episode", dynamic_ncols=True)
         return tqdm(total=self.config.total_frames, initial=self.frames, unit="frame", dynamic_ncols=True)
 
     def _show_progress(self, bar, frames: int) -> None:
-        bar.update(frames)
+        done = min(self.episodes, self.config.total_episodes) if self.config.total_episodes else self.frames
+        bar.update(done - bar.n)
         if self.eval_history:
             bar.set_postfix(eval=f"{self.eval_history[-1][self.score_name]:.3g}", best=f"{self.best_score:.3g}")
 
@@ -427,6 +433,7 @@ class OffPolicyTrainer:
         return summary
 
     def close(self) -> None:
+        self.loggers.close()
         if not self.env.is_closed:
             self.env.close()
         if self.evaluation is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from pathlib import Path
 
 import pytest
@@ -23,7 +24,7 @@ _load = load_recipe
 TINY_CHAIN = ["budget=tiny"]  # image_size 32, 40 renders x 1 epoch, 240 fixation frames, 4 touch episodes
 
 
-def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, capsys, monkeypatch):
+def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, caplog, monkeypatch):
     from stagewise_trl.stages import autoencoder as stage0
 
     touch = _load("touch")
@@ -31,6 +32,7 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, capsy
     real_run = stage0.run
     monkeypatch.setattr(stage0, "run", lambda c: stage0_calls.append(c) or real_run(c))  # records, runs the real one
     cfg = compose("touch", [f"out_dir={tmp_path}", *TINY_CHAIN])
+    caplog.set_level(logging.INFO, logger="stagewise_trl.chain")
     summary = touch.main(cfg)
     assert isinstance(stage0_calls[0], stage0.PretrainAutoencoderConfig) and stage0_calls[0].num_images == 40
     run_dir = tmp_path / "seed0" / "r_cam_P1_ddpg_tiny"
@@ -43,7 +45,7 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, capsy
     assert set(test) == {"exact", "perturbed"} and all(0 <= t["success_rate"] <= 1 for t in test.values())
     assert len(summary["stages"]["q_fix"]["q_fix"]) == 3
     assert written["config"]["touch"]["train_episodes"] == 4 and written["machine"]["cores"] >= 1
-    assert "test success (r_cam, P1" in capsys.readouterr().out
+    assert "test success (r_cam, P1" in caplog.text
     again = touch.main(cfg)  # the same command: every stage's artifact is reused, stage 3 resumes at its end
     assert all(again["stages"][k]["reused"] for k in ("0", "1", "2"))
 
@@ -201,3 +203,39 @@ def test_a_sweep_with_one_invalid_value_launches_no_job(tmp_path):
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=RECIPES.parent)
     assert run.returncode == 1 and "touch.batch_size=0" in run.stderr and "no job was launched" in run.stderr
     assert not (tmp_path / "grid").exists()
+
+
+def _wandb_summary_value(record_file: Path, key: str):
+    """A summary value from an offline wandb run's record file (its protobuf: the key, then value_json)."""
+    data = record_file.read_bytes()
+    at = data.rfind(key.encode() + b"\x82\x01")  # SummaryItem: key, then field 16 (value_json)
+    assert at >= 0, f"{key} is not in the wandb summary"
+    start = at + len(key) + 2
+    return json.loads(data[start + 1:start + 1 + data[start]])
+
+
+def test_wandb_gets_the_test_results_the_video_and_the_curve_and_the_log_file_the_results(tmp_path):
+    import subprocess
+    import sys
+
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(RECIPES / "touch.py"), "budget=tiny", "reward=r_cart", f"out_dir={tmp_path}",
+           f"run_dir={run_dir}", "wandb_mode=offline", "wandb_project=my_project", "touch.wandb_name=my_run",
+           "touch.video_episodes=1", "progress=true"]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=RECIPES.parent)
+    assert run.returncode == 0, run.stderr[-3000:]
+    results = json.loads((run_dir / "results.json").read_text())
+    (wandb_run,) = (run_dir / "train" / "wandb").glob("offline-run-*")
+    (record,) = wandb_run.glob("run-*.wandb")
+    assert _wandb_summary_value(record, "test/last/exact/success") == results["test"]["last"]["exact"]["success_rate"]
+    assert _wandb_summary_value(record, "test/random_policy_touch_rate") == results["random_policy_touch_rate"]
+    assert b"my_project" in record.read_bytes() and b"my_run" in record.read_bytes()
+    assert list(wandb_run.glob("files/media/videos/test/video_*.mp4")) and results["video"]
+    assert list(wandb_run.glob("files/media/images/test/curve_*.png"))
+    # the stage header and the results reach Hydra's log file, and a share with nothing to count reads "—"
+    text = (run_dir / "touch.log").read_text()
+    assert "[stage 3] touching with r_cart" in text and "test success (r_cart, P1" in text
+    if results["test"]["last"]["exact"]["success_rate"] == 0:
+        assert "palm facing — of touches" in text
+    # the training bar counts episodes (the run's budget), the tests have bars of their own
+    assert "4/4 [" in run.stderr and "episode/s" in run.stderr and "test last policy, exact" in run.stderr

@@ -40,6 +40,8 @@ from stagewise_trl.stages.touch import (
 )
 from stagewise_trl.tasks import PROTOCOLS
 
+log = logging.getLogger("stagewise_trl.chain")
+
 __all__ = ["TouchRecipeConfig", "BUDGETS", "WIRING", "TOUCH_RECIPE", "register_touch_recipe", "run_chain"]
 
 
@@ -54,7 +56,7 @@ class TouchRecipeConfig:
     keys are wired by interpolations in the registered config, not by these Python defaults.
     """
 
-    out_dir: str = param("runs/touch", "root folder of the run, or of a grid of runs")
+    out_dir: str = param("runs/touch", "root folder of the run, or of a grid of runs", affects_result=False)
     budget: str = param("laptop", "the sizes of every stage: laptop | paper | tiny (see below); a key set on the "
                                   "command line wins over the budget's")
     reward: str = param("r_cam", "touch reward: " + " | ".join(REWARDS) + " (r_cam: the paper's method)")
@@ -66,14 +68,22 @@ class TouchRecipeConfig:
     ball: str = param("fixed", "fixed: the ball at ball_xy (paper) | random: a new ball each episode, q_fix by "
                                "stage 1 at every position of the pool (ours; see touch.ball)")
     q_fix_starts: int = param(10, "q_fix: initial gazes the stage-1 policy fixates the ball from (our choice)")
-    threads: int = param(1, "torch threads per run (1 is fastest on a shared 2-core CPU)")
-    wandb_mode: str = param("offline", "wandb: offline | online | disabled (offline: wandb sync later)")
-    wandb_group: str = param("", "wandb group of every stage's run (a grid's name; our choice: none)")
-    progress: bool = param(True, "tqdm progress bars (our choice)")
+    threads: int = param(1, "torch threads per run (1 is fastest on a shared 2-core CPU)", affects_result=False)
+    wandb_mode: str = param("offline", "wandb: offline | online | disabled (offline: wandb sync later)",
+                            affects_result=False)
+    wandb_group: str = param("", "wandb group of every stage's run (a grid's name; our choice: none)",
+                             affects_result=False)
+    wandb_project: str = param("stagewise_trl", "wandb project of every stage's run (our choice)",
+                               affects_result=False)
+    wandb_entity: str = param("", "wandb entity (user or team) of every stage's run (empty: wandb's default)",
+                              affects_result=False)
+    progress: bool = param(True, "tqdm progress bars (our choice)", affects_result=False)
     stages_dir: str = param("???", "stage cache of stages 0-2, shared by every run of a seed "
-                                   "(default <out_dir>/seed<seed>/stages)")
+                                   "(default <out_dir>/seed<seed>/stages)", affects_result=False)
     run_dir: str = param("???", "this run's stage-3 folder, Hydra's .hydra/ and log included "
-                                "(default <out_dir>/seed<seed>/<reward>_<protocol>_<algorithm>)")
+                                "(default <out_dir>/seed<seed>/<reward>_<protocol>_<algorithm>[_<budget>][-<hash>]: "
+                                "a budget other than laptop, and a hash of the other settings that change the "
+                                "result)", affects_result=False)
     stage0: PretrainAutoencoderConfig = node(PretrainAutoencoderConfig, "stage 0: the autoencoder")
     stage1: ObjectFixationConfig = node(ObjectFixationConfig, "stage 1: object fixation")
     stage2: HandFixationConfig = node(HandFixationConfig, "stage 2: hand fixation and f_eta")
@@ -104,7 +114,9 @@ class TouchRecipeConfig:
 
 # The registered config: the folders, and the stage keys tied to the top-level ones.
 _SHARED = {"seed": "${seed}", "threads": "${threads}", "progress": "${progress}"}
-_FIXATION = {**_SHARED, "image_size": "${image_size}", "wandb_mode": "${wandb_mode}", "wandb_group": "${wandb_group}",
+_WANDB = {"wandb_mode": "${wandb_mode}", "wandb_group": "${wandb_group}", "wandb_project": "${wandb_project}",
+          "wandb_entity": "${wandb_entity}"}
+_FIXATION = {**_SHARED, **_WANDB, "image_size": "${image_size}",
              # evaluations every 1/8 and checkpoints every 1/4 of the stage, on multiples of frames_per_batch
              "eval_every_frames": "${every:${.total_frames},${.frames_per_batch},8}",
              "checkpoint_every_frames": "${every:${.total_frames},${.frames_per_batch},4}"}
@@ -119,8 +131,7 @@ WIRING = {
     "stage1": {**_FIXATION, "out_dir": "${stages_dir}/stage1${result_tag:touch,stage0,stage1,image_size}"},
     "stage2": {**_FIXATION, "out_dir": "${stages_dir}/stage2${result_tag:touch,stage2,image_size}"},
     "touch": {**_SHARED, "out_dir": "${run_dir}", "reward": "${reward}", "protocol": "${protocol}",
-              "algorithm": "${algorithm}", "ball_xy": "${ball_xy}", "ball": "${ball}", "wandb_mode": "${wandb_mode}",
-              "wandb_group": "${wandb_group}"},
+              "algorithm": "${algorithm}", "ball_xy": "${ball_xy}", "ball": "${ball}", **_WANDB},
 }
 
 # budget=...: the sizes of every stage (training episodes of stage 3 per protocol, paper Table II)
@@ -156,13 +167,18 @@ def register_touch_recipe() -> None:
              **TOUCH_RECIPE)
 
 
-def _print_fixation_test(test: dict) -> None:
+def _share(x: float | None) -> str:
+    """A share as a percentage; "—" where there was nothing to count (no touch: no palm-facing share)."""
+    return "—" if x is None or x != x else f"{x:.0%}"
+
+
+def _log_fixation_test(test: dict) -> None:
     p = test["policy"]
     lost = test.get("lost_share")  # artifacts from before the lost-target count have none
     verdict = "FAILED: " if test.get("failed") else ""
-    print(f"        {verdict}test median {p['final_median_px_left']:.2f} / {p['final_median_px_right']:.2f} px, "
-          f"p90 {p['final_p90_px_left']:.1f} / {p['final_p90_px_right']:.1f} px (left / right) on {test['scenes']} "
-          f"scenes" + (f", target lost in {lost:.0%}" if lost is not None else ""))
+    log.info(f"        {verdict}test median {p['final_median_px_left']:.2f} / {p['final_median_px_right']:.2f} px, "
+             f"p90 {p['final_p90_px_left']:.1f} / {p['final_p90_px_right']:.1f} px (left / right) on "
+             f"{test['scenes']} scenes" + (f", target lost in {lost:.0%}" if lost is not None else ""))
 
 
 def run_chain(cfg: TouchRecipeConfig) -> dict:
@@ -175,51 +191,51 @@ def run_chain(cfg: TouchRecipeConfig) -> dict:
     t0 = time.perf_counter()
     q_fix = f_eta = None
     if needs_stages(cfg.reward):
-        print(f"[stage 0] autoencoder of the object-free scene -> {cfg.stages_dir}")
+        log.info(f"[stage 0] autoencoder of the object-free scene -> {cfg.stages_dir}")
         t = time.perf_counter()
         s0 = stage0.run(cfg.stage0)
         summary["stages"]["0"] = {"artifact": s0["artifact"], "reused": s0["reused"], "val_loss": s0.get("val_loss"),
                                   "wall_s": time.perf_counter() - t}  # wall_s: building, or waiting and reusing
-        print("[stage 1] object fixation from pixels")
+        log.info("[stage 1] object fixation from pixels")
         t = time.perf_counter()
         s1 = run_object_fixation(cfg.stage1, s0["artifact"])
         summary["stages"]["1"] = {"artifact": s1["artifact"], "reused": s1["reused"], "test": s1["test"]["policy"],
                                   "wall_s": time.perf_counter() - t}
-        _print_fixation_test(s1["test"])
-        print("[stage 2] hand fixation from pixels, D and f_eta")
+        _log_fixation_test(s1["test"])
+        log.info("[stage 2] hand fixation from pixels, D and f_eta")
         t = time.perf_counter()
         s2 = run_hand_fixation(cfg.stage2)
         hand_eye = {k: v for k, v in s2["hand_eye"].items() if k not in ("model", "dataset")}
         summary["stages"]["2"] = {"artifact": s2["artifact"], "reused": s2["reused"], "test": s2["test"]["policy"],
                                   "hand_eye": hand_eye, "wall_s": time.perf_counter() - t}
-        _print_fixation_test(s2["test"])
-        print("[q_fix] stage-1 policy fixating the ball on the touch scene")
+        _log_fixation_test(s2["test"])
+        log.info("[q_fix] stage-1 policy fixating the ball on the touch scene")
         f_eta = HandEyeMLP(activation=s2["hand_eye"].get("activation", "relu"))  # artifacts without it: ReLU
         f_eta.load_state_dict(s2["hand_eye"]["model"])
         positions = ball_positions(cfg.touch)
         if positions is None:
             fix = compute_q_fix(s1["artifact"], ball_xy=tuple(cfg.ball_xy), starts=cfg.q_fix_starts, seed=cfg.seed)
             q_fix = torch.tensor(fix["q_fix"])
-            print(f"        q_fix = {[round(v, 2) for v in fix['q_fix_deg']]} deg, {fix['error_deg']:.2f} deg from "
-                  "the analytic fixation", end="")
+            log.info(f"        q_fix = {[round(v, 2) for v in fix['q_fix_deg']]} deg, {fix['error_deg']:.2f} deg "
+                     "from the analytic fixation")
         else:  # one q_fix per ball of the training pool and of the held-out test positions
             fix = {part: compute_q_fix_pool(s1["artifact"], xy, starts=cfg.q_fix_starts, seed=cfg.seed,
                                             progress=cfg.progress) for part, xy in positions.items()}
             q_fix = {part: torch.tensor(f["q_fix"]) for part, f in fix.items()}
-            print(f"        q_fix at {len(positions['train'])} + {len(positions['test'])} ball positions, median "
-                  f"{fix['train']['median_error_deg']:.2f} deg from the analytic fixations", end="")
+            log.info(f"        q_fix at {len(positions['train'])} + {len(positions['test'])} ball positions, median "
+                     f"{fix['train']['median_error_deg']:.2f} deg from the analytic fixations")
         summary["stages"]["q_fix"] = fix
-        print(f"; f_eta median error {hand_eye['error']['median_deg']:.2f} deg")
-    print(f"[stage 3] touching with {cfg.reward}, protocol {cfg.protocol}, {cfg.algorithm}")
+        log.info(f"        f_eta median error {hand_eye['error']['median_deg']:.2f} deg")
+    log.info(f"[stage 3] touching with {cfg.reward}, protocol {cfg.protocol}, {cfg.algorithm}")
     results = run_touch(cfg.touch, q_fix=q_fix, f_eta=f_eta)
     summary["stages"]["3"] = {k: results[k] for k in ("test", "train_episodes", "wall_s", "random_policy_touch_rate")}
     summary["wall_s"] = time.perf_counter() - t0
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
-    print(f"\ntest success ({cfg.reward}, {cfg.protocol}; random policy "
-          f"{results['random_policy_touch_rate']:.1%}):")
+    log.info(f"test success ({cfg.reward}, {cfg.protocol}; random policy {results['random_policy_touch_rate']:.1%}):")
     for which, tests in results["test"].items():
         for name, t in tests.items():
-            print(f"  {which:>4} policy, {name:>14}: {t['success_rate']:6.1%} of {t['episodes']} episodes "
-                  f"(palm facing {t['palm_facing_share']:.0%} of touches, other-link contact {t['other_link_contact_rate']:.0%})")
-    print(f"summary: {out / 'summary.json'}  ({summary['wall_s'] / 60:.1f} min)")
+            log.info(f"  {which:>4} policy, {name:>14}: {t['success_rate']:6.1%} of {t['episodes']} episodes "
+                     f"(palm facing {_share(t['palm_facing_share'])} of touches, other-link contact "
+                     f"{_share(t['other_link_contact_rate'])})")
+    log.info(f"summary: {out / 'summary.json'}  ({summary['wall_s'] / 60:.1f} min)")
     return summary

@@ -108,6 +108,8 @@ class ObjectFixationConfig:
     threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)", affects_result=False)
     wandb_mode: str = param("offline", "wandb: offline | online | disabled", affects_result=False)
     wandb_group: str = param("", "wandb group (our choice: none)", affects_result=False)
+    wandb_project: str = param("stagewise_trl", "wandb project (our choice)", affects_result=False)
+    wandb_entity: str = param("", "wandb entity: a user or team (empty: wandb's default)", affects_result=False)
     progress: bool = param(True, "tqdm progress bar", affects_result=False)
     overwrite: bool = param(False, "retrain even if out_dir holds an artifact of this config", affects_result=False)
 
@@ -144,6 +146,7 @@ class ObjectFixationConfig:
             eval_episodes=self.eval_episodes, checkpoint_every_frames=self.checkpoint_every_frames,
             log_every_frames=self.frames_per_batch * 10, out_dir=str(Path(self.out_dir) / "train"),
             exp_name=f"fixate_{self.target}", wandb_mode=self.wandb_mode, wandb_group=self.wandb_group,
+            wandb_project=self.wandb_project, wandb_entity=self.wandb_entity,
             seed=self.seed, num_threads=self.threads, progress=self.progress)
 
     def env_options(self) -> dict[str, Any]:

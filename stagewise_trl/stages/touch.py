@@ -28,6 +28,7 @@ import dataclasses
 import json
 import time
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +114,10 @@ class TouchConfig:
     threads: int = param(1, "torch threads (1 is fastest on a shared 2-core CPU)", affects_result=False)
     wandb_mode: str = param("offline", "wandb: offline | online | disabled", affects_result=False)
     wandb_group: str = param("", "wandb group of a grid of runs", affects_result=False)
+    wandb_project: str = param("stagewise_trl", "wandb project (our choice)", affects_result=False)
+    wandb_entity: str = param("", "wandb entity: a user or team (empty: wandb's default)", affects_result=False)
+    wandb_name: str = param("", "wandb run name (empty: touch_<reward>_<protocol>_<algorithm>/seed<seed>)",
+                            affects_result=False)
     progress: bool = param(True, "tqdm progress bar", affects_result=False)
 
     def __post_init__(self) -> None:
@@ -155,8 +160,9 @@ class TouchConfig:
             updates_per_frame=self.updates_per_frame, batch_size=self.batch_size, buffer_size=self.buffer_size,
             eval_every_frames=every, eval_episodes=self.eval_episodes, checkpoint_every_frames=min(total, 5 * every),
             log_every_frames=every, out_dir=str(Path(self.out_dir) / "train"),
-            exp_name=f"touch_{self.reward}_{self.protocol}", wandb_mode=self.wandb_mode,
-            wandb_group=self.wandb_group, seed=self.seed, num_threads=self.threads, progress=self.progress)
+            exp_name=f"touch_{self.reward}_{self.protocol}_{self.algorithm}", wandb_mode=self.wandb_mode,
+            wandb_group=self.wandb_group, wandb_project=self.wandb_project, wandb_entity=self.wandb_entity,
+            wandb_name=self.wandb_name, seed=self.seed, num_threads=self.threads, progress=self.progress)
 
     def planned_updates(self) -> int:
         """Gradient updates of the run if every episode runs to its time limit (the trainer's frame bound)."""
@@ -257,6 +263,19 @@ class BallPlan:
         return cls(pools["train"], pools["test"], record)
 
 
+def wandb_summary(results: Mapping[str, Any]) -> dict[str, float | None]:
+    """A run's tests as flat scalars (``test/<policy>/<test>/success``, ...): its wandb summary."""
+    out: dict[str, float | None] = {"test/random_policy_touch_rate": results["random_policy_touch_rate"],
+                                    "train/episodes": results["train_episodes"]}
+    for policy, tests in results["test"].items():
+        for name, test in tests.items():
+            for key, short in (("success_rate", "success"), ("palm_facing_share", "palm_facing"),
+                               ("strict_touch_share", "strict_touch"), ("other_link_contact_rate", "other_link")):
+                value = test.get(key)
+                out[f"test/{policy}/{name}/{short}"] = None if value is None or value != value else float(value)
+    return out
+
+
 def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict[str, torch.Tensor] | None = None,
               f_eta: HandEyeMLP | None = None, random_rate: dict | None = None) -> dict[str, Any]:
     """Train (resuming from ``out_dir/train``), test best and last policies, write ``results.json``.
@@ -270,24 +289,32 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict[str, torch.Tensor]
                          q_fix_key="q_camera" if cfg.ball == "random" else None,
                          touch_key=EVENT_FLAGS[cfg.touch_event])  # fails before any training
     run = _TouchRun(cfg, plan, reward)
-    summary, wall = run.train()
-    tests, best_actor = run.test(summary)
-    random_rate = random_rate or random_touch_rate(cfg.protocol, episodes=200, num_envs=20, seed=cfg.seed + 7,
-                                                   success_key=run.success_key, touch_event=cfg.touch_event,
-                                                   vectorized=cfg.vectorized, **plan.test)
-    results = {"reward": cfg.reward, "protocol": cfg.protocol, "algorithm": cfg.algorithm, "seed": cfg.seed,
-               "touch_event": cfg.touch_event,
-               "train_episodes": summary["episodes"], "frames": summary["frames"], "updates": summary["updates"],
-               "wall_s": wall, "ball": cfg.ball, **plan.record, "test": tests,
-               "random_policy_touch_rate": random_rate["touch_rate"],
-               "eval_history": summary["eval_history"], "train_curve": run.counter.curve(),
-               "resumed_from": summary["resumed_from"], "config": to_dict(cfg)}
-    run.report(results, best_actor or run.actor)
-    return results
+    try:
+        return run.train_test_report(random_rate)
+    finally:
+        run.trainer.close()
 
 
 class _TouchRun:
     """Stage 3's pieces, built from the config and the ball plan: its envs, networks, update and trainer."""
+
+    def train_test_report(self, random_rate: dict | None) -> dict[str, Any]:
+        """Train, test the last and best policies, and report; returns the results (also in results.json)."""
+        cfg = self.cfg
+        summary, wall = self.train()
+        tests, best_actor = self.test(summary)
+        random_rate = random_rate or random_touch_rate(cfg.protocol, episodes=200, num_envs=20, seed=cfg.seed + 7,
+                                                       success_key=self.success_key, touch_event=cfg.touch_event,
+                                                       vectorized=cfg.vectorized, **self.plan.test)
+        results = {"reward": cfg.reward, "protocol": cfg.protocol, "algorithm": cfg.algorithm, "seed": cfg.seed,
+                   "touch_event": cfg.touch_event,
+                   "train_episodes": summary["episodes"], "frames": summary["frames"], "updates": summary["updates"],
+                   "wall_s": wall, "ball": cfg.ball, **self.plan.record, "test": tests,
+                   "random_policy_touch_rate": random_rate["touch_rate"],
+                   "eval_history": summary["eval_history"], "train_curve": self.counter.curve(),
+                   "resumed_from": summary["resumed_from"], "config": to_dict(cfg)}
+        self.report(results, best_actor or self.actor)
+        return results
 
     def __init__(self, cfg: TouchConfig, plan: BallPlan, reward: list) -> None:
         self.cfg, self.plan, self.reward = cfg, plan, reward
@@ -331,28 +358,27 @@ class _TouchRun:
     def train(self) -> tuple[dict, float]:
         t0 = time.perf_counter()
         summary = self.trainer.train()
-        wall = time.perf_counter() - t0
-        self.trainer.close()
-        return summary, wall
+        return summary, time.perf_counter() - t0
 
     def test(self, summary: dict) -> tuple[dict[str, dict], Any]:
         """The noise-free tests of the last and (when evaluated) the best policy; returns them and the best actor."""
         cfg = self.cfg
 
-        def test_all(policy) -> dict[str, dict]:
+        def test_all(policy, which: str) -> dict[str, dict]:
             return {name: touch_test(policy, self.eval_env(pert, num_envs=50, seed=cfg.seed + 20_000 + i, held_out=True),
                                      episodes=n, success_key=self.success_key,
-                                     seed=cfg.seed + 20_000 + i, max_steps=cfg.episode_length)
+                                     seed=cfg.seed + 20_000 + i, max_steps=cfg.episode_length,
+                                     progress=f"test {which} policy, {name}" if cfg.progress else None)
                     for i, (name, (n, pert)) in enumerate(cfg.test_plan().items())}
 
         tests: dict[str, dict] = {}
         best_actor = None
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            tests["last"] = test_all(self.actor)
+            tests["last"] = test_all(self.actor, "last")
             if summary.get("best_policy") and Path(summary["best_policy"]).is_file():
                 best_actor = make_touch_actor(self.spec)
                 load_policy(summary["best_policy"], best_actor)
-                tests["best"] = test_all(best_actor)
+                tests["best"] = test_all(best_actor, "best")
         return tests, best_actor
 
     def report(self, results: dict, video_actor) -> None:
@@ -379,3 +405,6 @@ class _TouchRun:
                 warnings.warn(f"the test video could not be recorded ({type(err).__name__}: {err}); "
                               f"results.json is written without it", RuntimeWarning, stacklevel=2)
         atomic_write_text(out / "results.json", json.dumps(results, indent=1))
+        self.trainer.loggers.summarize(wandb_summary(results))
+        self.trainer.loggers.log_files(video=results.get("video"), image=out / "touch_curve.png",
+                                       step=results["frames"])
