@@ -193,6 +193,23 @@ def to_dict(config: Any) -> dict[str, Any]:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(config).items()}
 
 
+def from_dict(cls: type[T], saved: Mapping[str, Any]) -> T:
+    """``cls`` rebuilt from a saved ``to_dict`` (a run's record): keys it no longer has are dropped, a field
+    the record lacks takes its ``legacy`` value (what older runs ran with) or else its default."""
+    hints = typing.get_type_hints(cls)
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]):
+            kwargs[f.name] = from_dict(hints[f.name], saved.get(f.name) or {})
+        elif f.name in saved:
+            value = saved[f.name]
+            kwargs[f.name] = tuple(value) if isinstance(value, list) else value
+        elif "legacy" in f.metadata:
+            legacy = f.metadata["legacy"]
+            kwargs[f.name] = tuple(legacy) if isinstance(legacy, list) else legacy
+    return cls(**kwargs)
+
+
 def flat_dict(d: Mapping[str, Any], prefix: str = "", keep_lists: bool = False) -> dict:
     """A nested config dict as dotted keys ("trainer.batch_size"); values that are not plain become strings."""
     out = {}

@@ -9,6 +9,7 @@ minibatch).
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, Te
 from stagewise_trl.config import require
 from stagewise_trl.objectives.update import NonFiniteError
 
-__all__ = ["make_replay_buffer", "find_nonfinite", "sample_minibatches"]
+__all__ = ["make_replay_buffer", "find_nonfinite", "sample_minibatches", "replay_state", "load_replay_state"]
 
 
 def find_nonfinite(td: TensorDictBase) -> list[Any]:
@@ -38,6 +39,48 @@ def make_replay_buffer(capacity: int, *, transform: Any = None, scratch_dir: str
     storage = (LazyTensorStorage(capacity) if scratch_dir is None
                else LazyMemmapStorage(capacity, scratch_dir=str(scratch_dir), existsok=True))
     return TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), transform=transform)
+
+
+def _with_rows(flat: Any, rows: int, fn) -> Any:
+    """A TensorDict state (flat keys, ``_metadata`` holding each level's batch size) with ``fn`` applied to
+    every tensor and ``rows`` as the leading batch size."""
+    out = copy.copy(flat)  # keeps _metadata
+    for key, value in flat.items():
+        if torch.is_tensor(value):
+            out[key] = fn(value)
+    out._metadata = type(flat._metadata)(
+        (level, {**meta, "batch_size": torch.Size([rows, *meta["batch_size"][1:]])})
+        for level, meta in flat._metadata.items())
+    return out
+
+
+def replay_state(replay: TensorDictReplayBuffer) -> dict[str, Any]:
+    """The buffer's ``state_dict`` with only its filled rows: a checkpoint's size follows the fill, not the
+    preallocated capacity (a stage-3 buffer of 1 000 000 rows is 142 MB whatever holds it)."""
+    state = replay.state_dict()
+    storage = state["_storage"]
+    filled, capacity = int(storage.get("_len", 0)), getattr(replay._storage, "max_size", None)
+    if storage.get("initialized") and capacity and filled < capacity and hasattr(storage["_storage"], "_metadata"):
+        storage["_storage"] = _with_rows(storage["_storage"], filled, lambda x: x[:filled].clone())
+        storage["capacity"] = capacity
+    return state
+
+
+def load_replay_state(replay: TensorDictReplayBuffer, state: dict[str, Any]) -> None:
+    """Load a :func:`replay_state` (or a full ``state_dict``) into a buffer of the same capacity."""
+    storage = dict(state["_storage"])
+    capacity = storage.pop("capacity", None)
+    if capacity is not None:
+        if capacity != replay._storage.max_size:
+            raise ValueError(f"the saved replay buffer had capacity {capacity}, this one {replay._storage.max_size}")
+
+        def grow(x: torch.Tensor) -> torch.Tensor:
+            full = torch.zeros((capacity, *x.shape[1:]), dtype=x.dtype)
+            full[: x.shape[0]] = x
+            return full
+
+        storage["_storage"] = _with_rows(storage["_storage"], capacity, grow)
+    replay.load_state_dict({**state, "_storage": storage})
 
 
 def sample_minibatches(replay: Any, n: int, batch_size: int, *, first_update: int, frame: int,

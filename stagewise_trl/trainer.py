@@ -52,7 +52,13 @@ from stagewise_trl.evaluation import Evaluation
 from stagewise_trl.exploration import NoisyActor
 from stagewise_trl.loggers import RunLoggers
 from stagewise_trl.objectives.update import Update
-from stagewise_trl.replay import find_nonfinite, make_replay_buffer, sample_minibatches
+from stagewise_trl.replay import (
+    find_nonfinite,
+    load_replay_state,
+    make_replay_buffer,
+    replay_state,
+    sample_minibatches,
+)
 
 __all__ = ["TrainerConfig", "OffPolicyTrainer", "Evaluation", "find_nonfinite", "load_policy", "make_replay_buffer",
            "resume_key"]
@@ -185,6 +191,7 @@ class OffPolicyTrainer:
         self.out_dir = Path(config.out_dir)
         self.checkpoint_path = self.out_dir / "checkpoint.pt"
         self.best_policy_path = self.out_dir / "best_policy.pt"
+        self.last_policy_path = self.out_dir / "last_policy.pt"
         hparams = update.hparams() if hasattr(update, "hparams") else {"type": type(update).__name__}
         self.full_config = {"trainer": to_dict(config), "update": hparams, "run": dict(run_config or {})}
         self._compare_config = resume_key(config, hparams, self.full_config["run"])
@@ -224,7 +231,7 @@ class OffPolicyTrainer:
             "frames": self.frames, "update_credit": self.update_credit, "episodes": self.episodes,
             "eval_history": list(self.eval_history),
             "best_score": self.best_score, "next_eval": self.next_eval, "next_checkpoint": self.next_checkpoint,
-            "replay": self.replay.state_dict() if self.config.checkpoint_replay else None,
+            "replay": replay_state(self.replay) if self.config.checkpoint_replay else None,
             "rng": _rng_state(),
             "extra": {name: obj.state_dict() for name, obj in self.extra_state.items()},
         }
@@ -242,7 +249,7 @@ class OffPolicyTrainer:
         self.eval_history, self.best_score = list(p["eval_history"]), float(p["best_score"])
         self.next_eval, self.next_checkpoint = int(p["next_eval"]), int(p["next_checkpoint"])
         if p["replay"] is not None:
-            self.replay.load_state_dict(p["replay"])
+            load_replay_state(self.replay, p["replay"])
         for name, obj in self.extra_state.items():
             if name not in p["extra"]:
                 raise ArtifactError(f"checkpoint {self.checkpoint_path} has no state for {name!r}")
@@ -337,6 +344,9 @@ class OffPolicyTrainer:
                 bar.close()
             if collector is not None:
                 collector.shutdown()
+        # the last policy beside the best one, for replays (recipes/play.py policy=last)
+        save_artifact(self.last_policy_path, {"actor": self.actor.state_dict(), "frames": self.frames},
+                      kind="policy", config=self.full_config)
         # the loggers stay open for the caller's results (RunLoggers.summarize, log_files) until close()
         return self._write_summary()
 

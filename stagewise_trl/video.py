@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 import torch
 
-__all__ = ["overview", "record_touch_video"]
+__all__ = ["overview", "record_touch_video", "record_fixation_video", "write_mp4"]
 
 
 def overview(task: Any, physics: Any, width: int = 256, height: int = 192) -> np.ndarray:
@@ -58,6 +58,11 @@ def record_touch_video(policy, path: str | Path, *, episodes: int = 2, seed: int
             td = nxt
         frames += [frames[-1]] * (fps // 2)  # hold the last frame half a second
     env.close()
+    return write_mp4(frames, path, fps)
+
+
+def write_mp4(frames: list[np.ndarray], path: str | Path, fps: int) -> Path:
+    """RGB frames (H, W, 3) as an mp4, written atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.mp4")
@@ -70,3 +75,32 @@ def record_touch_video(policy, path: str | Path, *, episodes: int = 2, seed: int
     writer.release()
     os.replace(tmp, path)
     return path
+
+
+@torch.no_grad()
+def record_fixation_video(policy, cfg: Any, path: str | Path, *, episodes: int = 2, seed: int = 0, fps: int = 10,
+                          upscale: int = 6) -> Path:
+    """Fixation episodes of ``policy`` as the policy sees them (both cameras, ``cfg.policy_image_size``), one mp4."""
+    from stagewise_trl.stages.fixation import make_policy_env
+
+    if episodes < 1 or fps < 1 or upscale < 1:
+        raise ValueError(f"episodes, fps and upscale must be >= 1, got {episodes}, {fps}, {upscale}")
+    env = make_policy_env(cfg, seed=seed, num_envs=1)
+
+    def frame(td) -> np.ndarray:
+        return np.concatenate([cv2.resize(td[k].numpy(), None, fx=upscale, fy=upscale, interpolation=cv2.INTER_NEAREST)
+                               for k in ("pixels_left", "pixels_right")], axis=1)
+
+    frames = []
+    for _ in range(episodes):
+        td = env.reset()
+        frames.append(frame(td))
+        for _ in range(cfg.episode_length):
+            td = env.step(policy(td.clone()))
+            frames.append(frame(td["next"]))
+            if bool(td["next", "done"]):
+                break
+            td = td["next"]
+        frames += [frames[-1]] * (fps // 2)
+    env.close()
+    return write_mp4(frames, path, fps)

@@ -212,7 +212,7 @@ def test_wandb_group_and_run_name_reach_the_trainer(touch, tmp_path, monkeypatch
 
     from stagewise_trl.trainer import TrainerConfig
 
-    cfg = compose("touch", ["wandb_group=grid7", "seed=2", "protocol=P2"])
+    cfg = compose("touch", ["wandb_group=grid7", "seed=2", "protocol=P2", "wandb_project=proj", "wandb_entity=team"])
     for stage in (cfg.stage1, cfg.stage2, cfg.touch):
         assert stage.trainer_config().wandb_group == "grid7"
     made = {}
@@ -229,9 +229,11 @@ def test_wandb_group_and_run_name_reach_the_trainer(touch, tmp_path, monkeypatch
     trainer = make_toy_trainer(TrainerConfig(total_frames=100, frames_per_batch=50, init_random_frames=0,
                                              eval_every_frames=50, checkpoint_every_frames=100,
                                              log_every_frames=50, out_dir=str(tmp_path), exp_name=tc.exp_name,
-                                             seed=tc.seed, wandb_group=tc.wandb_group, progress=False))
+                                             seed=tc.seed, wandb_group=tc.wandb_group, wandb_project=tc.wandb_project,
+                                             wandb_entity=tc.wandb_entity, progress=False))
     trainer._open_loggers()
-    assert made["name"] == "touch_r_cam_P2/seed2" and made["group"] == "grid7" and made["offline"] is True
+    assert made["name"] == "touch_r_cam_P2_ddpg/seed2" and made["group"] == "grid7" and made["offline"] is True
+    assert (made["project"], made["entity"]) == ("proj", "team")
     assert made["save_dir"] == str(tmp_path)  # <run>/train/wandb/offline-run-*: `wandb sync` reads them
 
 

@@ -41,6 +41,13 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, caplo
     for name in ("seed0/stages/autoencoder_32_tiny.pt", "seed0/stages/stage1_tiny/object_fixation.pt",
                  "seed0/stages/stage2_tiny/hand_fixation.pt", "seed0/r_cam_P1_ddpg_tiny/results.json"):
         assert (tmp_path / name).is_file(), name
+    for stage in ("stage1_tiny", "stage2_tiny"):  # a built stage keeps its artifact, not its training checkpoint
+        assert not (tmp_path / "seed0" / "stages" / stage / "train" / "checkpoint.pt").exists(), stage
+    from stagewise_trl.stages.play import play_fixation
+
+    replay = play_fixation(tmp_path / "seed0" / "stages" / "stage1_tiny", stage=1, episodes=2,
+                           video=tmp_path / "stage1.mp4")  # the stage's policy replayed from its artifact alone
+    assert replay["final_median_px_left"] >= 0 and (tmp_path / "stage1.mp4").stat().st_size > 0
     test = summary["stages"]["3"]["test"]["last"]
     assert set(test) == {"exact", "perturbed"} and all(0 <= t["success_rate"] <= 1 for t in test.values())
     assert len(summary["stages"]["q_fix"]["q_fix"]) == 3
@@ -239,3 +246,24 @@ def test_wandb_gets_the_test_results_the_video_and_the_curve_and_the_log_file_th
         assert "palm facing — of touches" in text
     # the training bar counts episodes (the run's budget), the tests have bars of their own
     assert "4/4 [" in run.stderr and "episode/s" in run.stderr and "test last policy, exact" in run.stderr
+
+
+def test_play_replays_a_finished_run_and_names_what_a_folder_lacks(tmp_path):
+    import subprocess
+    import sys
+
+    from stagewise_trl.stages.play import play_touch
+
+    touch = _load("touch")
+    cfg = compose("touch", [f"out_dir={tmp_path}", "reward=r_cart", *TINY_CHAIN])
+    touch.main(cfg)
+    out = play_touch(cfg.run_dir, episodes=4, policy="last", video=tmp_path / "last.mp4")
+    assert 0.0 <= out["success_rate"] <= 1.0 and out["episodes"] == 4 and Path(out["video"]).stat().st_size > 0
+    with pytest.raises(FileNotFoundError, match="no best_policy.pt .* use policy=last"):  # 4 episodes: no evaluation
+        play_touch(cfg.run_dir, policy="best")
+    with pytest.raises(FileNotFoundError, match="expected results.json"):
+        play_touch(tmp_path / "empty")
+    run = subprocess.run([sys.executable, str(RECIPES / "play.py"), f"run_dir={tmp_path / 'nowhere'}",
+                          f"hydra.run.dir={tmp_path / 'hydra'}"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 1 and "nowhere is not a finished stage-3 run" in run.stderr
+    assert "Traceback" not in run.stderr

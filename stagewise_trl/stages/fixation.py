@@ -112,6 +112,9 @@ class ObjectFixationConfig:
     wandb_entity: str = param("", "wandb entity: a user or team (empty: wandb's default)", affects_result=False)
     progress: bool = param(True, "tqdm progress bar", affects_result=False)
     overwrite: bool = param(False, "retrain even if out_dir holds an artifact of this config", affects_result=False)
+    keep_checkpoint: bool = param(False, "keep the training checkpoint (replay buffer included) once the stage's "
+                                         "artifact exists (our choice: removed, it is only needed to resume)",
+                                  affects_result=False)
 
     target = "object"
 
@@ -334,6 +337,7 @@ def run_object_fixation(cfg: ObjectFixationConfig, autoencoder_path: str | Path)
 
     out = cached_stage(cfg.artifact_path, kind=ARTIFACT_KIND["object"], config=config, build=build,
                        overwrite=cfg.overwrite)
+    _drop_checkpoint(cfg)
     return {**out, "artifact": str(cfg.artifact_path)}
 
 
@@ -364,7 +368,16 @@ def run_hand_fixation(cfg: HandFixationConfig) -> dict[str, Any]:
 
     out = cached_stage(cfg.artifact_path, kind=ARTIFACT_KIND["hand"], config=config, build=build,
                        overwrite=cfg.overwrite)
+    _drop_checkpoint(cfg)
     return {**out, "artifact": str(cfg.artifact_path)}
+
+
+def _drop_checkpoint(cfg: ObjectFixationConfig) -> None:
+    """Once the artifact exists, its training checkpoint (hundreds of MB of images) only costs disk."""
+    checkpoint = Path(cfg.trainer_config().out_dir) / "checkpoint.pt"
+    if not cfg.keep_checkpoint and checkpoint.is_file():
+        checkpoint.unlink()
+        log.info("removed %s: the stage's artifact exists (keep_checkpoint=true keeps it)", checkpoint)
 
 
 def load_fixation_policy(path: str | Path, target: str = "object", *, image_size: int | None = None):
