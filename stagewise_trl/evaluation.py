@@ -8,6 +8,7 @@ baselines only; nothing of the weakly supervised pipeline reads them.
 from __future__ import annotations
 
 import collections
+import math
 import time
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -27,11 +28,16 @@ class Evaluation(Protocol):
     """A noise-free evaluation that scores a policy; the trainer keeps the policy of the best ``score``.
 
     ``__call__`` returns metrics (logged under ``eval/``) holding ``score_name`` (higher is better:
-    a success rate, a negative pixel error, ...). A score ``collapse_drop`` below the best warns.
+    a success rate, a negative pixel error, ...). A score ``collapse_drop`` below the best warns, once,
+    and only where the drop is beyond :meth:`score_noise` (an evaluation may leave it out: no noise).
     """
 
     score_name: str
     collapse_drop: float
+
+    def score_noise(self, score: float, episodes: int) -> float:
+        """The standard deviation of ``score`` measured on ``episodes`` episodes."""
+        ...
 
     def __call__(self, policy: TensorDictModule, *, episodes: int, seed: int) -> dict[str, float]: ...
     def close(self) -> None: ...
@@ -109,6 +115,12 @@ class EpisodeSuccess:
         self.max_steps = int(max_steps)
         self.collapse_drop = float(collapse_drop)
         self._env: EnvBase | None = None
+
+    @staticmethod
+    def score_noise(score: float, episodes: int) -> float:
+        """A success rate's binomial standard deviation: √(p(1−p)/n) (20 episodes at p = 0.5: 0.11)."""
+        p = min(max(score, 0.0), 1.0)
+        return math.sqrt(p * (1.0 - p) / max(episodes, 1))
 
     def __call__(self, policy, *, episodes: int, seed: int) -> dict[str, float]:
         if self._env is None:

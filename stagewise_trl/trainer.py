@@ -87,6 +87,8 @@ class TrainerConfig:
     eval_every_episodes: int = param(0, "if > 0: training episodes between evaluations instead of eval_every_frames "
                                         "(our choice: per-episode curves, as the paper's)")
     eval_episodes: int = param(10, "episodes per evaluation (our choice; paper test: 300 P1 / 1000 P2)")
+    best_window: int = param(1, "evaluations averaged into the score the best policy is picked on (our choice: 1, "
+                                "each alone; more tells policies apart beyond one evaluation's noise)", legacy=1)
     checkpoint_every_frames: int = param(10_000, "frames between checkpoints (our choice)")
     checkpoint_replay: bool = param(True, "store the replay buffer in checkpoints (our choice; for pixel stages it is "
                                           "GBs: off makes a resumed run refill the buffer from scratch)")
@@ -115,6 +117,7 @@ class TrainerConfig:
         require(self.init_random_frames >= 0, "init_random_frames must be >= 0")
         require(self.num_threads >= 0, "num_threads must be >= 0")
         require(self.eval_episodes >= 0, "eval_episodes must be >= 0")
+        require(self.best_window >= 1, f"best_window must be >= 1, got {self.best_window}")
         require(self.total_episodes >= 0 and self.eval_every_episodes >= 0,
                 f"total_episodes and eval_every_episodes must be >= 0, got {self.total_episodes}, "
                 f"{self.eval_every_episodes}")
@@ -214,6 +217,7 @@ class OffPolicyTrainer:
         self.episodes = 0
         self.eval_history: list[dict] = []
         self.best_score = -math.inf
+        self.collapse_warned = False
         self.next_eval = config.eval_every_episodes or config.eval_every_frames  # episodes or frames (config)
         self.next_checkpoint = config.checkpoint_every_frames
         self.resumed_from: int | None = None
@@ -231,6 +235,7 @@ class OffPolicyTrainer:
             "frames": self.frames, "update_credit": self.update_credit, "episodes": self.episodes,
             "eval_history": list(self.eval_history),
             "best_score": self.best_score, "next_eval": self.next_eval, "next_checkpoint": self.next_checkpoint,
+            "collapse_warned": self.collapse_warned,
             "replay": replay_state(self.replay) if self.config.checkpoint_replay else None,
             "rng": _rng_state(),
             "extra": {name: obj.state_dict() for name, obj in self.extra_state.items()},
@@ -247,6 +252,7 @@ class OffPolicyTrainer:
         self.exploration.load_state_dict(p["exploration"])
         self.frames, self.update_credit, self.episodes = int(p["frames"]), float(p["update_credit"]), int(p["episodes"])
         self.eval_history, self.best_score = list(p["eval_history"]), float(p["best_score"])
+        self.collapse_warned = bool(p.get("collapse_warned", False))  # older checkpoints: not yet warned
         self.next_eval, self.next_checkpoint = int(p["next_eval"]), int(p["next_checkpoint"])
         if p["replay"] is not None:
             load_replay_state(self.replay, p["replay"])
@@ -276,7 +282,10 @@ class OffPolicyTrainer:
         name = self.score_name
         if name not in res:
             raise KeyError(f"evaluation {type(self.evaluation).__name__} returned no {name!r}; got {sorted(res)}")
-        score = float(res[name])
+        # the score the best policy is picked on: the mean of the last best_window evaluations
+        window = [h[name] for h in self.eval_history[-(self.config.best_window - 1):]] \
+            if self.config.best_window > 1 else []
+        score = float(np.mean([*window, float(res[name])]))
         if score > self.best_score:
             self.best_score = score
             save_artifact(self.best_policy_path, {"actor": self.actor.state_dict(), name: score,
@@ -284,16 +293,24 @@ class OffPolicyTrainer:
                           kind="policy", config=self.full_config)
         drop = self.best_score - score
         self.eval_history.append({"frames": self.frames, "episodes": self.episodes, **{k: float(v) for k, v in res.items()},
-                                  "best": self.best_score})
-        if drop >= self.evaluation.collapse_drop:
-            msg = (f"eval {name} collapsed at frame {self.frames}: {score:.3g} vs best {self.best_score:.3g} "
-                   f"(best policy kept in {self.best_policy_path})")
-            log.warning(msg)
-            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+                                  "score": score, "best": self.best_score})
+        self._warn_if_collapsed(score, drop, episodes=self.config.eval_episodes * (len(window) + 1))
         metrics = {f"eval/{k}": float(v) for k, v in res.items()}
-        metrics.update({f"eval/best_{name}": self.best_score, "eval/drop_from_best": drop})
+        metrics.update({f"eval/best_{name}": self.best_score, "eval/drop_from_best": drop, "eval/score": score})
         self.loggers.log(metrics, self.frames)
         return metrics
+
+    def _warn_if_collapsed(self, score: float, drop: float, *, episodes: int) -> None:
+        """Warn once per run, when the score fell ``collapse_drop`` below the best and beyond twice the noise of
+        the difference of two scores (a 20-episode success rate moves by ±0.1 between equal policies)."""
+        noise_of = getattr(self.evaluation, "score_noise", None)
+        noise = math.sqrt(2.0) * noise_of(self.best_score, episodes) if noise_of is not None else 0.0
+        if self.collapse_warned or drop < self.evaluation.collapse_drop or drop <= 2.0 * noise:
+            return
+        self.collapse_warned = True
+        msg = (f"eval {self.score_name} collapsed at frame {self.frames}: {score:.3g} vs best {self.best_score:.3g}, "
+               f"beyond the evaluations' noise (±{noise:.2g}); best policy kept in {self.best_policy_path}")
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
 
     # -- training -------------------------------------------------------------------------
     def _sample_batches(self, n: int) -> list[TensorDictBase]:

@@ -22,9 +22,10 @@ from stagewise_trl.tasks import make_env
 from stagewise_trl.trainer import resume_key
 
 V1 = json.loads((Path(__file__).parent / "data" / "result_keys_v1.json").read_text())
-# stage1.ball_share=0: the scenes from before the option (its legacy value), which the v1 keys describe
-OVERRIDES = {"laptop_P1_ddpg": ["stage1.ball_share=0"],
-             "paper_P2_td3": ["budget=paper", "protocol=P2", "algorithm=td3", "stage1.ball_share=0"]}
+# options added since, at their legacy values (what the v1 keys describe): stage1.ball_share=0 (the scenes
+# before the ball share), touch.best_window=1 (the best policy picked on each evaluation alone)
+LEGACY = ["stage1.ball_share=0", "touch.best_window=1"]
+OVERRIDES = {"laptop_P1_ddpg": LEGACY, "paper_P2_td3": ["budget=paper", "protocol=P2", "algorithm=td3", *LEGACY]}
 load_recipe("touch")  # registers the recipe's config for compose()
 
 

@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -88,6 +89,29 @@ def test_collapse_is_logged_and_warned(tmp_path):
     with pytest.warns(RuntimeWarning, match="collapsed"):
         metrics = trainer._run_eval()  # the untrained actor barely moves: ~0 success
     assert metrics["eval/drop_from_best"] >= 0.5 and metrics["eval/best_success_rate"] == 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a second collapsed evaluation warns no more: once per run
+        trainer._run_eval()
+    assert trainer.collapse_warned
+
+
+def test_a_drop_within_the_evaluations_noise_is_no_collapse(tmp_path):
+    trainer = make_toy_trainer(_config(tmp_path))
+    trainer.evaluation.collapse_drop = 0.1
+    trainer.best_score = 0.3  # 5 episodes at p = 0.3: two scores differ by up to ±0.58 (2 sd) by chance
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        metrics = trainer._run_eval()
+    assert 0.1 <= metrics["eval/drop_from_best"] <= 0.3 and not trainer.collapse_warned
+
+
+def test_the_best_policy_is_picked_on_the_mean_of_the_last_evaluations(tmp_path):
+    trainer = make_toy_trainer(_config(tmp_path, best_window=3))
+    trainer.eval_history = [{"success_rate": 1.0}, {"success_rate": 1.0}]  # two perfect evaluations before
+    metrics = trainer._run_eval()  # the untrained actor: ~0 now
+    mean = (2.0 + metrics["eval/success_rate"]) / 3
+    assert metrics["eval/score"] == pytest.approx(mean) and trainer.best_score == pytest.approx(mean)
+    assert trainer.eval_history[-1]["score"] == pytest.approx(mean)
 
 
 def test_callbacks_replay_transform_and_wandb_offline(tmp_path):

@@ -184,6 +184,7 @@ def _log_fixation_test(test: dict) -> None:
 def run_chain(cfg: TouchRecipeConfig) -> dict:
     """Stages 0 → 1 → 2 → q_fix → 3 (stages 0-2 only for r_cam), each reused when cached; returns the summary."""
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.captureWarnings(True)  # a stage's warnings (a collapse, a lost target) reach the run's log file too
     torch.set_num_threads(cfg.threads)
     summary: dict = {"config": to_dict(cfg), "machine": machine_info(), "stages": {}}
     out = Path(cfg.run_dir)

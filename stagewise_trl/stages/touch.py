@@ -107,6 +107,9 @@ class TouchConfig:
     updates_per_frame: float = param(1.0, "gradient updates per robot-step (our choice, as DDPG)")
     eval_every_episodes: int = param(50, "training episodes between noise-free evaluations (our choice)")
     eval_episodes: int = param(20, "episodes per evaluation (our choice; P1: from the ±3° perturbed pose)")
+    best_window: int = param(3, "evaluations averaged into the score the best policy is picked on (our choice: 3, "
+                                "60 episodes: one 20-episode evaluation moves by ±0.1 between equal policies)",
+                             legacy=1)
     test_episodes: int = param(0, "test episodes; 0 = the paper's (P1 300 exact + 300 perturbed, P2 1000)")
     window: int = param(50, "training touching frequency over the last N episodes (our choice, the curve)")
     video_episodes: int = param(2, "test episodes of the best policy in test_video.mp4 (head cameras + overview; 0: none)")
@@ -158,7 +161,8 @@ class TouchConfig:
             frames_per_batch=self.frames_per_batch,
             init_random_frames=self._frames(self.init_random_episodes) if self.init_random_episodes else 0,
             updates_per_frame=self.updates_per_frame, batch_size=self.batch_size, buffer_size=self.buffer_size,
-            eval_every_frames=every, eval_episodes=self.eval_episodes, checkpoint_every_frames=min(total, 5 * every),
+            eval_every_frames=every, eval_episodes=self.eval_episodes, best_window=self.best_window,
+            checkpoint_every_frames=min(total, 5 * every),
             log_every_frames=every, out_dir=str(Path(self.out_dir) / "train"),
             exp_name=f"touch_{self.reward}_{self.protocol}_{self.algorithm}", wandb_mode=self.wandb_mode,
             wandb_group=self.wandb_group, wandb_project=self.wandb_project, wandb_entity=self.wandb_entity,
