@@ -49,6 +49,7 @@ TOUCH_CONSTANT = {
     "q_camera": None,  # the head holds camera_pose during touch episodes
     "palm_touch": None, "palm_touch_strict": None, "blocked": None,  # contacts are rare
     "privileged/other_contact_object": None,
+    "ball_pushed": None, "privileged/ball_displacement": None,  # the ball rests unless pushed
     # under random actions (dm_control exempts its own touch sensors from this check for that reason)
     "privileged/object_pos": [0, 1],  # the ball rests where it was put unless the arm pushes it
 }
@@ -62,8 +63,8 @@ DESIGNED_CONSTANT = {
 }
 
 _TOUCH_WHY = ("the head holds camera_pose (q_camera), the ball rests where it was put unless pushed "
-              "(object_pos x, y), and uniform random actions rarely make contact (palm_touch, palm_touch_strict, "
-              "blocked, other_contact_object; dm_control exempts its own touch sensors from this check likewise)")
+              "(object_pos x, y; ball_displacement, ball_pushed), and uniform random actions rarely make contact "
+              "(palm_touch, palm_touch_strict, blocked, other_contact_object; dm_control exempts its own touch sensors from this check likewise)")
 _CONSTANT_WHY = {
     "hand_fixation": "q_robot[6] is always 0 (paper: the stage-2 amplitude of the last joint is 0)",
     "touch": _TOUCH_WHY,

@@ -563,7 +563,7 @@ def test_touch_event_strict_ends_episodes_on_strict_touches_only():
 
 @pytest.mark.parametrize("value", ["x", "Palm", 1, None])
 def test_touch_event_option_validates(value):
-    with pytest.raises(ValueError, match=f"unknown touch_event {value!r}; valid: palm, strict$"):
+    with pytest.raises(ValueError, match=f"unknown touch_event {value!r}; valid: palm, strict, push$"):
         make_env("touch", touch_event=value)
     assert make_task("touch").touch_event == "palm"
 

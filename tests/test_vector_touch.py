@@ -253,7 +253,7 @@ def test_instability_truncates_with_warning_and_the_robot_restarts():
     (dict(name="object_fixation"), "vectorized=True is available for the task.s. touch, not 'object_fixation'"),
     (dict(name="touch", render=True), "render=True is not vectorised"),
     (dict(name="touch", vectorized="yes"), "vectorized must be True or False, got 'yes'"),
-    (dict(name="touch", touch_event="x"), "unknown touch_event 'x'; valid: palm, strict"),
+    (dict(name="touch", touch_event="x"), "unknown touch_event 'x'; valid: palm, strict, push"),
 ])
 def test_bad_arguments_fail_clearly(kwargs, match):
     kwargs = {"vectorized": True, **kwargs}

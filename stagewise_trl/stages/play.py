@@ -57,7 +57,7 @@ def play_touch(run_dir: str | Path, *, episodes: int = 20, policy: str = "best",
     q_fix = results.get("q_fix")
     q_fix = {k: torch.tensor(v) for k, v in q_fix.items()} if isinstance(q_fix, dict) else torch.tensor(q_fix)
     plan = BallPlan.of(cfg, q_fix)
-    options = dict(protocol=cfg.protocol, episode_length=cfg.episode_length, touch_event=cfg.touch_event, **plan.test)
+    options = {**cfg.task_options(), **plan.test}
     path = run_dir / "train" / f"{policy}_policy.pt"
     if not path.is_file():
         others = [p.name for p in (run_dir / "train").glob("*_policy.pt")]

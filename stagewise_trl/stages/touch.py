@@ -44,7 +44,7 @@ from stagewise_trl.models import HandEyeMLP, make_touch_actor, make_touch_critic
 from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update, make_td3_update
 from stagewise_trl.stages.fixation import privileged_leaves
 from stagewise_trl.tasks import PROTOCOLS, make_env, scene
-from stagewise_trl.tasks.touch import EVENT_FLAGS, TOUCH_EVENTS
+from stagewise_trl.tasks.touch import EVENT_FLAGS, PUSH_DIRECTION, PUSH_DISTANCE, TOUCH_EVENTS
 from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, load_policy, make_replay_buffer
 from stagewise_trl.transforms import (
     CameraSpaceShaping,
@@ -92,7 +92,13 @@ class TouchConfig:
                                "positions (ours)")
     touch_event: str = param("palm", "what ends an episode and earns r_sparse, and what success counts: palm (paper: "
                                      "palm-pad contact) | strict (ours: a pad contact whose normal is within 45° of "
-                                     "the pad's, a true palm touch)")
+                                     "the pad's, a true palm touch) | push (ours: the ball pushed push_distance along "
+                                     "push_direction, the palm the last link to touch it: a second task)")
+    push_distance: float = param(PUSH_DISTANCE, "touch_event=push: the ball's travel that is a push, m (our choice)",
+                                 legacy=PUSH_DISTANCE)
+    push_direction: tuple[float, ...] = param(PUSH_DIRECTION, "touch_event=push: the push's (x, y) direction on the "
+                                                              "table (our choice: +y, sideways)",
+                                              legacy=PUSH_DIRECTION)
     ball_pool_size: int = param(64, "ball=random: training positions, each with its own q_fix (our choice)")
     test_ball_positions: int = param(16, "ball=random: held-out test positions (our choice)")
     backtrack: bool = param(True, "the paper's training-time contact trick (ContactBacktrack)")
@@ -167,6 +173,11 @@ class TouchConfig:
             exp_name=f"touch_{self.reward}_{self.protocol}_{self.algorithm}", wandb_mode=self.wandb_mode,
             wandb_group=self.wandb_group, wandb_project=self.wandb_project, wandb_entity=self.wandb_entity,
             wandb_name=self.wandb_name, seed=self.seed, num_threads=self.threads, progress=self.progress)
+
+    def task_options(self) -> dict[str, Any]:
+        """The touch env's options this run trains and tests with (the ball plan's come on top)."""
+        return dict(protocol=self.protocol, episode_length=self.episode_length, touch_event=self.touch_event,
+                    push_distance=self.push_distance, push_direction=tuple(self.push_direction))
 
     def planned_updates(self) -> int:
         """Gradient updates of the run if every episode runs to its time limit (the trainer's frame bound)."""
@@ -307,9 +318,10 @@ class _TouchRun:
         cfg = self.cfg
         summary, wall = self.train()
         tests, best_actor = self.test(summary)
+        options = {k: v for k, v in cfg.task_options().items() if k not in ("protocol", "episode_length")}
         random_rate = random_rate or random_touch_rate(cfg.protocol, episodes=200, num_envs=20, seed=cfg.seed + 7,
-                                                       success_key=self.success_key, touch_event=cfg.touch_event,
-                                                       vectorized=cfg.vectorized, **self.plan.test)
+                                                       success_key=self.success_key, vectorized=cfg.vectorized,
+                                                       **options, **self.plan.test)
         results = {"reward": cfg.reward, "protocol": cfg.protocol, "algorithm": cfg.algorithm, "seed": cfg.seed,
                    "touch_event": cfg.touch_event,
                    "train_episodes": summary["episodes"], "frames": summary["frames"], "updates": summary["updates"],
@@ -323,7 +335,7 @@ class _TouchRun:
     def __init__(self, cfg: TouchConfig, plan: BallPlan, reward: list) -> None:
         self.cfg, self.plan, self.reward = cfg, plan, reward
         self.success_key = EVENT_FLAGS[cfg.touch_event]  # the terminal event is what success counts
-        base = dict(protocol=cfg.protocol, episode_length=cfg.episode_length, touch_event=cfg.touch_event)
+        base = cfg.task_options()
         self.train_options, self.test_options = dict(base, **plan.train), dict(base, **plan.test)
         self.spec = make_env("touch", **self.train_options).action_spec
         torch.manual_seed(cfg.seed)

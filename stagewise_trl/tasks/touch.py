@@ -8,6 +8,11 @@ the paper's palm-pad ↔ ball contact (``touch_event="palm"``) or, stricter, suc
 normal is within 45° of the pad's outward normal (``"strict"``, what a tactile palm sensor would
 report: a swipe of the pad's edge into the ball does not count). Both flags are observed either way.
 
+``touch_event="push"`` makes it a pushing task instead (beyond the paper, whose conclusion expects such
+a task to need only another terminal reward): the event is the ball moved at least ``push_distance``
+from its start along ``push_direction`` on the table, with the palm pad the last link that touched it
+(``ball_pushed``; the privileged ``ball_displacement`` is that distance, for evaluation only).
+
 This class is the definition of the task; ``vector_touch.VectorTouchEnv`` steps a batch of it in
 one MuJoCo call and must give the same observations and episodes (tests/test_vector_touch.py).
 """
@@ -37,7 +42,7 @@ from stagewise_trl.tasks.common import (
 
 PROTOCOLS = ("P1", "P2")
 # touch_event -> the observed flag that is that event (it ends an episode as terminated; module docstring)
-EVENT_FLAGS = {"palm": "palm_touch", "strict": "palm_touch_strict"}
+EVENT_FLAGS = {"palm": "palm_touch", "strict": "palm_touch_strict", "push": "ball_pushed"}
 TOUCH_EVENTS = tuple(EVENT_FLAGS)
 ACTION_BOUND_DEG = 5.0  # our choice: Δq up to 5° a joint and step (the paper gives no bound)
 CONTROL_SUBSTEPS = 10  # our choice: 0.05 s control period (10 × 5 ms)
@@ -49,6 +54,33 @@ MAX_INITIAL_TRIES = 50
 COS_FACING = float(np.cos(np.deg2rad(45.0)))  # "palm faced the ball": normal within 45° (our choice)
 # Our choice: a strict touch is a palm-pad ↔ ball contact whose normal is within 45° of the pad's normal.
 COS_STRICT = float(np.cos(np.deg2rad(45.0)))
+PUSH_DISTANCE = 0.05  # our choice: a push moves the ball 5 cm (about one ball diameter)
+# Our choice: sideways, to the robot's left (+y). A palm-down hand rolling the ball away (+x) meets it with
+# its fingers after ≈ 3 cm, which is no palm push; sideways the pad alone moves it (tests/test_push.py).
+PUSH_DIRECTION = (0.0, 1.0)
+
+
+def check_push(distance, direction, ball_xy) -> tuple[float, tuple[float, float]]:
+    """A push of ``distance`` (m, > 0) along ``direction`` (a non-zero (x, y), made unit) from ``ball_xy``
+    whose end stays on the table, a ball radius from its edge."""
+    distance = check_real("push_distance", distance, "m", gt=0.0)
+    try:
+        u = np.asarray(direction, dtype=np.float64).reshape(2)
+    except (TypeError, ValueError):
+        raise ValueError(f"push_direction must be 2 numbers (x, y) on the table, got {direction!r}") from None
+    norm = float(np.hypot(u[0], u[1]))
+    if not (np.isfinite(u).all() and norm > 0):
+        raise ValueError(f"push_direction must be a finite, non-zero (x, y), got {direction!r}")
+    u = u / norm
+    end = np.asarray(ball_xy, dtype=np.float64) + distance * u
+    margin = scene.BALL_RADIUS
+    if not (scene.TABLE_X[0] + margin <= end[0] <= scene.TABLE_X[1] - margin
+            and scene.TABLE_Y[0] + margin <= end[1] <= scene.TABLE_Y[1] - margin):
+        raise ValueError(f"a push of {distance:g} m along {tuple(np.round(u, 3))} from the ball at {tuple(ball_xy)} "
+                         f"ends at {tuple(np.round(end, 3))}, off the table (x {scene.TABLE_X[0]:g}–"
+                         f"{scene.TABLE_X[1]:g}, y ±{scene.TABLE_Y[1]:g} m, less a ball radius): shorten "
+                         "push_distance or turn push_direction")
+    return distance, (float(u[0]), float(u[1]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +94,9 @@ class TouchOptions(TaskOptions):
     action_bound_deg: float = ACTION_BOUND_DEG  # our choice: max |Δq_robot| per joint and step (degrees)
     p1_perturbation_deg: float = 0.0  # our choice: U(±x°) on the P1 initial joints, for P1 test episodes
     render: bool = False  # our choice: also emit pixels_left/right (touch learning needs no images)
-    touch_event: str = "palm"  # paper: "palm" (pad contact); our choice: "strict" (pad contact, normal ≤ 45°)
+    touch_event: str = "palm"  # paper: "palm" (pad contact); ours: "strict" (normal ≤ 45°), "push" (module doc)
+    push_distance: float = PUSH_DISTANCE  # our choice (m): the ball's travel that is a push (touch_event="push")
+    push_direction: tuple[float, float] = PUSH_DIRECTION  # our choice: (x, y) on the table, made unit
     # Our choice (beyond the paper): a new ball each episode, drawn uniformly from these (x, y) positions,
     # the head held at the matching gaze of camera_pool (stage 1's q_fix of that ball); () = ball_xy, camera_pose.
     ball_pool: tuple[tuple[float, float], ...] = ()
@@ -86,6 +120,10 @@ class TouchOptions(TaskOptions):
         if len(self.camera_pool) != len(self.ball_pool):
             raise ValueError(f"camera_pool needs one gaze per ball_pool position: {len(self.ball_pool)} positions, "
                              f"{len(self.camera_pool)} gazes")
+        for xy in self.ball_pool or (self.ball_xy,):  # every ball the task may start from can be pushed
+            distance, direction = check_push(self.push_distance, self.push_direction, xy)
+        self._set("push_distance", distance)
+        self._set("push_direction", direction)
 
 
 class TouchTask(SceneTask):
@@ -112,6 +150,10 @@ class TouchTask(SceneTask):
         self.ball_pool = np.asarray(options.ball_pool, dtype=np.float64).reshape(-1, 2)
         self.camera_pool = np.asarray(options.camera_pool, dtype=np.float64).reshape(-1, 3)
         self.touch_event = options.touch_event
+        self.push_distance = float(options.push_distance)
+        self.push_direction = np.asarray(options.push_direction, dtype=np.float64)
+        self._ball_start = np.zeros(2)
+        self._last_contact_palm = False  # the last link that touched the ball was the palm pad
         self.scene_options = scene.SceneOptions(with_table=True, with_ball=True, image_size=self.image_size)
         self._touch = False
         self._strict_touch = False
@@ -150,6 +192,8 @@ class TouchTask(SceneTask):
         else:
             raise RuntimeError(f"no contact-free initial pose in {MAX_INITIAL_TRIES} draws ({self.protocol})")
         mujoco.mj_camlight(model, data)
+        self._ball_start = self.ball_xy.astype(np.float64).copy()
+        self._last_contact_palm = False
         self._camera_poses = [(data.cam_xpos[c].copy(), data.cam_xmat[c].copy()) for c in idx.cameras]
         self._head_q32 = self._head_q.astype(np.float32)
         super().initialize_episode(physics)
@@ -213,6 +257,14 @@ class TouchTask(SceneTask):
                     blocked = True
         self._touch, self._strict_touch = touch, strict
         self._blocked, self._other_ball_contact = blocked, other_ball
+        if touch or other_ball:  # a step with a ball contact decides who touched it last
+            self._last_contact_palm = touch and not other_ball
+
+    def ball_displacement(self, physics) -> float:
+        """How far the ball moved from its start along ``push_direction`` (m; float64, one expression)."""
+        ball = physics.data.ptr.qpos[physics.index.ball_qpos:physics.index.ball_qpos + 2]
+        u = self.push_direction
+        return float((ball[0] - self._ball_start[0]) * u[0] + (ball[1] - self._ball_start[1]) * u[1])
 
     @staticmethod
     def strict_normal(normal, palm_xmat) -> bool:
@@ -224,13 +276,14 @@ class TouchTask(SceneTask):
         dot = normal[0] * float(palm_xmat[2]) + normal[1] * float(palm_xmat[5]) + normal[2] * float(palm_xmat[8])
         return dot >= COS_STRICT
 
-    @property
-    def touched(self) -> bool:
-        """Whether the last step (or reset) made the touch event that ends the episode."""
+    def event(self, physics) -> bool:
+        """Whether the last step (or reset) made the event that ends the episode."""
+        if self.touch_event == "push":
+            return self._last_contact_palm and self.ball_displacement(physics) >= self.push_distance
         return self._strict_touch if self.touch_event == "strict" else self._touch
 
     def get_termination(self, physics):
-        return 0.0 if self.touched else None
+        return 0.0 if self.event(physics) else None
 
     # -- observations ---------------------------------------------------------------------------
     def observations(self):
@@ -240,13 +293,14 @@ class TouchTask(SceneTask):
             q_robot=vector(7, low, -low),
             palm_touch=flag(),
             palm_touch_strict=flag(),
+            ball_pushed=flag(),
             blocked=flag(),
         )
         if self.render:
             obs["pixels_left"] = image(self.image_size)
             obs["pixels_right"] = image(self.image_size)
         obs.update(privileged(palm_pos=vector(3), palm_normal=vector(3), object_pos=vector(3),
-                              palm_facing_object=flag(), other_contact_object=flag()))
+                              palm_facing_object=flag(), other_contact_object=flag(), ball_displacement=vector(1)))
         return obs
 
     def derived_observations(self):
@@ -262,11 +316,13 @@ class TouchTask(SceneTask):
         ball = data.qpos[idx.ball_qpos:idx.ball_qpos + 3].astype(np.float32)
         to_ball = ball - palm
         facing = bool(self.facing(normal, to_ball))
+        displacement = self.ball_displacement(physics)
         obs = collections.OrderedDict(
             q_camera=self._head_q32.copy(),  # a fresh array per step: observations must not alias
             q_robot=data.qpos[idx.arm_qpos].astype(np.float32),
             palm_touch=np.array([self._touch]),
             palm_touch_strict=np.array([self._strict_touch]),
+            ball_pushed=np.array([self._last_contact_palm and displacement >= self.push_distance]),
             blocked=np.array([self._blocked]),
         )
         if self.render:
@@ -276,6 +332,7 @@ class TouchTask(SceneTask):
         obs["privileged/object_pos"] = ball
         obs["privileged/palm_facing_object"] = np.array([facing])
         obs["privileged/other_contact_object"] = np.array([self._other_ball_contact])
+        obs["privileged/ball_displacement"] = np.array([displacement], dtype=np.float32)
         return obs
 
     @staticmethod

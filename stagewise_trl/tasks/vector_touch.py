@@ -142,6 +142,10 @@ class VectorTouchEnv(BatchEnvBase):
         self._cam_mat = np.zeros((len(scene.CAMERAS), n, 9))
         self._steps = np.zeros(n, dtype=np.int64)
         self._event_key = EVENT_FLAGS[task.touch_event]
+        # touch_event="push": each robot's ball start and whether the palm pad touched the ball last (as TouchTask)
+        self._push_distance, self._push_direction = task.push_distance, task.push_direction
+        self._ball_start = np.zeros((n, 2))
+        self._last_palm = np.zeros(n, dtype=bool)
         self._obs: dict[str, np.ndarray] | None = None  # last observation of every robot (flat names)
         # As DMControlBatchEnv's robots without a last observation: reset by the next reset call
         # whatever its "_reset" mask (at construction, and after set_seed until stepped).
@@ -214,6 +218,8 @@ class VectorTouchEnv(BatchEnvBase):
             task._camera_poses = [(self._cam_pos[c, i].copy(), self._cam_mat[c, i].copy())
                                   for c in range(len(idx.cameras))]
         self._steps[ids] = 0
+        self._ball_start[ids] = balls[:, :2]
+        self._last_palm[ids] = False
         self._needs_reset[ids] = False
         self._stale[ids] = False
 
@@ -257,17 +263,23 @@ class VectorTouchEnv(BatchEnvBase):
         normal = self._palm_z.astype(np.float32)
         ball = self._ball_qpos.astype(np.float32)
         touch, strict, blocked, other = self._contacts()
+        contact = touch | other  # a ball contact decides who touched it last (TouchTask._update_contacts)
+        self._last_palm = np.where(contact, touch & ~other, self._last_palm)
+        u, start = self._push_direction, self._ball_start
+        displacement = (self._ball_qpos[:, 0] - start[:, 0]) * u[0] + (self._ball_qpos[:, 1] - start[:, 1]) * u[1]
         obs = {
             "q_camera": self._head_q32.copy(),
             "q_robot": self._arm_qpos.astype(np.float32),
             "palm_touch": touch[:, None],
             "palm_touch_strict": strict[:, None],
+            "ball_pushed": (self._last_palm & (displacement >= self._push_distance))[:, None],
             "blocked": blocked[:, None],
             "privileged/palm_pos": palm,
             "privileged/palm_normal": normal,
             "privileged/object_pos": ball,
             "privileged/palm_facing_object": TouchTask.facing(normal, ball - palm)[:, None],
             "privileged/other_contact_object": other[:, None],
+            "privileged/ball_displacement": displacement.astype(np.float32)[:, None],
         }
         derive_geometry(obs, self._cam_pos, self._cam_mat, self._tasks[0].image_size)  # as TouchTask.derive_batch
         return obs

@@ -1,0 +1,91 @@
+"""The push task: a new terminal event on the touch scene, and nothing else new (paper §V's claim).
+
+The event: the ball moved ``push_distance`` along ``push_direction`` with the palm pad the last link
+that touched it. Scripted pushes (privileged positions) check its geometry in both env paths, bit for
+bit; the unchanged rewards compose with it through their touch-flag key.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from palm_control import jacobian_step
+from test_vector_touch import assert_same
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from stagewise_trl.models import HandEyeMLP
+from stagewise_trl.stages.touch import make_reward
+from stagewise_trl.tasks import make_env
+from stagewise_trl.tasks.touch import EVENT_FLAGS
+
+
+def _palm_xy() -> tuple[float, float]:
+    palm = make_env("touch", seed=0).reset()["privileged", "palm_pos"].numpy()
+    return float(palm[0]), float(palm[1])
+
+
+def _scripted_push(velocity, direction, steps: int = 160):
+    """Lower the P1 palm onto a ball under it, then move it by ``velocity`` (m per step), in both env paths."""
+    options = dict(seed=0, ball_xy=_palm_xy(), touch_event="push", push_direction=direction, episode_length=steps)
+    ref, vec = make_env("touch", **options), make_env("touch", vectorized=True, **options)
+    td_ref, td_vec = ref.reset(), vec.reset()
+    physics, bound = ref.dm_envs[0].physics, float(ref.action_spec.space.high[0])
+    pressed = False
+    for step in range(steps):
+        pressed = pressed or td_ref["palm_touch"].item()
+        v = np.asarray(velocity if pressed else (0.0, 0.0, -0.01))
+        action = torch.as_tensor(jacobian_step(physics, v, bound), dtype=torch.float32)
+        td_ref["action"], td_vec["action"] = action, action.clone()
+        out_ref, out_vec = ref.step(td_ref)["next"], vec.step(td_vec)["next"]
+        assert_same(out_ref, out_vec, f"push step {step}")  # the event is bit-equal in both paths
+        td_ref, td_vec = out_ref, out_vec
+        if out_ref["done"].item():
+            break
+    return td_ref, step
+
+
+def test_a_sideways_palm_push_is_the_event_and_ends_the_episode():
+    td, step = _scripted_push((0.0, 0.004, -0.004), direction=(0.0, 1.0))
+    assert td["ball_pushed"].item() and td["terminated"].item() and step < 150
+    assert 0.05 <= td["privileged", "ball_displacement"].item() < 0.06
+    assert not td["privileged", "other_contact_object"].item()
+
+
+def test_a_push_along_another_direction_is_no_push():
+    td, _ = _scripted_push((0.0, 0.004, -0.004), direction=(1.0, 0.0), steps=120)  # sideways, scored along +x
+    assert not td["ball_pushed"].any() and not td["terminated"].item()
+    assert abs(td["privileged", "ball_displacement"].item()) < 0.05
+
+
+def test_a_push_finished_by_the_fingers_is_no_palm_push():
+    # rolling the ball away (+x) under a palm-down hand: the fingers meet it after ≈ 3 cm, then carry it on
+    td, _ = _scripted_push((0.004, 0.0, -0.004), direction=(1.0, 0.0), steps=150)
+    assert td["privileged", "ball_displacement"].item() >= 0.05  # moved far enough ...
+    assert not td["ball_pushed"].item() and not td["terminated"].item()  # ... but another link touched it last
+
+
+@pytest.mark.parametrize("reward", ["r_cam", "r_cart", "r_sparsePen"])
+def test_the_unchanged_rewards_compose_with_the_push_event(reward):
+    env = make_env("touch", num_envs=2, seed=0, touch_event="push")
+    transforms = make_reward(reward, q_fix=torch.tensor([0.5, -0.2, -0.1]), f_eta=HandEyeMLP(),
+                             touch_key=EVENT_FLAGS["push"])
+    env = TransformedEnv(env, Compose(*transforms))
+    check_env_specs(env)
+    assert EVENT_FLAGS["push"] in env.transform[-1].in_keys
+    assert torch.isfinite(env.rollout(5)["next", "reward"]).all()
+
+
+@pytest.mark.parametrize("options, message", [
+    (dict(touch_event="pull"), "unknown touch_event 'pull'; valid: palm, strict, push"),
+    (dict(touch_event="push", push_distance=0.0), "push_distance"),
+    (dict(touch_event="push", push_distance=-1.0), "push_distance"),
+    (dict(touch_event="push", push_direction=(0.0, 0.0)), "finite, non-zero"),
+    (dict(touch_event="push", push_direction=(1.0,)), "2 numbers"),
+    (dict(touch_event="push", push_distance=0.5), "off the table"),
+    (dict(touch_event="push", ball_xy=(0.6, 0.3), push_direction=(0.0, 1.0), push_distance=0.2), "off the table"),
+])
+def test_a_bad_push_fails_at_construction_naming_what_is_valid(options, message):
+    with pytest.raises(ValueError, match=message):
+        make_env("touch", **options)
