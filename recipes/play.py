@@ -26,7 +26,7 @@ from stagewise_trl.stages.play import POLICIES, play_fixation, play_touch
 class PlayConfig:
     """Replay the policy saved in a run folder."""
 
-    run_dir: str = param("???", "a stage-3 run folder (holding results.json and train/), or with stage=1|2 a "
+    run_dir: str = param("", "a stage-3 run folder (holding results.json and train/), or with stage=1|2 a "
                                 "fixation stage's folder or artifact", affects_result=False)
     stage: int = param(3, "which stage's policy: 3 (touching), 1 (object fixation) or 2 (hand fixation)")
     episodes: int = param(20, "noise-free test episodes (our choice)")
@@ -35,7 +35,7 @@ class PlayConfig:
     seed: int = param(123, "seed of the test scenes (our choice: not the run's own test seeds)")
 
     def __post_init__(self) -> None:
-        require(self.run_dir != "???", "run_dir is required: run_dir=<a run folder>")
+        require(self.run_dir != "", "run_dir is required: run_dir=<a stage-3 run folder, or a stage's with stage=1|2>")
         require(self.stage in (1, 2, 3), f"unknown stage {self.stage}; valid: 1, 2, 3")
         choice("policy", self.policy, POLICIES)
         require(self.episodes >= 1, f"episodes must be >= 1, got {self.episodes}")
