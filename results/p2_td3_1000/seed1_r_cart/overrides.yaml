@@ -1,0 +1,6 @@
+- seed=1
+- protocol=P2
+- algorithm=td3
+- reward=r_cart
+- touch.train_episodes=1000
+- touch.video_episodes=0

@@ -1,0 +1,9 @@
+- seed=2
+- protocol=P2
+- algorithm=td3
+- reward=r_cart
+- touch.train_episodes=1000
+- touch.video_episodes=0
+- touch.ddpg.actor_lr=0.001
+- touch.ddpg.tau=0.005
+- out_dir=runs/lever
