@@ -27,15 +27,17 @@ class RunLoggers:
         self.loggers: list[Any] = list(loggers or [])  # none until a run opens them
 
     @classmethod
-    def open(cls, config: Any, full_config: Mapping[str, Any], *, new_run: bool) -> RunLoggers:
+    def open(cls, config: Any, full_config: Mapping[str, Any], *, new_run: bool,
+             csv_dir: str | Path | None = None) -> RunLoggers:
+        """``csv_dir``: the CSV logger's folder (default ``<out_dir>/logs``)."""
         from torchrl.record.loggers import CSVLogger
 
         out_dir = Path(config.out_dir)
-        loggers: list[Any] = [CSVLogger(config.exp_name, log_dir=str(out_dir / "logs"))]
+        loggers: list[Any] = [CSVLogger(config.exp_name, log_dir=str(csv_dir or out_dir / "logs"))]
         if config.wandb_mode != "disabled":
             from torchrl.record.loggers import WandbLogger
 
-            loggers.append(WandbLogger(config.wandb_name or f"{config.exp_name}/seed{config.seed}",
+            loggers.append(WandbLogger(getattr(config, "wandb_name", "") or f"{config.exp_name}/seed{config.seed}",
                                        offline=config.wandb_mode == "offline", save_dir=str(out_dir),
                                        project=config.wandb_project, group=config.wandb_group or None,
                                        entity=getattr(config, "wandb_entity", "") or None,
@@ -44,6 +46,10 @@ class RunLoggers:
             for lg in loggers:
                 lg.log_hparams(flat_dict(full_config))
         return cls(loggers)
+
+    def log_scalar(self, name: str, value: float, step: int) -> None:
+        """One scalar to every logger (TorchRL's ``Logger.log_scalar``, fanned out)."""
+        self.log({name: value}, step)
 
     def log(self, metrics: Mapping[str, float], step: int) -> None:
         for lg in self.loggers:

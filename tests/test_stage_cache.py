@@ -45,3 +45,16 @@ def test_stage_0_collects_the_same_renders_whatever_ran_before():
     first = stage0.collect_object_free_images(cfg)
     torch.rand(7)  # another state of the global generator, as another stage or test would leave it
     assert torch.equal(first, stage0.collect_object_free_images(cfg))
+
+
+def test_stage_0_logs_its_losses_to_wandb_offline(tmp_path):
+    from stagewise_trl.stages import autoencoder as stage0
+
+    cfg = stage0.PretrainAutoencoderConfig(image_size=32, num_images=40, epochs=1, steps_per_episode=2, num_envs=2,
+                                           out=str(tmp_path / "ae.pt"), log_dir=str(tmp_path / "logs"),
+                                           progress=False, wandb_mode="offline", wandb_project="stage0_check")
+    metrics = stage0.run(cfg)
+    (record,) = (tmp_path / "logs" / "wandb").glob("offline-run-*/run-*.wandb")
+    data = record.read_bytes()
+    assert b"val/loss" in data and b"final/val_loss" in data and b"stage0_check" in data
+    assert metrics["val_loss"] > 0

@@ -18,12 +18,14 @@ import dataclasses
 import logging
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 from tqdm import tqdm
 
 from stagewise_trl.artifacts import ArtifactError, load_artifact
-from stagewise_trl.config import non_result_fields, param, require, to_dict
+from stagewise_trl.config import choice, non_result_fields, param, require, to_dict
+from stagewise_trl.loggers import RunLoggers
 from stagewise_trl.models import ConvAutoencoder, load_autoencoder, save_autoencoder, to_float_image
 from stagewise_trl.stages.cache import stage_lock
 from stagewise_trl.tasks import make_env
@@ -63,6 +65,11 @@ class PretrainAutoencoderConfig:
     out: str = param("artifacts/autoencoder_64.pt", "artifact path", affects_result=False)
     log_dir: str = param("runs", "CSVLogger folder", affects_result=False)
     exp_name: str = param("pretrain_autoencoder", "CSVLogger experiment name", affects_result=False)
+    wandb_mode: str = param("offline", "wandb: offline | online | disabled (the losses; offline: no account needed)",
+                            affects_result=False)
+    wandb_group: str = param("", "wandb group (our choice: none)", affects_result=False)
+    wandb_project: str = param("stagewise_trl", "wandb project (our choice)", affects_result=False)
+    wandb_entity: str = param("", "wandb entity: a user or team (empty: wandb's default)", affects_result=False)
     overwrite: bool = param(False, "retrain even if --out already holds an artifact of this config",
                             affects_result=False)
     progress: bool = param(True, "tqdm progress bars (our choice)", affects_result=False)
@@ -82,6 +89,7 @@ class PretrainAutoencoderConfig:
         require(0.5 <= self.calibration_quantile < 1.0,
                 f"calibration_quantile {self.calibration_quantile} must lie in [0.5, 1)")
         require(self.opening_radius >= 0, "opening_radius must be >= 0")
+        choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
 
 
 # fields that change only the post-training calibration: a change recalibrates, no retraining
@@ -214,17 +222,21 @@ def _run(cfg: PretrainAutoencoderConfig) -> dict:
                 return {**blob["payload"]["metrics"], "artifact": str(out), "reused": True}
             return {**recalibrate(cfg, out, blob["payload"]["metrics"]), "artifact": str(out), "reused": False}
 
-    from torchrl.record.loggers import CSVLogger
-
-    logger = CSVLogger(cfg.exp_name, log_dir=cfg.log_dir)
-    logger.log_hparams(config)
-    t0 = time.perf_counter()
-    images = collect_object_free_images(cfg)
-    collect_time = time.perf_counter() - t0
-    model, metrics = train(cfg, images, logger)
-    metrics["collect_time_s"] = collect_time
-    for k, v in metrics.items():
-        logger.log_scalar(f"final/{k}", float(v), step=0)
+    # the losses to CSV (log_dir) and wandb (<log_dir>/wandb), as the trainer's loggers
+    logger = RunLoggers.open(SimpleNamespace(out_dir=cfg.log_dir, exp_name=cfg.exp_name, seed=cfg.seed,
+                                             wandb_mode=cfg.wandb_mode, wandb_group=cfg.wandb_group,
+                                             wandb_project=cfg.wandb_project, wandb_entity=cfg.wandb_entity),
+                             config, new_run=True, csv_dir=cfg.log_dir)
+    try:
+        t0 = time.perf_counter()
+        images = collect_object_free_images(cfg)
+        collect_time = time.perf_counter() - t0
+        model, metrics = train(cfg, images, logger)
+        metrics["collect_time_s"] = collect_time
+        logger.log({f"final/{k}": float(v) for k, v in metrics.items()}, step=0)
+        logger.summarize({f"final/{k}": float(v) for k, v in metrics.items()})
+    finally:
+        logger.close()
     save_autoencoder(out, model, config=config, metrics=metrics)
     metrics["artifact_bytes"] = out.stat().st_size
     return {**metrics, "artifact": str(out), "reused": False}

@@ -126,7 +126,7 @@ WIRING = {
     "stages_dir": "${out_dir}/seed${seed}/stages",
     "run_dir": "${out_dir}/seed${seed}/${reward}_${protocol}_${algorithm}"
                "${result_tag:touch,touch,stage0,stage1,stage2,image_size,ball_xy,ball,q_fix_starts}",
-    "stage0": {**_SHARED, "image_size": "${image_size}", "log_dir": "${stages_dir}/logs",
+    "stage0": {**_SHARED, **_WANDB, "image_size": "${image_size}", "log_dir": "${stages_dir}/logs",
                "out": "${stages_dir}/autoencoder_${image_size}${result_tag:touch,stage0}.pt"},
     "stage1": {**_FIXATION, "out_dir": "${stages_dir}/stage1${result_tag:touch,stage0,stage1,image_size}"},
     "stage2": {**_FIXATION, "out_dir": "${stages_dir}/stage2${result_tag:touch,stage2,image_size}"},
