@@ -241,3 +241,16 @@ def test_wandb_group_and_run_name_reach_the_trainer(touch, tmp_path, monkeypatch
 def test_parse_config_still_reads_a_library_dataclass():
     cfg = parse_config(TouchConfig, ["--reward", "r_cart", "--ball_xy", "0.6", "0.1", "--train_episodes", "8"])
     assert (cfg.reward, cfg.ball_xy, cfg.train_episodes) == ("r_cart", (0.6, 0.1), 8)
+
+
+def test_the_slurm_launcher_without_its_plugin_says_which_extra_to_install(monkeypatch):
+    import importlib.util
+
+    from stagewise_trl import hydra_config
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "hydra_plugins.hydra_submitit_launcher" else real(name, *a))
+    with pytest.raises(SystemExit, match=r"hydra/launcher=submitit_slurm needs .* pip install -e \.\[sweep\]"):
+        hydra_config._check_launcher(["seed=1", "hydra/launcher=submitit_slurm"])
+    hydra_config._check_launcher(["hydra/launcher=local"])  # the project's own launcher needs nothing more
