@@ -280,7 +280,6 @@ def register(name: str, schema: type, *, run_dir: str, sweep_dir: str | None = N
     _TAG_LEAVES[name] = {k: _plain(OmegaConf.select(defaults, k)) for k in _result_leaves(schema) if k not in wired}
     _PRESET_DEFAULT_OPTIONS[name] = {field: getattr(schema, field, None) for field in presets or {}}
     if presets:
-        defaults = OmegaConf.structured(schema)
         fields = typing.get_type_hints(schema)
         _PRESETS[name], _PRESET_DEFAULTS[name] = {}, {}
         for field, options in presets.items():
