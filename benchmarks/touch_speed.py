@@ -1,0 +1,128 @@
+"""Stage 3's cost per training episode: the paper-faithful loop against a cheaper setting, side by side.
+
+    python benchmarks/touch_speed.py [--quick] [--episodes N] [--upf F] [--batch B] [--num-envs N]
+
+Both settings train the same P2 episodes of ``stages.touch`` (r_cart: no stage 0-2 needed; the env,
+networks, trainer and evaluations of every reward) in this one process, one after the other:
+
+* ``paper``: DDPG, one update of batch 32 per robot-step (the paper's N_b), eager;
+* ``ours``: TD3 with ``--upf`` updates per robot-step of batch ``--batch``, ``--num-envs`` robots per env
+  call, actor lr 1e-3 and τ 0.005 (the setting of ``results/p2_td3_1000/``'s lever rows).
+
+Then our TD3 loop against Stable-Baselines3's TD3 (the ``bench`` extra; ``nan`` without it) on the same
+P2 touch env through the gymnasium adapter, both at one update of batch 32 per step on one robot.
+
+Whether ``ours`` learns no worse per episode is a training question, answered by test success at a fixed
+episode count on 3 seeds with the recipe (``benchmarks/RESULTS.md``), not by this timing.
+
+Last line: ``touch_speed: paper_s_per_1000=<s> ours_s_per_1000=<s> speedup_vs_paper_loop=<x>
+td3_steps_per_s=<f> sb3_td3_steps_per_s=<f> td3_ratio_vs_sb3=<x>``.
+"""
+
+from __future__ import annotations
+
+# mujoco picks its GL backend when it is first imported: stagewise_trl sets the headless default.
+import stagewise_trl  # noqa: F401
+
+# isort: split
+import argparse
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+from stagewise_trl.exploration import make_exploration, touch_sigma
+from stagewise_trl.models import make_touch_actor, make_touch_critic
+from stagewise_trl.objectives.update import DDPGConfig, make_td3_update
+from stagewise_trl.stages import touch as stage3
+from stagewise_trl.stages.touch import TouchConfig
+from stagewise_trl.tasks import make_env
+from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, make_replay_buffer
+
+
+def seconds_per_1000_episodes(episodes: int, **touch) -> tuple[float, dict]:
+    """Train ``episodes`` P2 episodes of r_cart with the ``touch`` settings; (wall per 1000 episodes, summary)."""
+    with tempfile.TemporaryDirectory() as out:
+        cfg = TouchConfig(out_dir=out, reward="r_cart", protocol="P2", seed=5, train_episodes=episodes,
+                          eval_every_episodes=max(10, episodes // 8), test_episodes=1, video_episodes=0,
+                          wandb_mode="disabled", progress=False, **touch)
+        run = stage3._TouchRun(cfg, stage3.BallPlan.of(cfg, None), stage3.make_reward(cfg.reward))
+        t0 = time.perf_counter()
+        summary = run.trainer.train()
+        wall = time.perf_counter() - t0
+        run.trainer.close()
+    return wall / summary["episodes"] * 1000, summary
+
+
+def td3_loop_steps_per_s(frames: int, warmup: int) -> float:
+    """Our TD3 loop on one P2 touch robot: one update of batch 32 per step, no evaluation."""
+    spec = make_env("touch").action_spec
+    actor, critic = make_touch_actor(spec), make_touch_critic(spec)
+    with tempfile.TemporaryDirectory() as out:
+        cfg = TrainerConfig(total_frames=frames, frames_per_batch=100, init_random_frames=warmup, batch_size=32,
+                            updates_per_frame=1.0, buffer_size=frames, eval_episodes=0, eval_every_frames=frames,
+                            checkpoint_every_frames=frames, log_every_frames=frames, out_dir=out,
+                            wandb_mode="disabled", progress=False)
+        update = make_td3_update(actor, critic, spec, DDPGConfig(actor_lr=1e-3, tau=0.005, compile="false"))
+        trainer = OffPolicyTrainer(cfg, lambda: make_env("touch", protocol="P2", seed=0), actor, update,
+                                   exploration=make_exploration(spec, touch_sigma()),
+                                   replay_buffer=make_replay_buffer(frames))
+        t0 = time.perf_counter()
+        trainer.train()
+        wall = time.perf_counter() - t0
+        trainer.close()
+    return frames / wall
+
+
+def sb3_td3_steps_per_s(frames: int, warmup: int) -> float:
+    """Stable-Baselines3's TD3 on the same env through ``GymAdapter``: one update of batch 32 per step."""
+    try:
+        from stable_baselines3 import TD3
+        from stable_baselines3.common.noise import NormalActionNoise
+    except ImportError:
+        return float("nan")
+    from stagewise_trl.gym_env import GymAdapter
+
+    env = GymAdapter(make_env("touch", protocol="P2", seed=0), obs_keys=("q_camera", "q_robot"), flatten=True,
+                     info_keys=())
+    bound = float(np.max(env.action_space.high))
+    noise = NormalActionNoise(np.zeros(7), np.array([0.01] * 4 + [0.04] * 3) / bound)  # SB3's [-1, 1] scale
+    model = TD3("MlpPolicy", env, learning_rate=1e-3, buffer_size=frames, learning_starts=warmup, batch_size=32,
+                tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1, action_noise=noise,
+                policy_kwargs={"net_arch": {"pi": [200, 150], "qf": [250, 200]}}, device="cpu", verbose=0, seed=0)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=frames)
+    return frames / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="a smoke run: 40 episodes, 2000 loop steps")
+    parser.add_argument("--episodes", type=int, default=200, help="training episodes per setting")
+    parser.add_argument("--upf", type=float, default=0.25, help="ours: updates per robot-step")
+    parser.add_argument("--batch", type=int, default=128, help="ours: minibatch size")
+    parser.add_argument("--num-envs", type=int, default=16, help="ours: robots per env call")
+    parser.add_argument("--loop-frames", type=int, default=6000, help="steps of the TD3 vs SB3 loops")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    episodes, loop_frames = (40, 2000) if args.quick else (args.episodes, args.loop_frames)
+    paper, s_paper = seconds_per_1000_episodes(episodes, algorithm="ddpg", updates_per_frame=1.0, batch_size=32,
+                                               ddpg=DDPGConfig(compile="false"))
+    print(f"paper loop (DDPG, 1 update of batch 32 per robot-step, eager): {paper:.1f} s per 1000 episodes "
+          f"({s_paper['updates']} updates, {s_paper['frames']} frames)")
+    ours, s_ours = seconds_per_1000_episodes(episodes, algorithm="td3", updates_per_frame=args.upf,
+                                             batch_size=args.batch, num_envs=args.num_envs,
+                                             ddpg=DDPGConfig(actor_lr=1e-3, tau=0.005, compile="false"))
+    print(f"ours (TD3, {args.upf:g} updates of batch {args.batch} per robot-step, {args.num_envs} robots per call): "
+          f"{ours:.1f} s per 1000 episodes ({s_ours['updates']} updates, {s_ours['frames']} frames)")
+    warmup = loop_frames // 10
+    td3 = td3_loop_steps_per_s(loop_frames, warmup)
+    sb3 = sb3_td3_steps_per_s(loop_frames, warmup)
+    print(f"TD3 loop, one robot, 1 update of batch 32 per step: ours {td3:.1f} steps/s, Stable-Baselines3 {sb3:.1f}")
+    print(f"touch_speed: paper_s_per_1000={paper:.1f} ours_s_per_1000={ours:.1f} speedup_vs_paper_loop={paper / ours:.3f} "
+          f"td3_steps_per_s={td3:.1f} sb3_td3_steps_per_s={sb3:.1f} td3_ratio_vs_sb3={td3 / sb3:.3f}")
+
+
+if __name__ == "__main__":
+    main()
