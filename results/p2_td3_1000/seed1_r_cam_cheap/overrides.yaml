@@ -1,0 +1,13 @@
+- seed=1
+- protocol=P2
+- algorithm=td3
+- reward=r_cam
+- touch.train_episodes=1000
+- touch.video_episodes=0
+- touch.ddpg.actor_lr=0.001
+- touch.ddpg.tau=0.005
+- touch.updates_per_frame=0.25
+- touch.batch_size=128
+- touch.num_envs=16
+- out_dir=runs/cheap
+- stages_dir=runs/touch/seed1/stages
