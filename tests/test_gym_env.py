@@ -86,7 +86,7 @@ def test_reset_seed_reproduces_the_episode():
 def test_privileged_values_are_only_in_info():
     env = GymAdapter("touch")
     obs, info = env.reset(seed=3)
-    assert set(obs) == {"q_camera", "q_robot", "palm_touch", "palm_touch_strict", "blocked"}
+    assert set(obs) == {"q_camera", "q_robot", "palm_touch", "palm_touch_strict", "ball_pushed", "blocked"}
     torchrl_td = make_env("touch", seed=3).reset()
     assert np.array_equal(info["privileged"]["palm_pos"], torchrl_td["privileged", "palm_pos"].numpy())
     assert np.array_equal(obs["q_robot"], torchrl_td["q_robot"].numpy())

@@ -122,7 +122,7 @@ def test_camera_pose_read_back_as_float32_at_a_joint_limit_is_accepted_and_clipp
 def test_step_without_action_names_the_missing_key():
     env = make_env("touch", seed=0)
     td = env.reset()
-    with pytest.raises(KeyError, match=r"env.step needs the key 'action' in its TensorDict; it has: blocked, done, .*privileged/palm_pos, "
+    with pytest.raises(KeyError, match=r"env.step needs the key 'action' in its TensorDict; it has: ball_pushed, blocked, done, .*privileged/palm_pos, "
                        r"q_camera, q_robot"):
         env.step(td)
 
