@@ -51,13 +51,13 @@ def test_overrides_reach_the_library_dataclasses_of_every_stage(touch):
         PretrainAutoencoderConfig, ObjectFixationConfig, HandFixationConfig, TouchConfig)
     assert (cfg.touch.reward, cfg.touch.protocol, cfg.touch.seed, cfg.touch.batch_size) == ("r_cart", "P2", 1, 64)
     assert cfg.stage0.seed == cfg.stage1.seed == cfg.stage2.seed == 1
-    assert cfg.stages_dir == "runs/x/seed1/stages" and cfg.run_dir.startswith("runs/x/seed1/r_cart_P2_ddpg-")
+    assert cfg.stages_dir == "runs/x/seed1/stages" and cfg.run_dir.startswith("runs/x/seed1/r_cart_P2_td3-")
     assert cfg.stage0.out == "runs/x/seed1/stages/autoencoder_64.pt"
     assert (cfg.stage1.out_dir, cfg.stage2.out_dir, cfg.touch.out_dir) == (
         "runs/x/seed1/stages/stage1", "runs/x/seed1/stages/stage2", cfg.run_dir)
     assert list(cfg.touch.ball_xy) == [0.6, 0.1]
-    # the laptop budget, and the fixation schedule that follows total_frames (1/8 evals, 1/4 checkpoints)
-    assert (cfg.stage0.num_images, cfg.stage1.total_frames, cfg.touch.train_episodes) == (12_000, 24_000, 600)
+    # the laptop budget (P2: 1000 episodes), and the fixation schedule that follows total_frames (1/8 evals, 1/4 checkpoints)
+    assert (cfg.stage0.num_images, cfg.stage1.total_frames, cfg.touch.train_episodes) == (12_000, 24_000, 1000)
     assert (cfg.stage1.eval_every_frames, cfg.stage1.checkpoint_every_frames) == (3000, 6000)
     longer = compose("touch", ["stage1.total_frames=48000"])
     assert (longer.stage1.eval_every_frames, longer.stage2.eval_every_frames) == (6000, 3000)
@@ -115,6 +115,17 @@ def test_field_help_keeps_each_fields_documentation(touch):
     assert rows["touch.batch_size"] == ("int", "minibatch N_b (paper)")
     assert "our choice" in rows["stage1.noise_sigma"][1] and rows["stage0.channels"][0] == "tuple[int, ...]"
     assert "reward" in rows and "stage2.sample_threshold" in rows
+
+
+def test_the_laptop_budget_runs_p2_with_td3_at_its_learning_rates_and_p1_with_the_papers_ddpg(touch):
+    p1, p2 = compose("touch", []), compose("touch", ["protocol=P2"])
+    assert (p1.algorithm, p1.touch.train_episodes, p1.touch.ddpg.actor_lr, p1.touch.ddpg.tau) == ("ddpg", 600, 1e-4, 0.001)
+    assert (p2.algorithm, p2.touch.train_episodes, p2.touch.ddpg.actor_lr, p2.touch.ddpg.tau) == ("td3", 1000, 1e-3, 0.005)
+    assert p2.run_dir == "runs/touch/seed0/r_cam_P2_td3"  # the budget's own values: no tag
+    ddpg = compose("touch", ["protocol=P2", "algorithm=ddpg"])  # DDPG keeps its own settings
+    assert (ddpg.touch.algorithm, ddpg.touch.ddpg.actor_lr, ddpg.touch.ddpg.tau) == ("ddpg", 1e-4, 0.001)
+    paper = compose("touch", ["protocol=P2", "budget=paper"])  # the paper's budget is the paper's setting
+    assert (paper.algorithm, paper.touch.train_episodes, paper.touch.ddpg.actor_lr) == ("ddpg", 40_000, 1e-4)
 
 
 def _folders(overrides):
@@ -232,7 +243,7 @@ def test_wandb_group_and_run_name_reach_the_trainer(touch, tmp_path, monkeypatch
                                              seed=tc.seed, wandb_group=tc.wandb_group, wandb_project=tc.wandb_project,
                                              wandb_entity=tc.wandb_entity, progress=False))
     trainer._open_loggers()
-    assert made["name"] == "touch_r_cam_P2_ddpg/seed2" and made["group"] == "grid7" and made["offline"] is True
+    assert made["name"] == "touch_r_cam_P2_td3/seed2" and made["group"] == "grid7" and made["offline"] is True
     assert (made["project"], made["entity"]) == ("proj", "team")
     assert made["save_dir"] == str(tmp_path)  # <run>/train/wandb/offline-run-*: `wandb sync` reads them
 
