@@ -1,0 +1,11 @@
+- seed=1
+- protocol=P2
+- algorithm=td3
+- reward=r_cam
+- touch.train_episodes=3000
+- touch.video_episodes=0
+- touch.ddpg.actor_lr=0.001
+- touch.ddpg.tau=0.005
+- out_dir=runs/lever3000
+- stages_dir=runs/touch/seed1/stages
+- progress=false
