@@ -85,8 +85,9 @@ def _preset(recipe: str, name: str, key: str, *, _root_: Any) -> Any:
     value = options[option].get(key, _PRESET_DEFAULTS[recipe].get(key))
     if isinstance(value, Mapping) and "by" in value:
         by = _root_[value["by"]]
-        if by not in value:
-            raise ConfigError(f"{name}={option}: {key} has no value for {value['by']}={by!r}")
+        if by not in value:  # a value the preset does not know is one the field itself refuses: say so as it would
+            valid = ", ".join(repr(k) for k in value if k != "by")
+            raise ConfigError(f"unknown {value['by']} {by!r}; valid: {valid} ({name}={option} sets {key} by it)")
         value = value[by]
     return value
 
