@@ -13,7 +13,9 @@ from typing import Any
 
 from stagewise_trl.config import flat_dict
 
-__all__ = ["RunLoggers"]
+__all__ = ["RunLoggers", "WANDB_MODES"]
+
+WANDB_MODES = ("offline", "online", "disabled")  # every config's wandb_mode
 
 
 class RunLoggers:

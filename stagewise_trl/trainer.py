@@ -50,7 +50,7 @@ from stagewise_trl.artifacts import ArtifactError, atomic_write_text, load_artif
 from stagewise_trl.config import choice, flat_dict, param, require, result_key, to_dict
 from stagewise_trl.evaluation import Evaluation
 from stagewise_trl.exploration import NoisyActor
-from stagewise_trl.loggers import RunLoggers
+from stagewise_trl.loggers import WANDB_MODES, RunLoggers
 from stagewise_trl.objectives.update import Update
 from stagewise_trl.replay import (
     find_nonfinite,
@@ -125,7 +125,7 @@ class TrainerConfig:
             require(getattr(self, name) % self.frames_per_batch == 0,
                     f"{name}={getattr(self, name)} must be a multiple of frames_per_batch={self.frames_per_batch}")
         require(self.updates_per_frame >= 0, "updates_per_frame must be >= 0")
-        choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
+        choice("wandb_mode", self.wandb_mode, WANDB_MODES)
 
 
 def _rng_state() -> dict:
@@ -327,8 +327,13 @@ class OffPolicyTrainer:
     def _episodes_done(self) -> bool:
         return 0 < self.config.total_episodes <= self.episodes
 
-    def train(self) -> dict:
-        """Run (or resume) to ``config.total_frames`` (or ``total_episodes``); returns a summary (also in summary.json)."""
+    def train(self, *, keep_loggers_open: bool = False) -> dict:
+        """Run (or resume) to ``config.total_frames`` (or ``total_episodes``); returns a summary (also in summary.json).
+
+        The loggers are finished at the end (a wandb run left open would swallow the process's next one);
+        ``keep_loggers_open=True`` leaves them for the caller's results (``RunLoggers.summarize``,
+        ``log_files``) until :meth:`close`.
+        """
         cfg = self.config
         if self.checkpoint_path.exists():
             self.load_checkpoint()
@@ -361,10 +366,11 @@ class OffPolicyTrainer:
                 bar.close()
             if collector is not None:
                 collector.shutdown()
+            if not keep_loggers_open:
+                self.loggers.close()
         # the last policy beside the best one, for replays (recipes/play.py policy=last)
         save_artifact(self.last_policy_path, {"actor": self.actor.state_dict(), "frames": self.frames},
                       kind="policy", config=self.full_config)
-        # the loggers stay open for the caller's results (RunLoggers.summarize, log_files) until close()
         return self._write_summary()
 
     # -- the loop's steps -------------------------------------------------------------------

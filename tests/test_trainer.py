@@ -224,3 +224,15 @@ def test_config_errors_fail_at_start(tmp_path):
         make_exploration(PointReachEnv().action_spec, (0.1, 0.1, 0.1))
     with pytest.raises(ValueError, match="collapse_drop"):
         EpisodeSuccess(lambda: PointReachEnv(), collapse_drop=0.0)
+
+
+def test_train_finishes_its_wandb_run_unless_asked_to_keep_it(tmp_path):
+    # a wandb run left open would take the process's next run's logs
+    trainer = make_toy_trainer(_config(tmp_path, total_frames=200, eval_every_frames=200, wandb_mode="offline"))
+    trainer.train()
+    assert trainer.loggers.loggers == []
+    kept = make_toy_trainer(_config(tmp_path / "kept", total_frames=200, eval_every_frames=200, wandb_mode="offline"))
+    kept.train(keep_loggers_open=True)
+    assert kept.loggers.loggers  # the caller logs its results, then close() finishes the run
+    kept.close()
+    assert kept.loggers.loggers == []

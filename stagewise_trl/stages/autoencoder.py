@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from stagewise_trl.artifacts import ArtifactError, load_artifact
 from stagewise_trl.config import choice, non_result_fields, param, require, to_dict
-from stagewise_trl.loggers import RunLoggers
+from stagewise_trl.loggers import WANDB_MODES, RunLoggers
 from stagewise_trl.models import ConvAutoencoder, load_autoencoder, save_autoencoder, to_float_image
 from stagewise_trl.stages.cache import stage_lock
 from stagewise_trl.tasks import make_env
@@ -89,7 +89,7 @@ class PretrainAutoencoderConfig:
         require(0.5 <= self.calibration_quantile < 1.0,
                 f"calibration_quantile {self.calibration_quantile} must lie in [0.5, 1)")
         require(self.opening_radius >= 0, "opening_radius must be >= 0")
-        choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
+        choice("wandb_mode", self.wandb_mode, WANDB_MODES)
 
 
 # fields that change only the post-training calibration: a change recalibrates, no retraining

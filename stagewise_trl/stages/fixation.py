@@ -36,6 +36,7 @@ from stagewise_trl.config import choice, node, non_result_fields, param, require
 from stagewise_trl.evaluation import SCORE_STATISTICS, FixationError, fixation_summary
 from stagewise_trl.exploration import make_exploration
 from stagewise_trl.hand_eye import HandEyeLearner, hand_eye_error_deg
+from stagewise_trl.loggers import WANDB_MODES
 from stagewise_trl.models import load_autoencoder
 from stagewise_trl.models.fixation import (
     CONV_PRECISIONS,
@@ -130,7 +131,7 @@ class ObjectFixationConfig:
         require(0.0 <= self.max_lost_share <= 1.0, f"max_lost_share must lie in [0, 1], got {self.max_lost_share}")
         require(self.action_bound > 0 and self.noise_sigma >= 0 and self.aux_lr > 0,
                 "action_bound and aux_lr must be > 0, noise_sigma >= 0")
-        choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
+        choice("wandb_mode", self.wandb_mode, WANDB_MODES)
         choice("eval_statistic", self.eval_statistic, SCORE_STATISTICS)
         choice("conv_precision", self.conv_precision, CONV_PRECISIONS)
         require(self.ddpg.compile != "true", "ddpg.compile=true does not apply to the fixation stages: their actor "

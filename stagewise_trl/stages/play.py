@@ -15,12 +15,13 @@ from typing import Any
 import torch
 from torchrl.envs import ExplorationType, set_exploration_type
 
-from stagewise_trl.artifacts import ArtifactError
+from stagewise_trl.artifacts import ArtifactError, load_artifact
 from stagewise_trl.config import from_dict
 from stagewise_trl.evaluation import touch_test
 from stagewise_trl.models import make_touch_actor
 from stagewise_trl.stages.fixation import (
     ARTIFACT_KIND,
+    HandFixationConfig,
     ObjectFixationConfig,
     evaluate_fixation,
     load_fixation_policy,
@@ -91,14 +92,9 @@ def play_fixation(artifact: str | Path, *, stage: int, episodes: int = 20, video
     if not artifact.is_file():
         raise FileNotFoundError(f"no stage-{stage} artifact at {artifact} (expected {target}_fixation.pt, made by "
                                 f"the stage; e.g. runs/touch/seed0/stages/stage{stage})")
-    from stagewise_trl.artifacts import load_artifact
-
     actor, _ = load_fixation_policy(artifact, target)
     saved = load_artifact(artifact, kind=ARTIFACT_KIND[target])["config"]
-    cls = ObjectFixationConfig
-    if target == "hand":
-        from stagewise_trl.stages.fixation import HandFixationConfig as cls
-    cfg = from_dict(cls, saved)
+    cfg = from_dict(HandFixationConfig if target == "hand" else ObjectFixationConfig, saved)
     result = evaluate_fixation(cfg, actor, scenes=episodes, seed=seed)
     out = {"artifact": str(artifact), "stage": stage, "scenes": episodes, **result["policy"]}
     if video is not None:

@@ -40,6 +40,7 @@ from stagewise_trl.artifacts import atomic_write_text
 from stagewise_trl.config import choice, node, param, require, result_key, to_dict
 from stagewise_trl.evaluation import EpisodeSuccess, TrainSuccessCounter, random_touch_rate, touch_test
 from stagewise_trl.exploration import make_exploration, touch_sigma
+from stagewise_trl.loggers import WANDB_MODES
 from stagewise_trl.models import HandEyeMLP, make_touch_actor, make_touch_critic
 from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update, make_td3_update
 from stagewise_trl.stages.fixation import privileged_leaves
@@ -137,7 +138,7 @@ class TouchConfig:
                 f"ddpg.compile=true is implemented for algorithm=ddpg only, got algorithm={self.algorithm}")
         choice("ball", self.ball, BALLS)
         choice("touch_event", self.touch_event, TOUCH_EVENTS)
-        choice("wandb_mode", self.wandb_mode, ("offline", "online", "disabled"))
+        choice("wandb_mode", self.wandb_mode, WANDB_MODES)
         for name in ("train_episodes", "num_envs", "episode_length", "backtrack_buffer", "eval_every_episodes",
                      "eval_episodes", "window", "threads", "ball_pool_size", "test_ball_positions"):
             v = getattr(self, name)
@@ -373,7 +374,7 @@ class _TouchRun:
 
     def train(self) -> tuple[dict, float]:
         t0 = time.perf_counter()
-        summary = self.trainer.train()
+        summary = self.trainer.train(keep_loggers_open=True)  # the tests' results go to the same wandb run
         return summary, time.perf_counter() - t0
 
     def test(self, summary: dict) -> tuple[dict[str, dict], Any]:
