@@ -87,6 +87,8 @@ class TrainerConfig:
     eval_every_episodes: int = param(0, "if > 0: training episodes between evaluations instead of eval_every_frames "
                                         "(our choice: per-episode curves, as the paper's)")
     eval_episodes: int = param(10, "episodes per evaluation (our choice; paper test: 300 P1 / 1000 P2)")
+    eval_after_frames: int = param(0, "no evaluation before this many frames (our choice: 0; a stage whose early "
+                                      "policies are never its best skips their evaluations)", legacy=0)
     best_window: int = param(1, "evaluations averaged into the score the best policy is picked on (our choice: 1, "
                                 "each alone; more tells policies apart beyond one evaluation's noise)", legacy=1)
     checkpoint_every_frames: int = param(10_000, "frames between checkpoints (our choice)")
@@ -117,6 +119,8 @@ class TrainerConfig:
         require(self.init_random_frames >= 0, "init_random_frames must be >= 0")
         require(self.num_threads >= 0, "num_threads must be >= 0")
         require(self.eval_episodes >= 0, "eval_episodes must be >= 0")
+        require(0 <= self.eval_after_frames <= self.total_frames,
+                f"eval_after_frames={self.eval_after_frames} must lie in [0, total_frames={self.total_frames}]")
         require(self.best_window >= 1, f"best_window must be >= 1, got {self.best_window}")
         require(self.total_episodes >= 0 and self.eval_every_episodes >= 0,
                 f"total_episodes and eval_every_episodes must be >= 0, got {self.total_episodes}, "
@@ -219,6 +223,8 @@ class OffPolicyTrainer:
         self.best_score = -math.inf
         self.collapse_warned = False
         self.next_eval = config.eval_every_episodes or config.eval_every_frames  # episodes or frames (config)
+        if not config.eval_every_episodes:  # the first evaluation on the schedule at or after eval_after_frames
+            self.next_eval *= max(1, -(-config.eval_after_frames // config.eval_every_frames))
         self.next_checkpoint = config.checkpoint_every_frames
         self.resumed_from: int | None = None
         self.loggers = RunLoggers()

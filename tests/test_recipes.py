@@ -53,6 +53,13 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, caplo
     assert len(summary["stages"]["q_fix"]["q_fix"]) == 3
     assert written["config"]["touch"]["train_episodes"] == 4 and written["machine"]["cores"] >= 1
     assert "test success (r_cam, P1" in caplog.text
+    record = json.loads((run_dir / "chain.json").read_text())  # the chain on one page
+    assert set(record["stages"]) == {"0", "1", "2", "q_fix", "3"} and record["budget"] == "tiny"
+    assert record["stages"]["0"]["train_time_s"] > 0 and not record["stages"]["1"]["reused"]
+    assert record["stages"]["2"]["median_px_left"] == written["stages"]["2"]["test"]["final_median_px_left"]
+    assert record["stages"]["q_fix"]["error_deg"] == summary["stages"]["q_fix"]["error_deg"]
+    assert record["stages"]["3"]["test_success"]["last"]["exact"] == test["exact"]["success_rate"]
+    assert record["wall_s"] >= sum(record["stages"][k]["wall_s"] for k in ("0", "1", "2", "q_fix"))
     again = touch.main(cfg)  # the same command: every stage's artifact is reused, stage 3 resumes at its end
     assert all(again["stages"][k]["reused"] for k in ("0", "1", "2"))
 
@@ -68,6 +75,8 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, caplo
     assert len(train) == 3 and len(test) == 2 and not {tuple(p) for p in train} & {tuple(p) for p in test}
     assert results["q_fix"]["test"] == fix["test"]["q_fix"]  # the held-out balls' gazes are stage 1's
     assert set(results["test"]["last"]) == {"exact", "perturbed"}
+    pool_record = json.loads((random_dir / "chain.json").read_text())["stages"]["q_fix"]
+    assert pool_record["test_median_error_deg"] == fix["test"]["median_error_deg"] and pool_record["wall_s"] > 0
 
 
 def test_touch_recipe_baselines_need_no_learned_stage(tmp_path):

@@ -5,6 +5,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+from stagewise_trl.config import ConfigError
 from stagewise_trl.models import load_autoencoder
 
 ROOT = Path(__file__).parents[1]
@@ -58,3 +61,27 @@ def test_stage_0_logs_its_losses_to_wandb_offline(tmp_path):
     data = record.read_bytes()
     assert b"val/loss" in data and b"final/val_loss" in data and b"stage0_check" in data
     assert metrics["val_loss"] > 0
+
+
+def test_a_stage_0_artifact_from_before_a_new_field_is_reused_at_its_legacy_value_and_refused_off_it(tmp_path, caplog):
+    import dataclasses
+    import logging
+
+    from stagewise_trl.config import to_dict
+    from stagewise_trl.models import save_autoencoder
+    from stagewise_trl.stages import autoencoder as stage0
+
+    out = tmp_path / "ae.pt"
+    cfg = stage0.PretrainAutoencoderConfig(image_size=32, num_images=40, epochs=1, steps_per_episode=2, num_envs=2,
+                                           lr_schedule="constant", out=str(out), log_dir=str(tmp_path / "logs"),
+                                           progress=False, wandb_mode="disabled")
+    metrics = stage0.run(cfg)
+    # the artifact as a version without the schedule field wrote it (it trained at a constant rate)
+    older = {k: v for k, v in to_dict(cfg).items() if k != "lr_schedule"}
+    save_autoencoder(out, load_autoencoder(out, image_size=32), config=older, metrics=metrics)
+    assert stage0.run(cfg)["reused"]  # the field at its legacy value: the same autoencoder
+    caplog.set_level(logging.WARNING, logger="stagewise_trl.stages.autoencoder")
+    assert not stage0.run(dataclasses.replace(cfg, lr_schedule="cosine"))["reused"]
+    assert "lr_schedule: saved='<missing>' current='cosine'" in caplog.text
+    with pytest.raises(ConfigError, match=r"unknown lr_schedule 'step'.*'constant', 'cosine'"):
+        dataclasses.replace(cfg, lr_schedule="step")

@@ -114,6 +114,17 @@ def test_the_best_policy_is_picked_on_the_mean_of_the_last_evaluations(tmp_path)
     assert trainer.eval_history[-1]["score"] == pytest.approx(mean)
 
 
+def test_no_evaluation_runs_before_eval_after_frames(tmp_path):
+    cfg = _config(tmp_path, total_frames=1000, eval_every_frames=200, eval_after_frames=500, eval_episodes=2)
+    summary = make_toy_trainer(cfg).train()
+    # on the eval_every_frames schedule, from its first point at or after 500 frames
+    assert [h["frames"] for h in summary["eval_history"]] == [600, 800, 1000]
+    assert [h["frames"] for h in make_toy_trainer(_config(tmp_path / "all", eval_every_frames=200, eval_episodes=2)
+                                                  ).train()["eval_history"]] == [200, 400, 600, 800, 1000]
+    with pytest.raises(ConfigError, match=r"eval_after_frames=2000 must lie in \[0, total_frames=1000\]"):
+        _config(tmp_path, eval_after_frames=2000)
+
+
 def test_callbacks_replay_transform_and_wandb_offline(tmp_path):
     seen = []
 

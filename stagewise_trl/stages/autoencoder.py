@@ -23,15 +23,25 @@ from types import SimpleNamespace
 import torch
 from tqdm import tqdm
 
-from stagewise_trl.artifacts import ArtifactError, load_artifact
-from stagewise_trl.config import choice, non_result_fields, param, require, to_dict
+from stagewise_trl.artifacts import ArtifactError, ConfigMismatchError, load_artifact
+from stagewise_trl.config import (
+    ConfigError,
+    choice,
+    config_diff,
+    from_dict,
+    param,
+    require,
+    result_key,
+    to_dict,
+)
 from stagewise_trl.loggers import WANDB_MODES, RunLoggers
 from stagewise_trl.models import ConvAutoencoder, load_autoencoder, save_autoencoder, to_float_image
 from stagewise_trl.stages.cache import stage_lock
 from stagewise_trl.tasks import make_env
 from stagewise_trl.transforms import AnomalyDetector
 
-__all__ = ["PretrainAutoencoderConfig", "run", "collect_object_free_images", "train", "calibrate", "recalibrate"]
+__all__ = ["PretrainAutoencoderConfig", "run", "collect_object_free_images", "train", "calibrate", "recalibrate",
+           "artifact_key"]
 
 log = logging.getLogger("stagewise_trl.stages.autoencoder")
 
@@ -50,9 +60,13 @@ class PretrainAutoencoderConfig:
                                       "conv channels per stride-2 layer (our choice; paper gives none)")
     latent_dim: int = param(128, "dense bottleneck size (our choice): small enough not to reconstruct new objects")
     loss: str = param("l1", "reconstruction loss 'l1' or 'mse' (our choice: l1 matches the |I - AE(I)| error used)")
-    epochs: int = param(50, "passes over the training renders (our choice)")
+    epochs: int = param(30, "passes over the training renders (our choice: with the cosine schedule, the detector's "
+                            "object p90 error is 2.7 px after 20 and 2.2 px after 25, against 1.1 px after 50 at a "
+                            "constant rate)")
     batch_size: int = param(64, "minibatch size (our choice)")
-    lr: float = param(1e-3, "Adam learning rate (our choice)")
+    lr: float = param(2e-3, "Adam learning rate, the peak of the schedule (our choice)")
+    lr_schedule: str = param("cosine", "learning rate over the updates: constant | cosine (annealed to 0 by the last "
+                                       "update: fewer epochs end settled; our choice)", legacy="constant")
     bandwidth: float = param(2.5, "KDE bandwidth (px) of the detector calibrated here (our choice, "
                                   "= AnomalyDetector's default)")
     opening_radius: int = param(1, "error-map opening of that detector (= AnomalyDetector's default)")
@@ -85,6 +99,7 @@ class PretrainAutoencoderConfig:
         require(self.latent_dim > 0 and all(c > 0 for c in self.channels), "latent_dim and channels must be > 0")
         require(self.loss in ("l1", "mse"), f"unknown loss {self.loss!r}; valid: 'l1', 'mse'")
         require(self.epochs >= 1 and self.batch_size >= 1 and self.lr > 0, "epochs, batch_size, lr must be > 0")
+        choice("lr_schedule", self.lr_schedule, LR_SCHEDULES)
         require(self.bandwidth > 0 and self.threads >= 1, "bandwidth and threads must be > 0")
         require(0.5 <= self.calibration_quantile < 1.0,
                 f"calibration_quantile {self.calibration_quantile} must lie in [0.5, 1)")
@@ -92,8 +107,20 @@ class PretrainAutoencoderConfig:
         choice("wandb_mode", self.wandb_mode, WANDB_MODES)
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
 # fields that change only the post-training calibration: a change recalibrates, no retraining
 _CALIBRATION_ONLY = ("calibration_quantile", "bandwidth", "opening_radius")
+
+
+def artifact_key(saved_config: dict) -> dict:
+    """What an artifact's autoencoder depends on, from its saved config: a field added since the artifact was
+    made reads as its ``legacy`` value (what it was made with) and, there, is left out, so the artifact keeps
+    the key it had (stage 1's cache key holds this too)."""
+    try:
+        return result_key(from_dict(PretrainAutoencoderConfig, saved_config))
+    except (ConfigError, TypeError) as err:  # a config this version no longer accepts
+        raise ArtifactError(f"stage-0 config of another version ({err})") from err
 
 
 def recalibrate(cfg: PretrainAutoencoderConfig, out: Path, metrics: dict) -> dict:
@@ -169,6 +196,8 @@ def train(cfg: PretrainAutoencoderConfig, images: torch.Tensor, logger=None) -> 
     model = ConvAutoencoder(cfg.image_size, cfg.channels, cfg.latent_dim)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     steps_per_epoch = (tr.shape[0] + cfg.batch_size - 1) // cfg.batch_size
+    schedule = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs * steps_per_epoch)
+                if cfg.lr_schedule == "cosine" else None)
     step, t0 = 0, time.perf_counter()
     bar = tqdm(total=cfg.epochs * steps_per_epoch, desc="stage 0 train", unit="batch", disable=not cfg.progress)
     for epoch in range(cfg.epochs):
@@ -180,6 +209,8 @@ def train(cfg: PretrainAutoencoderConfig, images: torch.Tensor, logger=None) -> 
             opt.zero_grad()
             loss.backward()
             opt.step()
+            if schedule is not None:
+                schedule.step()
             step += 1
             bar.update(1)
             if logger is not None and step % 10 == 0:
@@ -212,8 +243,11 @@ def _run(cfg: PretrainAutoencoderConfig) -> dict:
     out = Path(cfg.out)
     if out.exists() and not cfg.overwrite:
         try:
-            blob = load_artifact(out, kind="autoencoder", expected_config=config,
-                                 ignore_config_keys=non_result_fields(type(cfg)) + _CALIBRATION_ONLY)
+            blob = load_artifact(out, kind="autoencoder")
+            diff = config_diff(artifact_key(blob["config"]), result_key(cfg), ignore=_CALIBRATION_ONLY)
+            if diff:
+                raise ConfigMismatchError(f"autoencoder artifact {out} was made with another configuration: "
+                                          + "; ".join(diff), diff)
         except ArtifactError as err:
             log.warning("retraining stage 0: %s", err)
         else:

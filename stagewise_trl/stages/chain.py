@@ -42,7 +42,8 @@ from stagewise_trl.tasks import PROTOCOLS
 
 log = logging.getLogger("stagewise_trl.chain")
 
-__all__ = ["TouchRecipeConfig", "BUDGETS", "WIRING", "TOUCH_RECIPE", "register_touch_recipe", "run_chain"]
+__all__ = ["TouchRecipeConfig", "BUDGETS", "WIRING", "TOUCH_RECIPE", "register_touch_recipe", "run_chain",
+           "chain_record"]
 
 
 @dataclasses.dataclass
@@ -84,6 +85,8 @@ class TouchRecipeConfig:
                                 "(default <out_dir>/seed<seed>/<reward>_<protocol>_<algorithm>[_<budget>][-<hash>]: "
                                 "a budget other than laptop, and a hash of the other settings that change the "
                                 "result)", affects_result=False)
+    chain_record: str = param("???", "where the chain's one-page record goes (wall seconds and errors per stage, "
+                                     "the stage-3 test; default <run_dir>/chain.json)", affects_result=False)
     stage0: PretrainAutoencoderConfig = node(PretrainAutoencoderConfig, "stage 0: the autoencoder")
     stage1: ObjectFixationConfig = node(ObjectFixationConfig, "stage 1: object fixation")
     stage2: HandFixationConfig = node(HandFixationConfig, "stage 2: hand fixation and f_eta")
@@ -94,8 +97,8 @@ class TouchRecipeConfig:
         choice("protocol", self.protocol, PROTOCOLS)
         choice("algorithm", self.algorithm, ALGORITHMS)
         require(self.q_fix_starts >= 1, f"q_fix_starts must be ≥ 1, got {self.q_fix_starts}")
-        require("???" not in (self.stages_dir, self.run_dir),
-                "stages_dir and run_dir are unset: build this config with "
+        require("???" not in (self.stages_dir, self.run_dir, self.chain_record),
+                "stages_dir, run_dir and chain_record are unset: build this config with "
                 "stagewise_trl.hydra_config.compose('touch', overrides) or from the command line")
         # the nested stages follow the top-level keys (interpolations); an override of one stage's copy
         # alone would split the chain (stage 1 on another image size than stage 0, a folder named after
@@ -126,6 +129,7 @@ WIRING = {
     "stages_dir": "${out_dir}/seed${seed}/stages",
     "run_dir": "${out_dir}/seed${seed}/${reward}_${protocol}_${algorithm}"
                "${result_tag:touch,touch,stage0,stage1,stage2,image_size,ball_xy,ball,q_fix_starts}",
+    "chain_record": "${run_dir}/chain.json",
     "stage0": {**_SHARED, **_WANDB, "image_size": "${image_size}", "log_dir": "${stages_dir}/logs",
                "out": "${stages_dir}/autoencoder_${image_size}${result_tag:touch,stage0}.pt"},
     "stage1": {**_FIXATION, "out_dir": "${stages_dir}/stage1${result_tag:touch,stage0,stage1,image_size}"},
@@ -137,16 +141,17 @@ WIRING = {
 # budget=...: the sizes of every stage (training episodes of stage 3 per protocol, paper Table II)
 BUDGETS = {
     # laptop: stage 0 at the recipe's defaults, since stage 1 needs a good detector (2400 x 40 and
-    # 6000 x 20 renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed)
+    # 6000 x 20 renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed);
+    # paper: stage 0 as it was before the cosine schedule (50 epochs, p90 1.1 px), the sharper detector
     # P2 (ours): TD3 at actor lr 1e-3, τ 0.005 for 1000 episodes, which learned P2 on 3 seeds where the
     # paper's DDPG at 600 did not (results/p2_td3_1000/); algorithm=ddpg keeps DDPG's own settings
-    "laptop": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 24_000},
+    "laptop": {"stage0": {"num_images": 12_000}, "stage1": {"total_frames": 24_000},
                "stage2": {"total_frames": 24_000},
                "algorithm": {"by": "protocol", "P1": "ddpg", "P2": "td3"},
                "touch": {"train_episodes": {"by": "protocol", "P1": 600, "P2": 1000},
                          "ddpg": {"actor_lr": {"by": "algorithm", "ddpg": 1e-4, "td3": 1e-3},
                                   "tau": {"by": "algorithm", "ddpg": 0.001, "td3": 0.005}}}},
-    "paper": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 48_000},
+    "paper": {"stage0": {"num_images": 12_000, "epochs": 50, "lr": 1e-3, "lr_schedule": "constant"}, "stage1": {"total_frames": 48_000},
               "stage2": {"total_frames": 48_000},
               "touch": {"train_episodes": {"by": "protocol", "P1": 4000, "P2": 40_000}}},
     # tiny: seconds per stage (CI); small replay buffers, since a checkpoint holds the buffer's capacity
@@ -158,9 +163,10 @@ BUDGETS = {
              "touch": {"train_episodes": 4, "test_episodes": 4, "eval_episodes": 4, "buffer_size": 10_000,
                        "video_episodes": 0}},
 }
-BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 50 epochs, stages 1-2 24 000 steps, touch P1 600 "
-               "episodes with DDPG, P2 1000 with TD3 at actor lr 1e-3 and tau 0.005; ≈1 h on 2 cores) | paper (stage 0 12 000 x 50, stages 1-2 48 000, touch P1 4000 / "
-               "P2 40 000 episodes: paper Table II) | tiny (a smoke run of seconds: CI)")
+BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 30 epochs on a cosine schedule, stages 1-2 24 000 "
+               "steps, touch P1 600 episodes with DDPG, P2 1000 with TD3 at actor lr 1e-3 and tau 0.005) | paper "
+               "(stage 0 12 000 x 50 at a constant rate, stages 1-2 48 000, touch P1 4000 / P2 40 000 episodes: "
+               "paper Table II) | tiny (a smoke run of seconds: CI)")
 
 # Hydra's registration of the chain: single runs write to run_dir, a multirun's jobs to their run_dir too
 TOUCH_RECIPE = {"values": WIRING, "presets": {"budget": BUDGETS}, "run_dir": "${run_dir}", "sweep_dir": "${out_dir}",
@@ -187,6 +193,40 @@ def _log_fixation_test(test: dict) -> None:
              f"{test['scenes']} scenes" + (f", target lost in {lost:.0%}" if lost is not None else ""))
 
 
+def _fixation_record(stage: dict) -> dict:
+    test = stage["test"]
+    return {"reused": stage["reused"], "wall_s": stage["wall_s"], "train_wall_s": stage.get("train_wall_s"),
+            **{f"{stat}_px_{cam}": test[f"final_{stat}_px_{cam}"] for stat in ("median", "p90")
+               for cam in ("left", "right")},
+            "within_2px_both": test.get("within_2px_both"), "lost_share": stage.get("lost_share")}
+
+
+def chain_record(summary: dict) -> dict:
+    """The chain on one page, from :func:`run_chain`'s summary: per stage its wall seconds (and whether it was
+    reused from the cache, when the seconds are only its loading) and its errors, then the stage-3 test."""
+    stages = summary["stages"]
+    record: dict = {"machine": summary["machine"], "wall_s": summary["wall_s"],
+                    "budget": summary["config"]["budget"], "seed": summary["config"]["seed"], "stages": {}}
+    if "0" in stages:
+        s0 = stages["0"]
+        record["stages"]["0"] = {k: s0.get(k) for k in ("reused", "wall_s", "train_time_s", "collect_time_s",
+                                                        "val_loss")}
+        record["stages"]["1"] = _fixation_record(stages["1"])
+        hand_eye = stages["2"]["hand_eye"]["error"]
+        record["stages"]["2"] = {**_fixation_record(stages["2"]), "f_eta_median_deg": hand_eye["median_deg"],
+                                 "f_eta_p90_deg": hand_eye["p90_deg"]}
+        fix = stages["q_fix"]
+        record["stages"]["q_fix"] = ({"wall_s": fix["wall_s"], "error_deg": fix["error_deg"],
+                                      "error_deg_per_joint": fix["error_deg_per_joint"]} if "error_deg" in fix else
+                                     {"wall_s": fix["wall_s"], **{f"{part}_median_error_deg": f["median_error_deg"]
+                                                                  for part, f in fix.items() if part != "wall_s"}})
+    s3 = stages["3"]
+    record["stages"]["3"] = {"wall_s": s3["wall_s"], "train_episodes": s3["train_episodes"],
+                             "test_success": {policy: {name: t["success_rate"] for name, t in tests.items()}
+                                              for policy, tests in s3["test"].items()}}
+    return record
+
+
 def run_chain(cfg: TouchRecipeConfig) -> dict:
     """Stages 0 → 1 → 2 → q_fix → 3 (stages 0-2 only for r_cam), each reused when cached; returns the summary."""
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -202,11 +242,13 @@ def run_chain(cfg: TouchRecipeConfig) -> dict:
         t = time.perf_counter()
         s0 = stage0.run(cfg.stage0)
         summary["stages"]["0"] = {"artifact": s0["artifact"], "reused": s0["reused"], "val_loss": s0.get("val_loss"),
+                                  "train_time_s": s0.get("train_time_s"), "collect_time_s": s0.get("collect_time_s"),
                                   "wall_s": time.perf_counter() - t}  # wall_s: building, or waiting and reusing
         log.info("[stage 1] object fixation from pixels")
         t = time.perf_counter()
         s1 = run_object_fixation(cfg.stage1, s0["artifact"])
         summary["stages"]["1"] = {"artifact": s1["artifact"], "reused": s1["reused"], "test": s1["test"]["policy"],
+                                  "lost_share": s1["test"].get("lost_share"), "train_wall_s": s1["train"].get("wall_s"),
                                   "wall_s": time.perf_counter() - t}
         _log_fixation_test(s1["test"])
         log.info("[stage 2] hand fixation from pixels, D and f_eta")
@@ -214,9 +256,11 @@ def run_chain(cfg: TouchRecipeConfig) -> dict:
         s2 = run_hand_fixation(cfg.stage2)
         hand_eye = {k: v for k, v in s2["hand_eye"].items() if k not in ("model", "dataset")}
         summary["stages"]["2"] = {"artifact": s2["artifact"], "reused": s2["reused"], "test": s2["test"]["policy"],
+                                  "lost_share": s2["test"].get("lost_share"), "train_wall_s": s2["train"].get("wall_s"),
                                   "hand_eye": hand_eye, "wall_s": time.perf_counter() - t}
         _log_fixation_test(s2["test"])
         log.info("[q_fix] stage-1 policy fixating the ball on the touch scene")
+        t = time.perf_counter()
         f_eta = HandEyeMLP(activation=s2["hand_eye"].get("activation", "relu"))  # artifacts without it: ReLU
         f_eta.load_state_dict(s2["hand_eye"]["model"])
         positions = ball_positions(cfg.touch)
@@ -231,13 +275,16 @@ def run_chain(cfg: TouchRecipeConfig) -> dict:
             q_fix = {part: torch.tensor(f["q_fix"]) for part, f in fix.items()}
             log.info(f"        q_fix at {len(positions['train'])} + {len(positions['test'])} ball positions, median "
                      f"{fix['train']['median_error_deg']:.2f} deg from the analytic fixations")
-        summary["stages"]["q_fix"] = fix
+        summary["stages"]["q_fix"] = {**fix, "wall_s": time.perf_counter() - t}
         log.info(f"        f_eta median error {hand_eye['error']['median_deg']:.2f} deg")
     log.info(f"[stage 3] touching with {cfg.reward}, protocol {cfg.protocol}, {cfg.algorithm}")
     results = run_touch(cfg.touch, q_fix=q_fix, f_eta=f_eta)
     summary["stages"]["3"] = {k: results[k] for k in ("test", "train_episodes", "wall_s", "random_policy_touch_rate")}
     summary["wall_s"] = time.perf_counter() - t0
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
+    record = Path(cfg.chain_record)
+    record.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(record, json.dumps(chain_record(summary), indent=1))
     log.info(f"test success ({cfg.reward}, {cfg.protocol}; random policy {results['random_policy_touch_rate']:.1%}):")
     for which, tests in results["test"].items():
         for name, t in tests.items():

@@ -32,7 +32,7 @@ import torch
 from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
 
 from stagewise_trl.artifacts import ArtifactError, load_artifact
-from stagewise_trl.config import choice, node, non_result_fields, param, require, result_key, to_dict
+from stagewise_trl.config import choice, node, param, require, result_key, to_dict
 from stagewise_trl.evaluation import SCORE_STATISTICS, FixationError, fixation_summary
 from stagewise_trl.exploration import make_exploration
 from stagewise_trl.hand_eye import HandEyeLearner, hand_eye_error_deg
@@ -46,7 +46,7 @@ from stagewise_trl.models.fixation import (
 from stagewise_trl.models.mlp import HAND_EYE_ACTIVATIONS
 from stagewise_trl.objectives.auxiliary import AuxiliaryUpdate, DetectorRegression
 from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update
-from stagewise_trl.stages.autoencoder import PretrainAutoencoderConfig
+from stagewise_trl.stages.autoencoder import artifact_key
 from stagewise_trl.stages.cache import StageArtifactError, cached_stage
 from stagewise_trl.tasks import make_env
 from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, load_policy, make_replay_buffer
@@ -97,10 +97,14 @@ class ObjectFixationConfig:
                                         "collection that bounds the stage)", legacy="fp32")
     eval_every_frames: int = param(6_000, "frames between noise-free evaluations (our choice)")
     eval_episodes: int = param(80, "episodes per periodic evaluation (our choice: picks the best policy)")
+    eval_from_share: float = param(0.5, "evaluations from this share of total_frames on (our choice: the middle; "
+                                        "no stage of seeds 0-2 had its best policy earlier)", legacy=0.0)
     eval_statistic: str = param("mean", "best-policy score over the evaluation's episodes: mean | median (our "
                                         "choice: the mean counts the scenes where the target was lost)",
                                 legacy="median")
     test_scenes: int = param(200, "held-out scenes of the final evaluation (our choice: 200)")
+    random_policy_scenes: int = param(50, "scenes of the final test's random-policy floor, at most test_scenes "
+                                          "(our choice: 50, a reference, not the result; 0: test_scenes)", legacy=0)
     max_lost_share: float = param(0.1, "the final test fails (reported, with a warning) when the policy ends with "
                                        "the target out of view in more than this share of its scenes, whatever "
                                        "its median (our choice)", affects_result=False)
@@ -128,6 +132,7 @@ class ObjectFixationConfig:
                      "eval_episodes", "test_scenes", "threads"):
             require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
         require(0.0 <= self.ball_share <= 1.0, f"ball_share must lie in [0, 1], got {self.ball_share}")
+        require(0.0 <= self.eval_from_share <= 1.0, f"eval_from_share must lie in [0, 1], got {self.eval_from_share}")
         require(0.0 <= self.max_lost_share <= 1.0, f"max_lost_share must lie in [0, 1], got {self.max_lost_share}")
         require(self.action_bound > 0 and self.noise_sigma >= 0 and self.aux_lr > 0,
                 "action_bound and aux_lr must be > 0, noise_sigma >= 0")
@@ -147,7 +152,9 @@ class ObjectFixationConfig:
             total_frames=self.total_frames, frames_per_batch=self.frames_per_batch,
             init_random_frames=self.init_random_frames, updates_per_frame=self.updates_per_frame,
             batch_size=self.batch_size, buffer_size=self.buffer_size, eval_every_frames=self.eval_every_frames,
-            eval_episodes=self.eval_episodes, checkpoint_every_frames=self.checkpoint_every_frames,
+            eval_episodes=self.eval_episodes,
+            eval_after_frames=int(self.eval_from_share * self.total_frames) // self.frames_per_batch * self.frames_per_batch,
+            checkpoint_every_frames=self.checkpoint_every_frames,
             log_every_frames=self.frames_per_batch * 10, out_dir=str(Path(self.out_dir) / "train"),
             exp_name=f"fixate_{self.target}", wandb_mode=self.wandb_mode, wandb_group=self.wandb_group,
             wandb_project=self.wandb_project, wandb_entity=self.wandb_entity,
@@ -259,7 +266,8 @@ def evaluate_fixation(cfg: ObjectFixationConfig, actor, *, scenes: int, seed: in
                                target=cfg.target, max_steps=cfg.episode_length, image_size=cfg.image_size)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         learned = evaluation.final_errors(actor, episodes=scenes, seed=seed)
-    random = evaluation.final_errors(None, episodes=scenes, seed=seed)  # uniform actions over the bounds
+    # uniform actions over the bounds: the floor, on the first random_policy_scenes of the same scenes
+    random = evaluation.final_errors(None, episodes=min(cfg.random_policy_scenes or scenes, scenes), seed=seed)
     evaluation.close()
     policy = fixation_summary(learned)
     initial = {k.replace("initial_", ""): v for k, v in policy.items() if k.startswith("initial_")}
@@ -327,9 +335,7 @@ def run_object_fixation(cfg: ObjectFixationConfig, autoencoder_path: str | Path)
     """Stage 1, cached by its config and stage 0's artifact; returns the artifact payload (+ ``artifact``)."""
     torch.set_num_threads(cfg.threads)
     detector = make_detector(cfg, autoencoder_path)  # fails at once, naming stage 0, if it is missing
-    ae_config = load_artifact(autoencoder_path, kind="autoencoder")["config"]
-    ignored = non_result_fields(PretrainAutoencoderConfig)
-    config = _stage_config(cfg, autoencoder={k: v for k, v in ae_config.items() if k not in ignored})
+    config = _stage_config(cfg, autoencoder=artifact_key(load_artifact(autoencoder_path, kind="autoencoder")["config"]))
 
     def build() -> dict[str, Any]:
         actor, summary = _train(cfg, detector, run_config=config)
