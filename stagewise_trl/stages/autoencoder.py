@@ -66,7 +66,8 @@ class PretrainAutoencoderConfig:
     batch_size: int = param(64, "minibatch size (our choice)")
     lr: float = param(2e-3, "Adam learning rate, the peak of the schedule (our choice)")
     lr_schedule: str = param("cosine", "learning rate over the updates: constant | cosine (annealed to 0 by the last "
-                                       "update: fewer epochs end settled; our choice)", legacy="constant")
+                                       "update: fewer epochs end settled; our choice; a run of a few hundred "
+                                       "updates learns better at a constant rate)", legacy="constant")
     bandwidth: float = param(2.5, "KDE bandwidth (px) of the detector calibrated here (our choice, "
                                   "= AnomalyDetector's default)")
     opening_radius: int = param(1, "error-map opening of that detector (= AnomalyDetector's default)")
