@@ -369,7 +369,7 @@ def test_trained_autoencoder_finds_objects_in_the_real_env(tmp_path):
 
     path = tmp_path / "ae.pt"
     recipe = _pretrain_recipe()  # registers its config
-    # at a constant rate: the default cosine schedule anneals 700 updates too early (median 14 px, measured)
+    # at a constant rate: a cosine schedule anneals 700 updates too early (median 14 px, measured)
     recipe.main(compose("pretrain_autoencoder", ["num_images=3000", "epochs=15", "lr=1e-3", "lr_schedule=constant",
                                                  f"out={path}", f"log_dir={tmp_path / 'csv'}"]))
     base = _make_env("object_fixation", num_envs=8, image_size=64, seed=4242)

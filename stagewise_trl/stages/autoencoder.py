@@ -60,14 +60,15 @@ class PretrainAutoencoderConfig:
                                       "conv channels per stride-2 layer (our choice; paper gives none)")
     latent_dim: int = param(128, "dense bottleneck size (our choice): small enough not to reconstruct new objects")
     loss: str = param("l1", "reconstruction loss 'l1' or 'mse' (our choice: l1 matches the |I - AE(I)| error used)")
-    epochs: int = param(30, "passes over the training renders (our choice: with the cosine schedule, the detector's "
-                            "object p90 error is 2.7 px after 20 and 2.2 px after 25, against 1.1 px after 50 at a "
-                            "constant rate)")
+    epochs: int = param(50, "passes over the training renders (our choice: the detector's object p90 error is "
+                            "1.1 px after 50 at a constant rate; 30 on the cosine schedule give 1.2-1.8 px in 40 % "
+                            "less time, but a blunter stage 1 on 3 seeds of 3: benchmarks/RESULTS.md)")
     batch_size: int = param(64, "minibatch size (our choice)")
-    lr: float = param(2e-3, "Adam learning rate, the peak of the schedule (our choice)")
-    lr_schedule: str = param("cosine", "learning rate over the updates: constant | cosine (annealed to 0 by the last "
-                                       "update: fewer epochs end settled; our choice; a run of a few hundred "
-                                       "updates learns better at a constant rate)", legacy="constant")
+    lr: float = param(1e-3, "Adam learning rate, the peak of a cosine schedule (our choice; cosine: 2e-3)")
+    lr_schedule: str = param("constant", "learning rate over the updates: constant | cosine (annealed to 0 by the last "
+                                         "update, so fewer epochs end settled: epochs=30 lr=2e-3 lr_schedule=cosine; "
+                                         "a run of a few hundred updates learns better at a constant rate). Our "
+                                         "choice: constant", legacy="constant")
     bandwidth: float = param(2.5, "KDE bandwidth (px) of the detector calibrated here (our choice, "
                                   "= AnomalyDetector's default)")
     opening_radius: int = param(1, "error-map opening of that detector (= AnomalyDetector's default)")

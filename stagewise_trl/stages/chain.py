@@ -141,17 +141,17 @@ WIRING = {
 # budget=...: the sizes of every stage (training episodes of stage 3 per protocol, paper Table II)
 BUDGETS = {
     # laptop: stage 0 at the recipe's defaults, since stage 1 needs a good detector (2400 x 40 and
-    # 6000 x 20 renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed);
-    # paper: stage 0 as it was before the cosine schedule (50 epochs, p90 1.1 px), the sharper detector
+    # 6000 x 20 renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed; 30
+    # cosine epochs are 40 % cheaper but gave a blunter stage 1 on each of 3 seeds: benchmarks/RESULTS.md)
     # P2 (ours): TD3 at actor lr 1e-3, τ 0.005 for 1000 episodes, which learned P2 on 3 seeds where the
     # paper's DDPG at 600 did not (results/p2_td3_1000/); algorithm=ddpg keeps DDPG's own settings
-    "laptop": {"stage0": {"num_images": 12_000}, "stage1": {"total_frames": 24_000},
+    "laptop": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 24_000},
                "stage2": {"total_frames": 24_000},
                "algorithm": {"by": "protocol", "P1": "ddpg", "P2": "td3"},
                "touch": {"train_episodes": {"by": "protocol", "P1": 600, "P2": 1000},
                          "ddpg": {"actor_lr": {"by": "algorithm", "ddpg": 1e-4, "td3": 1e-3},
                                   "tau": {"by": "algorithm", "ddpg": 0.001, "td3": 0.005}}}},
-    "paper": {"stage0": {"num_images": 12_000, "epochs": 50, "lr": 1e-3, "lr_schedule": "constant"}, "stage1": {"total_frames": 48_000},
+    "paper": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 48_000},
               "stage2": {"total_frames": 48_000},
               "touch": {"train_episodes": {"by": "protocol", "P1": 4000, "P2": 40_000}}},
     # tiny: seconds per stage (CI); small replay buffers, since a checkpoint holds the buffer's capacity
@@ -163,10 +163,10 @@ BUDGETS = {
              "touch": {"train_episodes": 4, "test_episodes": 4, "eval_episodes": 4, "buffer_size": 10_000,
                        "video_episodes": 0}},
 }
-BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 30 epochs on a cosine schedule, stages 1-2 24 000 "
-               "steps, touch P1 600 episodes with DDPG, P2 1000 with TD3 at actor lr 1e-3 and tau 0.005) | paper "
-               "(stage 0 12 000 x 50 at a constant rate, stages 1-2 48 000, touch P1 4000 / P2 40 000 episodes: "
-               "paper Table II) | tiny (a smoke run of seconds: CI)")
+BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 50 epochs, stages 1-2 24 000 steps, touch P1 600 "
+               "episodes with DDPG, P2 1000 with TD3 at actor lr 1e-3 and tau 0.005) | paper (stage 0 12 000 x 50, "
+               "stages 1-2 48 000, touch P1 4000 / P2 40 000 episodes: paper Table II) | tiny (a smoke run of "
+               "seconds: CI)")
 
 # Hydra's registration of the chain: single runs write to run_dir, a multirun's jobs to their run_dir too
 TOUCH_RECIPE = {"values": WIRING, "presets": {"budget": BUDGETS}, "run_dir": "${run_dir}", "sweep_dir": "${out_dir}",
