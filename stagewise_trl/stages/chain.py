@@ -142,7 +142,7 @@ WIRING = {
 BUDGETS = {
     # laptop: stage 0 at the recipe's defaults, since stage 1 needs a good detector (2400 x 40 and
     # 6000 x 20 renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed; 30
-    # cosine epochs are 40 % cheaper but gave a blunter stage 1 on each of 3 seeds: benchmarks/RESULTS.md)
+    # cosine epochs are 40 % cheaper, with a blunter detector: benchmarks/RESULTS.md)
     # P2 (ours): TD3 at actor lr 1e-3, τ 0.005 for 1000 episodes, which learned P2 on 3 seeds where the
     # paper's DDPG at 600 did not (results/p2_td3_1000/); algorithm=ddpg keeps DDPG's own settings
     "laptop": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 24_000},
