@@ -79,13 +79,15 @@ def write_mp4(frames: list[np.ndarray], path: str | Path, fps: int) -> Path:
 
 @torch.no_grad()
 def record_fixation_video(policy, cfg: Any, path: str | Path, *, episodes: int = 2, seed: int = 0, fps: int = 10,
-                          upscale: int = 6) -> Path:
-    """Fixation episodes of ``policy`` as the policy sees them (both cameras, ``cfg.policy_image_size``), one mp4."""
+                          upscale: int = 6, detector=None) -> Path:
+    """Fixation episodes of ``policy`` as the policy sees them (both cameras, ``cfg.policy_image_size``; a
+    ``policy_input=detector`` policy, given its ``detector``: the detector's full-size images), one mp4."""
     from stagewise_trl.stages.fixation import make_policy_env
 
     if episodes < 1 or fps < 1 or upscale < 1:
         raise ValueError(f"episodes, fps and upscale must be >= 1, got {episodes}, {fps}, {upscale}")
-    env = make_policy_env(cfg, seed=seed, num_envs=1)
+    # the evaluation env's keys: the images are kept for the frames even where the policy reads the detector
+    env = make_policy_env(cfg, seed=seed, num_envs=1, detector=detector, keep_privileged=True)
 
     def frame(td) -> np.ndarray:
         return np.concatenate([cv2.resize(td[k].numpy(), None, fx=upscale, fy=upscale, interpolation=cv2.INTER_NEAREST)

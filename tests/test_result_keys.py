@@ -27,7 +27,8 @@ V1 = json.loads((Path(__file__).parent / "data" / "result_keys_v1.json").read_te
 # stages' eval_from_share=0 (evaluations from the start) and random_policy_scenes=0 (the floor on every
 # test scene)
 LEGACY = ["stage1.ball_share=0", "touch.best_window=1",
-          *(f"{stage}.{key}=0" for stage in ("stage1", "stage2") for key in ("eval_from_share", "random_policy_scenes"))]
+          *(f"{stage}.{key}=0" for stage in ("stage1", "stage2") for key in ("eval_from_share", "random_policy_scenes")),
+          "stage1.policy_input=pixels", "stage2.policy_input=pixels"]
 OVERRIDES = {"laptop_P1_ddpg": LEGACY, "paper_P2_td3": ["budget=paper", "protocol=P2", "algorithm=td3", *LEGACY]}
 load_recipe("touch")  # registers the recipe's config for compose()
 

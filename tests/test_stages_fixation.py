@@ -87,6 +87,58 @@ def test_stage_2_grows_D_and_fits_f_eta(tmp_path):
     assert hand_eye["activation"] == "tanh"  # so f_η is rebuilt as it was trained (recipes/touch.py)
 
 
+def test_a_detector_fed_stage_1_carries_its_detector_and_stores_no_images(tmp_path, autoencoder):
+    from torchrl.envs.utils import check_env_specs
+
+    from stagewise_trl.artifacts import load_artifact, save_artifact
+    from stagewise_trl.stages.fixation import ARTIFACT_KIND, fixation_detector, make_detector, make_policy_env
+
+    cfg = ObjectFixationConfig(out_dir=str(tmp_path / "s1"), policy_input="detector", **TINY)
+    out = run_object_fixation(cfg, autoencoder)
+    assert _finite(out["test"]) and out["networks"]["policy_input"] == "detector"
+    # the policy reads the detector's outputs only: its training transitions carry no image
+    env = make_policy_env(cfg, seed=0, detector=make_detector(cfg, autoencoder))
+    assert set(env.observation_spec.keys(True, True)) == {"q_camera", "object_px_left", "object_conf_left",
+                                                 "object_px_right", "object_conf_right"}
+    check_env_specs(env)
+    env.close()
+    # the artifact holds the detector: it rebuilds the same autoencoder, and q_fix runs from the file alone
+    actor, payload = load_fixation_policy(out["artifact"], "object")
+    assert actor.in_keys == ["object_px_left", "object_conf_left", "object_px_right", "object_conf_right", "q_camera"]
+    rebuilt = fixation_detector(payload, "object").autoencoder
+    trained = stage0.load_autoencoder(autoencoder)
+    assert all(torch.equal(a, b) for a, b in zip(rebuilt.state_dict().values(), trained.state_dict().values()))
+    q = compute_q_fix(out["artifact"], starts=2, steps=4)
+    assert len(q["q_fix"]) == 3 and _finite(q)
+    from stagewise_trl.stages.play import play_fixation
+
+    replay = play_fixation(out["artifact"], stage=1, episodes=2, video=tmp_path / "s1.mp4")
+    assert (tmp_path / "s1.mp4").stat().st_size > 0 and replay["scenes"] == 2
+    # the pixel policy of the same config is another stage (its own key), and reads no detector
+    assert fixation_detector({"networks": {}}, "object") is None
+    # an artifact whose detector went missing names what it lacks and the command
+    blob = load_artifact(out["artifact"], kind=ARTIFACT_KIND["object"])
+    del blob["payload"]["detector"]
+    broken = save_artifact(tmp_path / "broken.pt", blob["payload"], kind=ARTIFACT_KIND["object"], config=blob["config"])
+    with pytest.raises(StageArtifactError, match=r"does not hold the detector's autoencoder.*recipes/fixate_object.py"):
+        load_fixation_policy(broken, "object")
+
+
+def test_a_detector_fed_stage_2_runs_and_its_env_needs_the_detector(tmp_path):
+    from stagewise_trl.stages.fixation import make_policy_env
+
+    cfg = HandFixationConfig(out_dir=str(tmp_path / "s2"), policy_input="detector", sample_threshold=-2.0,
+                             hand_eye_batch=4, hand_eye_final_steps=5, hand_eye_test_poses=10, **TINY)
+    out = run_hand_fixation(cfg)
+    assert _finite(out["test"]) and out["hand_eye"]["dataset_size"] > 0 and "detector" not in out
+    actor, _ = load_fixation_policy(out["artifact"], "hand")
+    assert actor.in_keys[0] == "hand_px_left"
+    with pytest.raises(ValueError, match="policy_input=detector policy reads the detector's outputs: pass its detector"):
+        make_policy_env(cfg, seed=0)
+    with pytest.raises(ConfigError, match="unknown policy_input 'keypoints'; valid: 'pixels', 'detector'"):
+        ObjectFixationConfig(policy_input="keypoints")
+
+
 def test_missing_stage_0_names_the_stage_the_file_and_the_command(tmp_path):
     cfg = ObjectFixationConfig(out_dir=str(tmp_path / "s1"), **TINY)
     with pytest.raises(StageArtifactError, match=r"stage 0.*not found.*recipes/pretrain_autoencoder.py"):

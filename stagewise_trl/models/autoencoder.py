@@ -92,13 +92,18 @@ class ConvAutoencoder(nn.Module):
 def save_autoencoder(path: str | Path, model: ConvAutoencoder, *, config: dict[str, Any] | None = None,
                      metrics: dict[str, Any] | None = None) -> Path:
     """Write the weights, architecture, image size and metrics atomically (one schema, next to the loader)."""
-    payload = {
-        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-        "model_config": model.model_config,
-        "image_size": model.image_size,
-        "metrics": dict(metrics or {}),
-    }
+    payload = {**autoencoder_payload(model), "metrics": dict(metrics or {})}
     return save_artifact(path, payload, kind=ARTIFACT_KIND, config=config)
+
+
+def autoencoder_payload(model: ConvAutoencoder) -> dict[str, Any]:
+    """Weights, architecture and image size: what :func:`autoencoder_from_payload` rebuilds the model from."""
+    return {"state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+            "model_config": model.model_config, "image_size": model.image_size}
+
+
+#: what rebuilds a frozen autoencoder: its artifact's payload, or a copy of it held by another artifact
+AUTOENCODER_FIELDS = ("state_dict", "model_config", "image_size")
 
 
 def load_autoencoder(path: str | Path, image_size: int | None = None) -> ConvAutoencoder:
@@ -107,15 +112,22 @@ def load_autoencoder(path: str | Path, image_size: int | None = None) -> ConvAut
     Raises :class:`~stagewise_trl.artifacts.ArtifactError` naming the file when it is missing,
     corrupt, of another kind, or made for another image size.
     """
-    blob = load_artifact(path, kind=ARTIFACT_KIND, required=("state_dict", "model_config", "image_size"))
-    payload = blob["payload"]
+    blob = load_artifact(path, kind=ARTIFACT_KIND, required=AUTOENCODER_FIELDS)
+    return autoencoder_from_payload(blob["payload"], f"autoencoder artifact {path}", image_size)
+
+
+def autoencoder_from_payload(payload: dict[str, Any], source: str, image_size: int | None = None) -> ConvAutoencoder:
+    """The frozen autoencoder of ``payload`` (:data:`AUTOENCODER_FIELDS`); errors name ``source``."""
+    missing = [k for k in AUTOENCODER_FIELDS if k not in payload]
+    if missing:
+        raise ArtifactError(f"{source} does not hold a ConvAutoencoder: it lacks {missing}")
     saved = payload["image_size"]
     # int(saved) would turn None or '' into a bare TypeError/ValueError that names no file, 16.7 into 16
     if isinstance(saved, bool) or not isinstance(saved, int):
-        raise ArtifactError(f"autoencoder artifact {path} does not hold a valid ConvAutoencoder "
+        raise ArtifactError(f"{source} does not hold a valid ConvAutoencoder "
                             f"(image_size {saved!r} is not an int)")
     if image_size is not None and int(image_size) != saved:
-        raise ArtifactError(f"autoencoder artifact {path} was trained on {saved}x{saved} images, "
+        raise ArtifactError(f"{source} was trained on {saved}x{saved} images, "
                             f"but the env renders {image_size}x{image_size}: retrain it with "
                             f"--image_size {image_size} or use a matching artifact")
     try:
@@ -128,7 +140,7 @@ def load_autoencoder(path: str | Path, image_size: int | None = None) -> ConvAut
         state.setdefault("object_free_peak_mass", model.object_free_peak_mass)
         model.load_state_dict(state)
     except (TypeError, ValueError, RuntimeError) as err:
-        raise ArtifactError(f"autoencoder artifact {path} does not hold a valid ConvAutoencoder "
+        raise ArtifactError(f"{source} does not hold a valid ConvAutoencoder "
                             f"({type(err).__name__}: {err})") from err
     return model.eval().requires_grad_(False)
 

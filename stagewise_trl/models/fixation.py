@@ -31,7 +31,8 @@ from stagewise_trl.models.mlp import MLP, _small_last_layer
 
 __all__ = ["StereoEncoder", "FixationCriticNet", "FixationActorNet", "make_fixation_critic",
            "make_fixation_actor", "make_fixation_actor_critic", "TargetEncoder", "TargetActorNet",
-           "TargetCriticNet", "make_target_fixation_actor_critic", "CONV_PRECISIONS", "resolve_conv_precision"]
+           "TargetCriticNet", "make_target_fixation_actor_critic", "DetectorFeatures",
+           "make_detector_fixation_actor_critic", "CONV_PRECISIONS", "resolve_conv_precision"]
 
 CONV_PRECISIONS = ("auto", "fp32", "bf16")
 
@@ -176,6 +177,10 @@ class TargetEncoder(nn.Module):
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         return cached(self, (left, right), lambda: self._encode(left, right))
 
+    def features(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        """Detached (x, y, visibility probability) per camera: the policy's view of the target."""
+        return _target_features(self, left, right)
+
     def keypoints_xy(self, images: torch.Tensor) -> torch.Tensor:
         """(N, H, W, 3) uint8 -> (N, K, 2) expected keypoint coordinates in [-1, 1]."""
         with torch.autocast(images.device.type, dtype=torch.bfloat16, enabled=self.conv_precision == "bf16"):
@@ -209,32 +214,61 @@ def _target_features(encoder: TargetEncoder, left, right) -> torch.Tensor:
         return _features_of(encoder(left, right))
 
 
-class TargetActorNet(nn.Module):
-    """pi(I_left, I_right, q_camera) -> Δq_camera: MLP on [target features, q_camera], linear output."""
+class DetectorFeatures(nn.Module):
+    """The detector's own outputs as the policy's view of the target: (x, y, confidence) per camera, (..., 6).
 
-    def __init__(self, encoder: TargetEncoder, camera_dim: int = 3, action_dim: int = 3,
+    The policy input of ``policy_input=detector`` (our choice, beside the paper's pixel policy): the
+    reward's detector already says where the target is, so the policy reads its positions (in the
+    :class:`TargetEncoder`'s normalised coordinates, (px - centre) / (size / 2)) and confidences
+    directly instead of learning to regress them from the images. Still weakly supervised: the
+    detector needs no label. No parameters; inputs: position (..., 2) and confidence (..., 1) per
+    camera, left then right.
+    """
+
+    out_dim = 6
+
+    def __init__(self, detector_image_size: int = 64) -> None:
+        super().__init__()
+        if detector_image_size < 2:
+            raise ValueError(f"detector_image_size must be >= 2, got {detector_image_size}")
+        self.half, self.centre = detector_image_size / 2.0, (detector_image_size - 1) / 2.0
+
+    def features(self, position_left, confidence_left, position_right, confidence_right) -> torch.Tensor:
+        return torch.cat([(position_left - self.centre) / self.half, confidence_left,
+                          (position_right - self.centre) / self.half, confidence_right], -1)
+
+
+class TargetActorNet(nn.Module):
+    """pi(observation, q_camera) -> Δq_camera: MLP on [target features, q_camera], linear output.
+
+    ``encoder`` turns the observation into the target's features (:class:`TargetEncoder` from the
+    images, detached; :class:`DetectorFeatures` from the detector's outputs)."""
+
+    def __init__(self, encoder: nn.Module, camera_dim: int = 3, action_dim: int = 3,
                  hidden: Sequence[int] = (200, 150)) -> None:
         super().__init__()
         self.encoder = encoder
         self.pi = MLP(encoder.out_dim + camera_dim, hidden, action_dim)
         _small_last_layer(self.pi, 3e-3)
 
-    def forward(self, left, right, q_camera):
-        return self.pi(torch.cat([_target_features(self.encoder, left, right), q_camera], -1))
+    def forward(self, *observation_and_q_camera):
+        *observation, q_camera = observation_and_q_camera
+        return self.pi(torch.cat([self.encoder.features(*observation), q_camera], -1))
 
 
 class TargetCriticNet(nn.Module):
-    """Q(I_left, I_right, q_camera, a): MLP on [target features, q_camera, a] (features detached)."""
+    """Q(observation, q_camera, a): MLP on [target features, q_camera, a] (features detached)."""
 
-    def __init__(self, encoder: TargetEncoder, camera_dim: int = 3, action_dim: int = 3,
+    def __init__(self, encoder: nn.Module, camera_dim: int = 3, action_dim: int = 3,
                  hidden: Sequence[int] = (250, 200)) -> None:
         super().__init__()
         self.encoder = encoder
         self.q = MLP(encoder.out_dim + camera_dim + action_dim, hidden, 1)
         _small_last_layer(self.q, 3e-3)
 
-    def forward(self, left, right, q_camera, action):
-        return self.q(torch.cat([_target_features(self.encoder, left, right), q_camera, action], -1))
+    def forward(self, *observation_q_camera_and_action):
+        *observation, q_camera, action = observation_q_camera_and_action
+        return self.q(torch.cat([self.encoder.features(*observation), q_camera, action], -1))
 
 
 def make_target_fixation_actor_critic(action_spec: Any, *, image_size: int = 32, channels: int = 16,
@@ -249,3 +283,25 @@ def make_target_fixation_actor_critic(action_spec: Any, *, image_size: int = 32,
                   spec=action_spec)
     critic = ValueOperator(TargetCriticNet(encoder, 3, dim, critic_hidden), in_keys=[*in_keys, action_key])
     return actor, critic, encoder
+
+
+def make_detector_fixation_actor_critic(action_spec: Any, *, detector_image_size: int,
+                                        position_keys: Sequence[Any], confidence_keys: Sequence[Any],
+                                        camera_key: Any = "q_camera", action_key: Any = "action",
+                                        actor_hidden: Sequence[int] = (200, 150),
+                                        critic_hidden: Sequence[int] = (250, 200)) -> tuple[Actor, ValueOperator]:
+    """Actor and critic of stages 1-2 on the detector's outputs (``policy_input=detector``).
+
+    ``position_keys`` / ``confidence_keys``: the detector's outputs per camera (left, right), e.g.
+    ``AnomalyDetector().position_keys``; the same networks as the pixel policy's above its encoder.
+    """
+    if len(position_keys) != 2 or len(confidence_keys) != 2:
+        raise ValueError(f"one position and one confidence key per camera (left, right): got {list(position_keys)}, "
+                         f"{list(confidence_keys)}")
+    features = DetectorFeatures(detector_image_size)
+    in_keys = [position_keys[0], confidence_keys[0], position_keys[1], confidence_keys[1], camera_key]
+    dim = int(action_spec.shape[-1])
+    actor = Actor(TargetActorNet(features, 3, dim, actor_hidden), in_keys=in_keys, out_keys=[action_key],
+                  spec=action_spec)
+    critic = ValueOperator(TargetCriticNet(features, 3, dim, critic_hidden), in_keys=[*in_keys, action_key])
+    return actor, critic

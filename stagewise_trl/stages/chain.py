@@ -138,6 +138,8 @@ WIRING = {
               "algorithm": "${algorithm}", "ball_xy": "${ball_xy}", "ball": "${ball}", **_WANDB},
 }
 
+_POLICY_VIEW = {"pixels": "the camera images", "detector": "the detector's outputs"}
+
 # budget=...: the sizes of every stage (training episodes of stage 3 per protocol, paper Table II)
 BUDGETS = {
     # laptop: stage 0 at the recipe's defaults, since stage 1 needs a good detector (2400 x 40 and
@@ -244,14 +246,14 @@ def run_chain(cfg: TouchRecipeConfig) -> dict:
         summary["stages"]["0"] = {"artifact": s0["artifact"], "reused": s0["reused"], "val_loss": s0.get("val_loss"),
                                   "train_time_s": s0.get("train_time_s"), "collect_time_s": s0.get("collect_time_s"),
                                   "wall_s": time.perf_counter() - t}  # wall_s: building, or waiting and reusing
-        log.info("[stage 1] object fixation from pixels")
+        log.info(f"[stage 1] object fixation, the policy reading {_POLICY_VIEW[cfg.stage1.policy_input]}")
         t = time.perf_counter()
         s1 = run_object_fixation(cfg.stage1, s0["artifact"])
         summary["stages"]["1"] = {"artifact": s1["artifact"], "reused": s1["reused"], "test": s1["test"]["policy"],
                                   "lost_share": s1["test"].get("lost_share"), "train_wall_s": s1["train"].get("wall_s"),
                                   "wall_s": time.perf_counter() - t}
         _log_fixation_test(s1["test"])
-        log.info("[stage 2] hand fixation from pixels, D and f_eta")
+        log.info(f"[stage 2] hand fixation, the policy reading {_POLICY_VIEW[cfg.stage2.policy_input]}; D and f_eta")
         t = time.perf_counter()
         s2 = run_hand_fixation(cfg.stage2)
         hand_eye = {k: v for k, v in s2["hand_eye"].items() if k not in ("model", "dataset")}

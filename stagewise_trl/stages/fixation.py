@@ -12,8 +12,12 @@ half-resolution images (32x32; the detector keeps 64x64) that outputs where the 
 camera, trained by regression on the detector outputs stored with each transition
 (:class:`~stagewise_trl.objectives.auxiliary.DetectorRegression`), and actor/critic MLPs on top,
 trained by DDPG. The detector is the reward's and the encoder's teacher only: the policy never
-receives its output. Nothing privileged enters the training env (``privileged`` is excluded
-before the replay buffer); the evaluation envs keep it to score the policy.
+receives its output. ``policy_input=detector`` (ours, beside the paper's pixel policy) feeds the
+same actor/critic MLPs the detector's outputs instead (:class:`~stagewise_trl.models.fixation.
+DetectorFeatures`): no encoder, no images in the replay buffer, and the stage-1 artifact carries the
+detector's autoencoder, so the policy (detector + MLP) runs from the file alone. Nothing privileged
+enters the training env (``privileged`` is excluded before the replay buffer); the evaluation envs
+keep it to score the policy.
 
 Each stage is cached by its configuration (:func:`~stagewise_trl.stages.cache.cached_stage`) and
 resumes from its trainer checkpoint after a crash.
@@ -38,8 +42,10 @@ from stagewise_trl.exploration import make_exploration
 from stagewise_trl.hand_eye import HandEyeLearner, hand_eye_error_deg
 from stagewise_trl.loggers import WANDB_MODES
 from stagewise_trl.models import load_autoencoder
+from stagewise_trl.models.autoencoder import autoencoder_from_payload, autoencoder_payload
 from stagewise_trl.models.fixation import (
     CONV_PRECISIONS,
+    make_detector_fixation_actor_critic,
     make_target_fixation_actor_critic,
     resolve_conv_precision,
 )
@@ -54,13 +60,15 @@ from stagewise_trl.transforms import AnomalyDetector, DifferenceDetector, Fixati
 from stagewise_trl.transforms.images import DownsampleImages
 
 __all__ = ["ObjectFixationConfig", "HandFixationConfig", "run_object_fixation", "run_hand_fixation",
-           "load_fixation_policy", "make_policy_env", "evaluate_fixation", "privileged_leaves"]
+           "load_fixation_policy", "policy_config", "fixation_detector", "make_policy_env", "evaluate_fixation",
+           "privileged_leaves", "POLICY_INPUTS"]
 
 log = logging.getLogger("stagewise_trl.stages.fixation")
 
 TASK = {"object": "object_fixation", "hand": "hand_fixation"}
 ARTIFACT_KIND = {"object": "object_fixation_policy", "hand": "hand_fixation_policy"}
 RECIPE = {"object": "python recipes/fixate_object.py", "hand": "python recipes/fixate_hand.py"}
+POLICY_INPUTS = ("pixels", "detector")
 
 
 @dataclasses.dataclass
@@ -71,6 +79,10 @@ class ObjectFixationConfig:
                          affects_result=False)
     image_size: int = param(64, "rendered camera size, the detector's input (our choice; = stage 0's)")
     policy_image_size: int = param(32, "images the policy sees, area-downsampled (our choice: 4x cheaper convs)")
+    policy_input: str = param("pixels", "what the policy sees: pixels (the paper: both camera images, through the "
+                                        "keypoint encoder) | detector (ours: the reward's detector outputs, position "
+                                        "and confidence per camera; still weakly supervised, the detector needs no "
+                                        "label)", legacy="pixels")
     num_envs: int = param(4, "robots stepped per env call (our choice)")
     episode_length: int = param(30, "steps per fixation episode (our choice; the paper gives none)")
     action_bound: float = param(0.1, "max |Δq_camera| per joint and step, rad (our choice, ≈5.7°)")
@@ -139,6 +151,7 @@ class ObjectFixationConfig:
         choice("wandb_mode", self.wandb_mode, WANDB_MODES)
         choice("eval_statistic", self.eval_statistic, SCORE_STATISTICS)
         choice("conv_precision", self.conv_precision, CONV_PRECISIONS)
+        choice("policy_input", self.policy_input, POLICY_INPUTS)
         require(self.ddpg.compile != "true", "ddpg.compile=true does not apply to the fixation stages: their actor "
                                             "and critic share an encoder, which the compiled update does not handle")
         self.trainer_config()  # validates the schedule (multiples of frames_per_batch, ...)
@@ -221,19 +234,28 @@ def make_policy_env(cfg: ObjectFixationConfig, *, seed: int, num_envs: int | Non
     """The fixation env as the policy sees it: images downsampled to ``policy_image_size``.
 
     With ``detector``, the detector (on the full-size images) and the fixation reward run first, so the
-    transitions carry the reward and the detector outputs (the encoder's regression labels). Without
-    ``keep_privileged`` the ``privileged`` truths are removed: that is the training env.
+    transitions carry the reward and the detector outputs (the encoder's regression labels, or the
+    observation of a ``policy_input=detector`` policy, which needs it and no downsampling). Without
+    ``keep_privileged`` the ``privileged`` truths are removed: that is the training env, where a
+    detector-fed policy's transitions keep no images either.
     """
+    reads_detector = cfg.policy_input == "detector"
+    if reads_detector and detector is None:
+        raise ValueError(f"{cfg.task}: a policy_input=detector policy reads the detector's outputs: pass its detector "
+                         "(stages.fixation.make_detector, or fixation_detector of its artifact)")
     scene_options = cfg.scene_options() if task is None else {}
     env = make_env(task or cfg.task, num_envs=num_envs or cfg.num_envs, seed=seed,
                    **{**cfg.env_options(), **scene_options, **options})
     transforms = []
     if detector is not None:
         transforms += [detector, FixationReward(cfg.image_size, target=cfg.target)]
-    transforms.append(DownsampleImages(factor=cfg.image_size // cfg.policy_image_size))
+    if not reads_detector:
+        transforms.append(DownsampleImages(factor=cfg.image_size // cfg.policy_image_size))
     dropped: list = _after_keys(cfg.target)
     if not keep_privileged:
         dropped += privileged_leaves(env)
+        if reads_detector:
+            dropped += ["pixels_left", "pixels_right"]
     if dropped:
         transforms.append(ExcludeTransform(*dropped))
     return TransformedEnv(env, Compose(*transforms))
@@ -251,18 +273,32 @@ def make_detector(cfg: ObjectFixationConfig, autoencoder_path: str | Path | None
     return AnomalyDetector(model)
 
 
-def build_networks(cfg: ObjectFixationConfig, action_spec):
+def build_networks(cfg: ObjectFixationConfig, action_spec, detector):
+    """(actor, critic, encoder): the pixel policy's encoder is trained on the detector; a detector-fed one has none."""
+    if cfg.policy_input == "detector":
+        actor, critic = make_detector_fixation_actor_critic(
+            action_spec, detector_image_size=cfg.image_size, position_keys=detector.position_keys,
+            confidence_keys=detector.confidence_keys)
+        return actor, critic, None
     return make_target_fixation_actor_critic(action_spec, image_size=cfg.policy_image_size, channels=cfg.channels,
                                              keypoints=cfg.keypoints, conv_precision=cfg.conv_precision)
 
 
+def _policy_detector(cfg: ObjectFixationConfig, detector):
+    """A copy of ``detector`` for another env (a transform has one parent) where the policy reads it, else None."""
+    return detector.clone() if cfg.policy_input == "detector" else None
+
+
 # -- evaluation ------------------------------------------------------------------------------------------
 @torch.no_grad()
-def evaluate_fixation(cfg: ObjectFixationConfig, actor, *, scenes: int, seed: int) -> dict[str, Any]:
-    """Final fixation error (px) on ``scenes`` held-out scenes: the policy, the initial gaze, a random policy."""
+def evaluate_fixation(cfg: ObjectFixationConfig, actor, *, scenes: int, seed: int, detector=None) -> dict[str, Any]:
+    """Final fixation error (px) on ``scenes`` held-out scenes: the policy, the initial gaze, a random policy.
+
+    ``detector``: the one a ``policy_input=detector`` policy reads (copied into the test envs)."""
     from torchrl.envs import ExplorationType, set_exploration_type
 
-    evaluation = FixationError(lambda: make_policy_env(cfg, seed=seed, num_envs=min(scenes, 10), keep_privileged=True),
+    evaluation = FixationError(lambda: make_policy_env(cfg, seed=seed, num_envs=min(scenes, 10), keep_privileged=True,
+                                                       detector=_policy_detector(cfg, detector)),
                                target=cfg.target, max_steps=cfg.episode_length, image_size=cfg.image_size)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         learned = evaluation.final_errors(actor, episodes=scenes, seed=seed)
@@ -293,12 +329,14 @@ def evaluate_fixation(cfg: ObjectFixationConfig, actor, *, scenes: int, seed: in
 def _train(cfg: ObjectFixationConfig, detector, on_batch=(), run_config=None):
     torch.manual_seed(cfg.seed)
     spec = make_env(cfg.task, image_size=8, action_bound=cfg.action_bound).action_spec  # (3,) Δq_camera
-    actor, critic, encoder = build_networks(cfg, spec)
-    fixes = detector.position_keys, detector.confidence_keys
-    update = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, cfg.ddpg),
-                             DetectorRegression(encoder, position_keys=fixes[0], confidence_keys=fixes[1],
-                                                detector_image_size=cfg.image_size), lr=cfg.aux_lr)
-    evaluation = FixationError(lambda: make_policy_env(cfg, seed=cfg.seed + 777, keep_privileged=True),
+    actor, critic, encoder = build_networks(cfg, spec, detector)
+    update = make_ddpg_update(actor, critic, spec, cfg.ddpg)
+    if encoder is not None:  # the pixel policy's encoder learns where the detector sees the target
+        update = AuxiliaryUpdate(update, DetectorRegression(encoder, position_keys=detector.position_keys,
+                                                            confidence_keys=detector.confidence_keys,
+                                                            detector_image_size=cfg.image_size), lr=cfg.aux_lr)
+    evaluation = FixationError(lambda: make_policy_env(cfg, seed=cfg.seed + 777, keep_privileged=True,
+                                                       detector=_policy_detector(cfg, detector)),
                                target=cfg.target, max_steps=cfg.episode_length, image_size=cfg.image_size,
                                statistic=cfg.eval_statistic)
     trainer = OffPolicyTrainer(
@@ -321,14 +359,19 @@ def _stage_config(cfg: ObjectFixationConfig, **extra: Any) -> dict[str, Any]:
     return {"stage": cfg.task, **result_key(resolved), **extra}
 
 
-def _payload(cfg, actor, summary, test) -> dict[str, Any]:
-    return {"actor": actor.state_dict(), "networks": {"policy_image_size": cfg.policy_image_size,
-                                                      "channels": cfg.channels, "keypoints": cfg.keypoints,
-                                                      "conv_precision": resolve_conv_precision(cfg.conv_precision)},
-            "env": {"task": cfg.task, **cfg.env_options()}, "config": to_dict(cfg),
-            "train": {k: summary[k] for k in ("frames", "updates", "episodes", "best_score", "eval_history", "wall_s")
-                      if k in summary},
-            "test": test}
+def _payload(cfg, actor, summary, test, detector) -> dict[str, Any]:
+    payload = {"actor": actor.state_dict(),
+               "networks": {"policy_image_size": cfg.policy_image_size, "channels": cfg.channels,
+                            "keypoints": cfg.keypoints, "conv_precision": resolve_conv_precision(cfg.conv_precision),
+                            "policy_input": cfg.policy_input},
+               "env": {"task": cfg.task, **cfg.env_options()}, "config": to_dict(cfg),
+               "train": {k: summary[k] for k in ("frames", "updates", "episodes", "best_score", "eval_history",
+                                                 "wall_s") if k in summary},
+               "test": test}
+    if cfg.policy_input == "detector" and isinstance(detector, AnomalyDetector):
+        # the policy reads this detector: its autoencoder travels with it (q_fix, replay)
+        payload["detector"] = {"autoencoder": autoencoder_payload(detector.autoencoder)}
+    return payload
 
 
 def run_object_fixation(cfg: ObjectFixationConfig, autoencoder_path: str | Path) -> dict[str, Any]:
@@ -339,8 +382,8 @@ def run_object_fixation(cfg: ObjectFixationConfig, autoencoder_path: str | Path)
 
     def build() -> dict[str, Any]:
         actor, summary = _train(cfg, detector, run_config=config)
-        test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + 50_000)
-        return _payload(cfg, actor, summary, test)
+        test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + 50_000, detector=detector)
+        return _payload(cfg, actor, summary, test, detector)
 
     out = cached_stage(cfg.artifact_path, kind=ARTIFACT_KIND["object"], config=config, build=build,
                        overwrite=cfg.overwrite)
@@ -356,7 +399,8 @@ def run_hand_fixation(cfg: HandFixationConfig) -> dict[str, Any]:
     def build() -> dict[str, Any]:
         learner = HandEyeLearner(cfg.sample_threshold, batch_size=cfg.hand_eye_batch, lr=cfg.hand_eye_lr,
                                  seed=cfg.seed + 3, activation=cfg.hand_eye_activation)
-        actor, summary = _train(cfg, DifferenceDetector(), on_batch=[learner], run_config=config)
+        detector = DifferenceDetector()
+        actor, summary = _train(cfg, detector, on_batch=[learner], run_config=config)
         online = hand_eye_error_deg(learner.model, poses=cfg.hand_eye_test_poses, seed=cfg.seed + 60_000)
         if len(learner) >= cfg.hand_eye_batch:
             final_loss = learner.fit(cfg.hand_eye_final_steps) if cfg.hand_eye_final_steps else learner.last_loss
@@ -365,8 +409,8 @@ def run_hand_fixation(cfg: HandFixationConfig) -> dict[str, Any]:
                         len(learner), cfg.hand_eye_batch)
             final_loss = float("nan")
         fitted = hand_eye_error_deg(learner.model, poses=cfg.hand_eye_test_poses, seed=cfg.seed + 60_000)
-        test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + 50_000)
-        payload = _payload(cfg, actor, summary, test)
+        test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + 50_000, detector=detector)
+        payload = _payload(cfg, actor, summary, test, detector)
         payload.update(hand_eye={"model": learner.model.state_dict(), "activation": cfg.hand_eye_activation,
                                  "dataset": {"q_robot": learner.q_robot, "q_camera": learner.q_camera},
                                  **learner.summary(), "final_loss": final_loss,
@@ -400,12 +444,31 @@ def load_fixation_policy(path: str | Path, target: str = "object", *, image_size
         raise StageArtifactError(f"{stage} artifact {path} was trained on {env['image_size']}x{env['image_size']} "
                                  f"images, this run uses {image_size}x{image_size}. Make a matching one with: "
                                  f"{RECIPE[target]} image_size={image_size}")
-    nets = payload["networks"]
-    cfg = ObjectFixationConfig(image_size=env["image_size"], policy_image_size=nets["policy_image_size"],
-                               channels=nets["channels"], keypoints=nets["keypoints"],
-                               conv_precision=nets.get("conv_precision", "fp32"),  # as trained (older: fp32)
-                               action_bound=env["action_bound"], episode_length=env["episode_length"])
+    cfg = policy_config(payload)
     spec = make_env(env["task"], image_size=8, action_bound=env["action_bound"]).action_spec
-    actor, _, _ = build_networks(cfg, spec)
+    actor, _, _ = build_networks(cfg, spec, fixation_detector(payload, target, source=str(path)))
     actor.load_state_dict(payload["actor"])
     return actor.eval(), payload
+
+
+def policy_config(payload: dict[str, Any], **overrides: Any) -> ObjectFixationConfig:
+    """The policy's MDP and networks as a stage-1/2 artifact's payload saved them (``overrides`` on top)."""
+    env, nets = payload["env"], payload["networks"]
+    return ObjectFixationConfig(**{
+        "image_size": env["image_size"], "action_bound": env["action_bound"], "episode_length": env["episode_length"],
+        "policy_image_size": nets["policy_image_size"], "channels": nets["channels"], "keypoints": nets["keypoints"],
+        "conv_precision": nets.get("conv_precision", "fp32"),  # as trained (older artifacts: fp32)
+        "policy_input": nets.get("policy_input", "pixels"), **overrides})
+
+
+def fixation_detector(payload: dict[str, Any], target: str, *, source: str = "the artifact"):
+    """The detector a ``policy_input=detector`` policy of a stage-1/2 payload reads (None for a pixel policy)."""
+    if payload["networks"].get("policy_input", "pixels") != "detector":
+        return None
+    if target == "hand":
+        return DifferenceDetector()
+    if "detector" not in payload:
+        raise StageArtifactError(f"stage 1 artifact {source}: its policy reads the object detector, but the artifact "
+                                 f"does not hold the detector's autoencoder. Retrain it with: {RECIPE['object']}")
+    return AnomalyDetector(autoencoder_from_payload(payload["detector"]["autoencoder"],
+                                                    f"the detector of stage 1 artifact {source}"))

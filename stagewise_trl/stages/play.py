@@ -24,6 +24,7 @@ from stagewise_trl.stages.fixation import (
     HandFixationConfig,
     ObjectFixationConfig,
     evaluate_fixation,
+    fixation_detector,
     load_fixation_policy,
 )
 from stagewise_trl.tasks import make_env
@@ -92,13 +93,15 @@ def play_fixation(artifact: str | Path, *, stage: int, episodes: int = 20, video
     if not artifact.is_file():
         raise FileNotFoundError(f"no stage-{stage} artifact at {artifact} (expected {target}_fixation.pt, made by "
                                 f"the stage; e.g. runs/touch/seed0/stages/stage{stage})")
-    actor, _ = load_fixation_policy(artifact, target)
+    actor, payload = load_fixation_policy(artifact, target)
+    detector = fixation_detector(payload, target, source=str(artifact))
     saved = load_artifact(artifact, kind=ARTIFACT_KIND[target])["config"]
     cfg = from_dict(HandFixationConfig if target == "hand" else ObjectFixationConfig, saved)
-    result = evaluate_fixation(cfg, actor, scenes=episodes, seed=seed)
+    result = evaluate_fixation(cfg, actor, scenes=episodes, seed=seed, detector=detector)
     out = {"artifact": str(artifact), "stage": stage, "scenes": episodes, **result["policy"]}
     if video is not None:
         from stagewise_trl.video import record_fixation_video
 
-        out["video"] = str(record_fixation_video(actor, cfg, video, episodes=min(episodes, 3), seed=seed))
+        out["video"] = str(record_fixation_video(actor, cfg, video, episodes=min(episodes, 3), seed=seed,
+                                                 detector=detector))
     return out

@@ -19,16 +19,16 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from stagewise_trl.evaluation import fixation_summary
-from stagewise_trl.stages.fixation import ObjectFixationConfig, load_fixation_policy, make_policy_env
+from stagewise_trl.stages.fixation import (
+    ObjectFixationConfig,
+    fixation_detector,
+    load_fixation_policy,
+    make_policy_env,
+    policy_config,
+)
 from stagewise_trl.tasks.scene import CAMERAS
 
 __all__ = ["compute_q_fix", "compute_q_fix_pool"]
-
-
-def _fixation_env_config(payload: dict, steps: int) -> ObjectFixationConfig:
-    env_cfg = payload["env"]
-    return ObjectFixationConfig(image_size=env_cfg["image_size"], action_bound=env_cfg["action_bound"],
-                                episode_length=steps, policy_image_size=payload["networks"]["policy_image_size"])
 
 
 @torch.no_grad()
@@ -38,7 +38,8 @@ def compute_q_fix(policy_path: str | Path, *, ball_xy: tuple[float, float] = (0.
     if starts < 1 or steps < 1:
         raise ValueError(f"starts and steps must be >= 1, got {starts}, {steps}")
     actor, payload = load_fixation_policy(policy_path, "object")
-    return _fixate(actor, _fixation_env_config(payload, steps), ball_xy, starts, steps, seed)
+    detector = fixation_detector(payload, "object", source=str(policy_path))
+    return _fixate(actor, policy_config(payload, episode_length=steps), detector, ball_xy, starts, steps, seed)
 
 
 @torch.no_grad()
@@ -48,9 +49,10 @@ def compute_q_fix_pool(policy_path: str | Path, positions, *, starts: int = 10, 
     if starts < 1 or steps < 1:
         raise ValueError(f"starts and steps must be >= 1, got {starts}, {steps}")
     actor, payload = load_fixation_policy(policy_path, "object")
-    cfg = _fixation_env_config(payload, steps)
+    cfg = policy_config(payload, episode_length=steps)
+    detector = fixation_detector(payload, "object", source=str(policy_path))
     positions = [tuple(float(v) for v in xy) for xy in positions]
-    fixes = [_fixate(actor, cfg, xy, starts, steps, seed + i)
+    fixes = [_fixate(actor, cfg, detector and detector.clone(), xy, starts, steps, seed + i)
              for i, xy in enumerate(tqdm(positions, desc="q_fix", unit="ball", disable=not progress))]
     errors = torch.tensor([f["error_deg"] for f in fixes])
     return {"q_fix": [f["q_fix"] for f in fixes], "ball_xy": [list(xy) for xy in positions],
@@ -58,9 +60,10 @@ def compute_q_fix_pool(policy_path: str | Path, positions, *, starts: int = 10, 
             "p90_error_deg": float(errors.quantile(0.9)), "starts": starts, "steps": steps}
 
 
-def _fixate(actor, cfg: ObjectFixationConfig, ball_xy, starts: int, steps: int, seed: int) -> dict[str, Any]:
+def _fixate(actor, cfg: ObjectFixationConfig, detector, ball_xy, starts: int, steps: int, seed: int
+            ) -> dict[str, Any]:
     env = make_policy_env(cfg, seed=seed, num_envs=starts, task="ball_fixation", keep_privileged=True,
-                          ball_xy=tuple(float(v) for v in ball_xy))
+                          detector=detector, ball_xy=tuple(float(v) for v in ball_xy))
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         roll = env.rollout(steps, actor, break_when_any_done=False)
     env.close()
