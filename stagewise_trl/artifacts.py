@@ -25,7 +25,7 @@ import os
 import struct
 import tempfile
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import torch
 
@@ -127,9 +127,12 @@ def _read_verified(path: Path, kind: str) -> bytes:
 
 
 def load_artifact(path: str | os.PathLike, *, kind: str, expected_config: dict[str, Any] | None = None,
-                  ignore_config_keys: tuple[str, ...] = (), required: tuple[str, ...] = ()) -> dict[str, Any]:
+                  ignore_config_keys: tuple[str, ...] = (), required: tuple[str, ...] = (),
+                  saved_key: Callable[[dict[str, Any]], dict[str, Any]] | None = None) -> dict[str, Any]:
     """Read an artifact written by :func:`save_artifact`, checking kind, config and required keys.
 
+    ``saved_key`` turns the saved config into what ``expected_config`` is compared with (e.g. a stage's
+    key, where a field added since the artifact was made reads as its legacy value).
     Returns ``{"config": ..., "payload": ...}``.
     """
     path = Path(path)
@@ -152,7 +155,8 @@ def load_artifact(path: str | os.PathLike, *, kind: str, expected_config: dict[s
     if missing:
         raise ArtifactError(f"{kind} artifact {path} lacks {missing}")
     if expected_config is not None:
-        diff = config_diff(blob["config"], expected_config, ignore=ignore_config_keys)
+        saved = saved_key(blob["config"]) if saved_key is not None else blob["config"]
+        diff = config_diff(saved, expected_config, ignore=ignore_config_keys)
         if diff:
             raise ConfigMismatchError(f"{kind} artifact {path} was made with another configuration: "
                                       + "; ".join(diff), diff)

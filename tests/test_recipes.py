@@ -55,6 +55,8 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, caplo
     assert "test success (r_cam, P1" in caplog.text
     record = json.loads((run_dir / "chain.json").read_text())  # the chain on one page
     assert set(record["stages"]) == {"0", "1", "2", "q_fix", "3"} and record["budget"] == "tiny"
+    assert record["policy_input"] == {"stage1": "pixels", "stage2": "pixels"} and record["commit"]
+    assert record["command"].startswith("python ")  # what made the page (here pytest's own command line)
     assert record["stages"]["0"]["train_time_s"] > 0 and not record["stages"]["1"]["reused"]
     assert record["stages"]["2"]["median_px_left"] == written["stages"]["2"]["test"]["final_median_px_left"]
     assert record["stages"]["q_fix"]["error_deg"] == summary["stages"]["q_fix"]["error_deg"]

@@ -23,11 +23,10 @@ from types import SimpleNamespace
 import torch
 from tqdm import tqdm
 
-from stagewise_trl.artifacts import ArtifactError, ConfigMismatchError, load_artifact
+from stagewise_trl.artifacts import ArtifactError, load_artifact
 from stagewise_trl.config import (
     ConfigError,
     choice,
-    config_diff,
     from_dict,
     param,
     require,
@@ -245,11 +244,8 @@ def _run(cfg: PretrainAutoencoderConfig) -> dict:
     out = Path(cfg.out)
     if out.exists() and not cfg.overwrite:
         try:
-            blob = load_artifact(out, kind="autoencoder")
-            diff = config_diff(artifact_key(blob["config"]), result_key(cfg), ignore=_CALIBRATION_ONLY)
-            if diff:
-                raise ConfigMismatchError(f"autoencoder artifact {out} was made with another configuration: "
-                                          + "; ".join(diff), diff)
+            blob = load_artifact(out, kind="autoencoder", expected_config=result_key(cfg), saved_key=artifact_key,
+                                 ignore_config_keys=_CALIBRATION_ONLY)
         except ArtifactError as err:
             log.warning("retraining stage 0: %s", err)
         else:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -20,7 +22,7 @@ from stagewise_trl.artifacts import atomic_write_text
 from stagewise_trl.config import choice, node, param, require, to_dict
 from stagewise_trl.hydra_config import register
 from stagewise_trl.models import HandEyeMLP
-from stagewise_trl.report import machine_info
+from stagewise_trl.report import git_commit, machine_info
 from stagewise_trl.stages import autoencoder as stage0
 from stagewise_trl.stages.autoencoder import PretrainAutoencoderConfig
 from stagewise_trl.stages.fixation import (
@@ -207,8 +209,11 @@ def chain_record(summary: dict) -> dict:
     """The chain on one page, from :func:`run_chain`'s summary: per stage its wall seconds (and whether it was
     reused from the cache, when the seconds are only its loading) and its errors, then the stage-3 test."""
     stages = summary["stages"]
-    record: dict = {"machine": summary["machine"], "wall_s": summary["wall_s"],
-                    "budget": summary["config"]["budget"], "seed": summary["config"]["seed"], "stages": {}}
+    config = summary["config"]
+    record: dict = {"command": summary.get("command"), "commit": summary.get("commit"), "machine": summary["machine"],
+                    "wall_s": summary["wall_s"], "budget": config["budget"], "seed": config["seed"],
+                    "policy_input": {stage: config[stage].get("policy_input", "pixels") for stage in ("stage1", "stage2")},
+                    "stages": {}}
     if "0" in stages:
         s0 = stages["0"]
         record["stages"]["0"] = {k: s0.get(k) for k in ("reused", "wall_s", "train_time_s", "collect_time_s",
@@ -234,7 +239,8 @@ def run_chain(cfg: TouchRecipeConfig) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     logging.captureWarnings(True)  # a stage's warnings (a collapse, a lost target) reach the run's log file too
     torch.set_num_threads(cfg.threads)
-    summary: dict = {"config": to_dict(cfg), "machine": machine_info(), "stages": {}}
+    summary: dict = {"config": to_dict(cfg), "machine": machine_info(), "commit": git_commit(),
+                     "command": shlex.join(["python", *sys.argv]), "stages": {}}
     out = Path(cfg.run_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
