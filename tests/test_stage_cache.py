@@ -1,14 +1,17 @@
 """The shared stage cache: two runs asking for one stage at once build it once, and nothing is corrupt."""
 
+import dataclasses
 import json
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from stagewise_trl.config import ConfigError
 from stagewise_trl.models import load_autoencoder
+from stagewise_trl.stages import autoencoder as stage0
 
 ROOT = Path(__file__).parents[1]
 
@@ -38,10 +41,6 @@ def test_two_processes_on_one_empty_cache_train_the_stage_once(tmp_path):
 
 
 def test_stage_0_collects_the_same_renders_whatever_ran_before():
-    import torch
-
-    from stagewise_trl.stages import autoencoder as stage0
-
     cfg = stage0.PretrainAutoencoderConfig(image_size=32, num_images=24, steps_per_episode=2, num_envs=2,
                                            progress=False)
     torch.manual_seed(123)
@@ -51,8 +50,6 @@ def test_stage_0_collects_the_same_renders_whatever_ran_before():
 
 
 def test_stage_0_logs_its_losses_to_wandb_offline(tmp_path):
-    from stagewise_trl.stages import autoencoder as stage0
-
     cfg = stage0.PretrainAutoencoderConfig(image_size=32, num_images=40, epochs=1, steps_per_episode=2, num_envs=2,
                                            out=str(tmp_path / "ae.pt"), log_dir=str(tmp_path / "logs"),
                                            progress=False, wandb_mode="offline", wandb_project="stage0_check")
@@ -69,7 +66,6 @@ def test_a_stage_0_artifact_from_before_a_new_field_is_reused_at_its_legacy_valu
 
     from stagewise_trl.config import to_dict
     from stagewise_trl.models import save_autoencoder
-    from stagewise_trl.stages import autoencoder as stage0
 
     out = tmp_path / "ae.pt"
     cfg = stage0.PretrainAutoencoderConfig(image_size=32, num_images=40, epochs=1, steps_per_episode=2, num_envs=2,
@@ -85,3 +81,14 @@ def test_a_stage_0_artifact_from_before_a_new_field_is_reused_at_its_legacy_valu
     assert "lr_schedule: saved='<missing>' current='cosine'" in caplog.text
     with pytest.raises(ConfigError, match=r"unknown lr_schedule 'step'.*'constant', 'cosine'"):
         dataclasses.replace(cfg, lr_schedule="step")
+
+
+def test_stage_0_renders_a_share_of_its_views_from_the_heads_whole_range():
+    near = stage0.PretrainAutoencoderConfig(image_size=32, num_images=24, steps_per_episode=2, num_envs=2)
+    mixed = dataclasses.replace(near, head_range_share=0.5)
+    a, b = stage0.collect_object_free_images(near), stage0.collect_object_free_images(mixed)
+    assert a.shape == b.shape == (24, 32, 32, 3)
+    # the near-target views are the same renders; the rest start anywhere in the head's range
+    assert torch.equal(a[:12], b[:12]) and not torch.equal(a[12:], b[12:])
+    with pytest.raises(ConfigError, match=r"head_range_share must lie in \[0, 1\], got 1.5"):
+        dataclasses.replace(near, head_range_share=1.5)

@@ -53,6 +53,10 @@ class PretrainAutoencoderConfig:
     num_images: int = param(12000, "object-free renders to collect, both cameras counted (our choice)")
     steps_per_episode: int = param(10, "random camera actions after each reset while collecting (our choice): "
                                        "covers gazes the fixation policy reaches, not only the reset's")
+    head_range_share: float = param(0.0, "share of the renders whose episode starts from a gaze uniform over the "
+                                         "head's whole joint range (ours: the autoencoder then knows every view a "
+                                         "fixation policy can reach, so none shows it a confident false anomaly; "
+                                         "0: gazes near the objects' places only)", legacy=0.0)
     num_envs: int = param(4, "envs stepped as one batch while collecting (our choice)")
     val_fraction: float = param(0.1, "held-out share of the renders for the validation loss (our choice)")
     channels: tuple[int, ...] = param((16, 32, 64, 128),
@@ -95,6 +99,7 @@ class PretrainAutoencoderConfig:
                 f"image_size {self.image_size} must be a positive multiple of {down} (2 ** len(channels))")
         require(self.num_images >= 20, f"num_images {self.num_images} must be >= 20")
         require(self.steps_per_episode >= 0, "steps_per_episode must be >= 0")
+        require(0.0 <= self.head_range_share <= 1.0, f"head_range_share must lie in [0, 1], got {self.head_range_share}")
         require(self.num_envs >= 1, "num_envs must be >= 1")
         require(0.0 < self.val_fraction < 0.5, f"val_fraction {self.val_fraction} must lie in (0, 0.5)")
         require(self.latent_dim > 0 and all(c > 0 for c in self.channels), "latent_dim and channels must be > 0")
@@ -136,26 +141,32 @@ def recalibrate(cfg: PretrainAutoencoderConfig, out: Path, metrics: dict) -> dic
 
 
 def collect_object_free_images(cfg: PretrainAutoencoderConfig) -> torch.Tensor:
-    """(N, H, W, 3) uint8 renders of the scene without object, both cameras, random gazes."""
-    env = make_env("object_fixation", num_envs=cfg.num_envs, image_size=cfg.image_size, seed=cfg.seed,
-                   with_object=False)
+    """(N, H, W, 3) uint8 renders of the scene without object, both cameras, random gazes.
+
+    ``head_range_share`` of them come last, from episodes that start anywhere in the head's range."""
+    wide = int(round(cfg.head_range_share * cfg.num_images))
     frames: list[torch.Tensor] = []
-    n = 0
     # the random camera actions come from torch's global generator (the action spec's rand()): seed it
     # here, in a forked state, so the same config collects the same renders whatever ran before
     with torch.random.fork_rng(devices=[]), tqdm(total=cfg.num_images, desc="stage 0 collect", unit="img",
                                                  disable=not cfg.progress) as bar:
         torch.manual_seed(cfg.seed)
-        while n < cfg.num_images:
-            # rollout resets first (a new random gaze), then takes random camera actions
-            td = env.rollout(cfg.steps_per_episode + 1, break_when_any_done=False)
-            imgs = torch.stack([td["pixels_left"], td["pixels_right"]], 0).reshape(
-                -1, cfg.image_size, cfg.image_size, 3)
-            frames.append(imgs)
-            n += imgs.shape[0]
-            bar.update(imgs.shape[0])
-    env.close()
-    return torch.cat(frames)[: cfg.num_images]
+        for gaze, count in (("near_target", cfg.num_images - wide), ("head_range", wide)):
+            if count == 0:
+                continue
+            env = make_env("object_fixation", num_envs=cfg.num_envs, image_size=cfg.image_size, seed=cfg.seed,
+                           with_object=False, initial_gaze=gaze)
+            n = 0
+            while n < count:
+                # rollout resets first (a new random gaze), then takes random camera actions
+                td = env.rollout(cfg.steps_per_episode + 1, break_when_any_done=False)
+                imgs = torch.stack([td["pixels_left"], td["pixels_right"]], 0).reshape(
+                    -1, cfg.image_size, cfg.image_size, 3)[: count - n]
+                frames.append(imgs)
+                n += imgs.shape[0]
+                bar.update(imgs.shape[0])
+            env.close()
+    return torch.cat(frames)
 
 
 def _loss(cfg, recon, x):

@@ -194,6 +194,8 @@ class SceneTask(base.Task):
     # a uniform offset of up to GAZE_OFFSET_DEG per joint, less than the 30° half field of view, so
     # the target starts in view unless occluded (no detection, hence no reward, without it).
     # "uniform": a fixed range (degrees: tilt, pan_left, pan_right) over the target region.
+    # "head_range": uniform over the head's whole joint range, wherever the target is (stage 0's
+    # wide views: every view a fixation policy can reach, the target mostly out of sight).
     GAZE_OFFSET_DEG = 20.0
     GAZE_LOW_DEG = (10.0, -45.0, -45.0)
     GAZE_HIGH_DEG = (40.0, 5.0, 5.0)
@@ -203,6 +205,8 @@ class SceneTask(base.Task):
         if self.initial_gaze == "near_target":
             offset = np.deg2rad(self.GAZE_OFFSET_DEG)
             return scene.fixation_angles(target) + self.random.uniform(-offset, offset, size=3)
+        if self.initial_gaze == "head_range":
+            return self.random.uniform(scene.HEAD_LOW, scene.HEAD_HIGH)
         return np.deg2rad(self.random.uniform(self.GAZE_LOW_DEG, self.GAZE_HIGH_DEG))
 
     @staticmethod

@@ -34,7 +34,7 @@ from stagewise_trl.tasks.common import (
 CAMERA_ACTION_BOUND = 0.1
 
 
-GAZES = ("near_target", "uniform")
+GAZES = ("near_target", "uniform", "head_range")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,7 +42,7 @@ class FixationOptions(TaskOptions):
     """Options of the fixation tasks (``image_size`` and ``episode_length``: see ``TaskOptions``)."""
 
     action_bound: float = CAMERA_ACTION_BOUND  # our choice: max |Δq_camera| per joint and step (rad)
-    initial_gaze: str = "near_target"  # our choice: "near_target" or "uniform" (SceneTask.initial_head)
+    initial_gaze: str = "near_target"  # our choice: "near_target", "uniform" or "head_range" (SceneTask.initial_head)
 
     def __post_init__(self):
         super().__post_init__()
