@@ -1,22 +1,25 @@
 """Stage 3's cost per training episode: the paper-faithful loop against a cheaper setting, side by side.
 
-    python benchmarks/touch_speed.py [--quick] [--episodes N] [--upf F] [--batch B] [--num-envs N]
+    python benchmarks/touch_speed.py [--quick] [--episodes N] [--upf F] [--batch B] [--num-envs N] [--no-compile]
 
 Both settings train the same P2 episodes of ``stages.touch`` (r_cart: no stage 0-2 needed; the env,
 networks, trainer and evaluations of every reward) in this one process, one after the other:
 
 * ``paper``: DDPG, one update of batch 32 per robot-step (the paper's N_b), eager;
 * ``ours``: TD3 with ``--upf`` updates per robot-step of batch ``--batch``, ``--num-envs`` robots per env
-  call, actor lr 1e-3 and τ 0.005 (the setting of ``results/p2_td3_1000/``'s lever rows).
+  call, actor lr 1e-3 and τ 0.005, the whole update compiled (``ddpg.compile=true``; ``--no-compile``:
+  eager). A compiled run's one-off compilation (``compile_s``, ≈ 5-25 s: two graphs, actor turn or not)
+  is reported apart and left out of its per-1000-episode figure, which is what a long run pays.
 
 Then our TD3 loop against Stable-Baselines3's TD3 (the ``bench`` extra; ``nan`` without it) on the same
-P2 touch env through the gymnasium adapter, both at one update of batch 32 per step on one robot.
+P2 touch env through the gymnasium adapter, both at one update of batch 32 per step on one robot; ours
+eagerly and compiled (the compile lever alone: ``compile_speedup``), SB3 against the faster of the two.
 
 Whether ``ours`` learns no worse per episode is a training question, answered by test success at a fixed
 episode count on 3 seeds with the recipe (``benchmarks/RESULTS.md``), not by this timing.
 
-Last line: ``touch_speed: paper_s_per_1000=<s> ours_s_per_1000=<s> speedup_vs_paper_loop=<x>
-td3_steps_per_s=<f> sb3_td3_steps_per_s=<f> td3_ratio_vs_sb3=<x>``.
+Last line: ``touch_speed: paper_s_per_1000=<s> ours_s_per_1000=<s> compile_s=<s> speedup_vs_paper_loop=<x>
+td3_eager_steps_per_s=<f> td3_steps_per_s=<f> compile_speedup=<x> sb3_td3_steps_per_s=<f> td3_ratio_vs_sb3=<x>``.
 """
 
 from __future__ import annotations
@@ -41,8 +44,9 @@ from stagewise_trl.tasks import make_env
 from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, make_replay_buffer
 
 
-def seconds_per_1000_episodes(episodes: int, **touch) -> tuple[float, dict]:
-    """Train ``episodes`` P2 episodes of r_cart with the ``touch`` settings; (wall per 1000 episodes, summary)."""
+def seconds_per_1000_episodes(episodes: int, **touch) -> tuple[float, dict, float]:
+    """Train ``episodes`` P2 episodes of r_cart with the ``touch`` settings; (wall per 1000 episodes without
+    the one-off compilation, summary, compilation seconds)."""
     with tempfile.TemporaryDirectory() as out:
         cfg = TouchConfig(out_dir=out, reward="r_cart", protocol="P2", seed=5, train_episodes=episodes,
                           eval_every_episodes=max(10, episodes // 8), test_episodes=1, video_episodes=0,
@@ -50,13 +54,14 @@ def seconds_per_1000_episodes(episodes: int, **touch) -> tuple[float, dict]:
         run = stage3._TouchRun(cfg, stage3.BallPlan.of(cfg, None), stage3.make_reward(cfg.reward))
         t0 = time.perf_counter()
         summary = run.trainer.train()
-        wall = time.perf_counter() - t0
+        compile_s = run.trainer.update.compile_seconds or 0.0
+        wall = time.perf_counter() - t0 - compile_s
         run.trainer.close()
-    return wall / summary["episodes"] * 1000, summary
+    return wall / summary["episodes"] * 1000, summary, compile_s
 
 
-def td3_loop_steps_per_s(frames: int, warmup: int) -> float:
-    """Our TD3 loop on one P2 touch robot: one update of batch 32 per step, no evaluation."""
+def td3_loop_steps_per_s(frames: int, warmup: int, compile: str) -> float:
+    """Our TD3 loop on one P2 touch robot: one update of batch 32 per step, no evaluation (compilation left out)."""
     spec = make_env("touch").action_spec
     actor, critic = make_touch_actor(spec), make_touch_critic(spec)
     with tempfile.TemporaryDirectory() as out:
@@ -64,13 +69,13 @@ def td3_loop_steps_per_s(frames: int, warmup: int) -> float:
                             updates_per_frame=1.0, buffer_size=frames, eval_episodes=0, eval_every_frames=frames,
                             checkpoint_every_frames=frames, log_every_frames=frames, out_dir=out,
                             wandb_mode="disabled", progress=False)
-        update = make_td3_update(actor, critic, spec, DDPGConfig(actor_lr=1e-3, tau=0.005, compile="false"))
+        update = make_td3_update(actor, critic, spec, DDPGConfig(actor_lr=1e-3, tau=0.005, compile=compile))
         trainer = OffPolicyTrainer(cfg, lambda: make_env("touch", protocol="P2", seed=0), actor, update,
                                    exploration=make_exploration(spec, touch_sigma()),
                                    replay_buffer=make_replay_buffer(frames))
         t0 = time.perf_counter()
         trainer.train()
-        wall = time.perf_counter() - t0
+        wall = time.perf_counter() - t0 - (update.compile_seconds or 0.0)
         trainer.close()
     return frames / wall
 
@@ -104,24 +109,30 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=128, help="ours: minibatch size")
     parser.add_argument("--num-envs", type=int, default=16, help="ours: robots per env call")
     parser.add_argument("--loop-frames", type=int, default=6000, help="steps of the TD3 vs SB3 loops")
+    parser.add_argument("--no-compile", action="store_true", help="ours: the eager update")
     args = parser.parse_args()
     torch.set_num_threads(1)
     episodes, loop_frames = (40, 2000) if args.quick else (args.episodes, args.loop_frames)
-    paper, s_paper = seconds_per_1000_episodes(episodes, algorithm="ddpg", updates_per_frame=1.0, batch_size=32,
+    compile = "false" if args.no_compile else "true"
+    paper, s_paper, _ = seconds_per_1000_episodes(episodes, algorithm="ddpg", updates_per_frame=1.0, batch_size=32,
                                                ddpg=DDPGConfig(compile="false"))
     print(f"paper loop (DDPG, 1 update of batch 32 per robot-step, eager): {paper:.1f} s per 1000 episodes "
           f"({s_paper['updates']} updates, {s_paper['frames']} frames)")
-    ours, s_ours = seconds_per_1000_episodes(episodes, algorithm="td3", updates_per_frame=args.upf,
-                                             batch_size=args.batch, num_envs=args.num_envs,
-                                             ddpg=DDPGConfig(actor_lr=1e-3, tau=0.005, compile="false"))
-    print(f"ours (TD3, {args.upf:g} updates of batch {args.batch} per robot-step, {args.num_envs} robots per call): "
-          f"{ours:.1f} s per 1000 episodes ({s_ours['updates']} updates, {s_ours['frames']} frames)")
+    ours, s_ours, compile_s = seconds_per_1000_episodes(
+        episodes, algorithm="td3", updates_per_frame=args.upf, batch_size=args.batch, num_envs=args.num_envs,
+        ddpg=DDPGConfig(actor_lr=1e-3, tau=0.005, compile=compile))
+    print(f"ours (TD3, {args.upf:g} updates of batch {args.batch} per robot-step, {args.num_envs} robots per call, "
+          f"compile={compile}): {ours:.1f} s per 1000 episodes ({s_ours['updates']} updates, {s_ours['frames']} "
+          f"frames; compilation {compile_s:.1f} s apart)")
     warmup = loop_frames // 10
-    td3 = td3_loop_steps_per_s(loop_frames, warmup)
+    td3_eager = td3_loop_steps_per_s(loop_frames, warmup, "false")
+    td3 = td3_eager if args.no_compile else td3_loop_steps_per_s(loop_frames, warmup, "true")
     sb3 = sb3_td3_steps_per_s(loop_frames, warmup)
-    print(f"TD3 loop, one robot, 1 update of batch 32 per step: ours {td3:.1f} steps/s, Stable-Baselines3 {sb3:.1f}")
-    print(f"touch_speed: paper_s_per_1000={paper:.1f} ours_s_per_1000={ours:.1f} speedup_vs_paper_loop={paper / ours:.3f} "
-          f"td3_steps_per_s={td3:.1f} sb3_td3_steps_per_s={sb3:.1f} td3_ratio_vs_sb3={td3 / sb3:.3f}")
+    print(f"TD3 loop, one robot, 1 update of batch 32 per step: ours eager {td3_eager:.1f} steps/s, compiled "
+          f"{td3:.1f}, Stable-Baselines3 {sb3:.1f}")
+    print(f"touch_speed: paper_s_per_1000={paper:.1f} ours_s_per_1000={ours:.1f} compile_s={compile_s:.1f} "
+          f"speedup_vs_paper_loop={paper / ours:.3f} td3_eager_steps_per_s={td3_eager:.1f} td3_steps_per_s={td3:.1f} "
+          f"compile_speedup={td3 / td3_eager:.3f} sb3_td3_steps_per_s={sb3:.1f} td3_ratio_vs_sb3={td3 / sb3:.3f}")
 
 
 if __name__ == "__main__":

@@ -263,34 +263,50 @@ def test_td3_actor_gradient_is_inverted_like_ddpg():
 
 
 # -- torch.compile: the same numbers, and a failed compilation falls back to eager ---------------------
-def _update_pair(compile_second: bool):
+def _update_pair(compile_second: bool, algorithm: str = "ddpg"):
     import copy
 
-    from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update
+    from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update, make_td3_update
 
+    make = make_ddpg_update if algorithm == "ddpg" else make_td3_update
     torch.manual_seed(5)
     nets = (make_touch_actor(SPEC), make_touch_critic(SPEC))
     twins = copy.deepcopy(nets)
-    return (make_ddpg_update(*nets, SPEC, DDPGConfig()),
-            make_ddpg_update(*twins, SPEC, DDPGConfig(compile=compile_second)))
+    torch.manual_seed(6)  # TD3Loss draws the second critic's initial weights: the same for both
+    eager = make(*nets, SPEC, DDPGConfig())
+    torch.manual_seed(6)
+    return eager, make(*twins, SPEC, DDPGConfig(compile=compile_second))
+
+
+_COMPARED = {"ddpg": ("loss_actor", "loss_value", "pred_value", "target_value", "td_error"),
+             "td3": ("loss_actor", "loss_qvalue", "pred_value", "target_value", "next_state_value")}
 
 
 def _assert_same_training(eager, other, steps=3):
+    keys = _COMPARED["td3" if "loss_qvalue" in eager._value_key else "ddpg"]
     for i in range(steps):
-        a, b = eager(_batch(10 + i)), other(_batch(10 + i))
-        for key in ("loss_actor", "loss_value", "pred_value", "target_value", "td_error"):
+        torch.manual_seed(100 + i)  # TD3's target-policy noise: the same draw for both
+        a = eager(_batch(10 + i))
+        torch.manual_seed(100 + i)
+        b = other(_batch(10 + i))
+        for key in keys:
             assert torch.allclose(a[key], b[key], atol=1e-5, rtol=1e-4), (i, key)
     pa, pb = list(eager.loss.parameters()), list(other.loss.parameters())
     assert len(pa) == len(pb) > 0
     assert all(torch.allclose(x, y, atol=1e-5) for x, y in zip(pa, pb, strict=True))
+    sa, sb = eager.optimizer.state_dict()["state"], other.optimizer.state_dict()["state"]
+    assert sa.keys() == sb.keys()
+    for k in sa:  # TD3: the actor's Adam steps only on its turns, in both
+        assert all(torch.allclose(sa[k][f], sb[k][f], atol=1e-6) for f in ("step", "exp_avg", "exp_avg_sq")), k
 
 
 @pytest.mark.slow  # compiles the whole update: up to a minute on 2 cores with a cold inductor cache
-def test_compiled_update_trains_like_the_eager_one():
+@pytest.mark.parametrize("algorithm", ["ddpg", "td3"])
+def test_compiled_update_trains_like_the_eager_one(algorithm):
     import copy
 
-    eager, compiled = _update_pair(True)
-    _assert_same_training(eager, compiled)
+    eager, compiled = _update_pair(True, algorithm)
+    _assert_same_training(eager, compiled)  # TD3: actor turns at updates 0 and 2, the critics alone at 1
     assert compiled.compiled and compiled.compile_seconds > 0
     assert not eager.compiled and eager.compile_seconds is None
     # a resume replaces the loss's and the optimizer's tensors: the compiled step follows the new ones
@@ -301,23 +317,27 @@ def test_compiled_update_trains_like_the_eager_one():
     eager.load_state_dict(copy.deepcopy(compiled.state_dict()))
     _assert_same_training(eager, compiled, steps=2)
     assert eager.count == compiled.count == 7
-    # a non-finite loss stops before any tensor changes, as the eager update does
-    before = copy.deepcopy(compiled.state_dict())
-    bad = _batch(99)
-    bad["next", "reward"][0] = float("nan")
+    # a non-finite loss stops before any tensor changes, as the eager update does (TD3: on either turn)
     from stagewise_trl.objectives.update import NonFiniteError
 
-    with pytest.raises(NonFiniteError, match="non-finite loss"):
-        compiled(bad)
-    after = compiled.state_dict()
-    assert after["count"] == before["count"]
-    for x, y in zip(before["loss"].values(), after["loss"].values(), strict=True):
-        assert torch.equal(x, y)
-    for (_, sx), (_, sy) in zip(before["optimizer"]["state"].items(), after["optimizer"]["state"].items(), strict=True):
-        assert all(torch.equal(sx[k], sy[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
+    for _ in range(2 if algorithm == "td3" else 1):
+        before = copy.deepcopy(compiled.state_dict())
+        bad = _batch(99)
+        bad["next", "reward"][0] = float("nan")
+        with pytest.raises(NonFiniteError, match="non-finite loss"):
+            compiled(bad)
+        after = compiled.state_dict()
+        assert after["count"] == before["count"]
+        for x, y in zip(before["loss"].values(), after["loss"].values(), strict=True):
+            assert torch.equal(x, y)
+        for (_, sx), (_, sy) in zip(before["optimizer"]["state"].items(), after["optimizer"]["state"].items(),
+                                    strict=True):
+            assert all(torch.equal(sx[k], sy[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
+        compiled.count += 1  # the other turn next (TD3)
+        eager.count += 1
     # a second compiled update in the process reuses the compiled code (its tensors are the code's
     # inputs, not constants) and trains its own networks, like its eager twin
-    eager2, compiled2 = _update_pair(True)
+    eager2, compiled2 = _update_pair(True, algorithm)
     _assert_same_training(eager2, compiled2, steps=2)
     assert compiled2.compile_seconds < compiled.compile_seconds
 
@@ -351,13 +371,25 @@ def test_a_failed_compilation_warns_once_and_runs_eagerly():
 
 
 def test_compile_is_refused_where_it_does_not_apply():
-    from stagewise_trl.objectives.update import DDPGConfig, make_td3_update
+    from stagewise_trl.objectives.update import DDPGConfig, DDPGUpdate, make_ddpg_update, make_td3_update
     from stagewise_trl.stages.touch import TouchConfig
 
     with pytest.raises(ValueError, match="fast_loss"):
         DDPGConfig(compile=True, fast_loss=False)
-    with pytest.raises(ValueError, match="DDPG's lean loss only"):
-        make_td3_update(make_touch_actor(SPEC), make_touch_critic(SPEC), SPEC, DDPGConfig(compile=True))
+    class UnstackedCritic(nn.Module):  # no stacked_forward: TD3's lean path (and so its compiled one) does not apply
+        def __init__(self):
+            super().__init__()
+            self.net = nn.Linear(17, 1)
+
+        def forward(self, q_camera, q_robot, action):
+            return self.net(torch.cat([q_camera, q_robot, action], -1))
+
+    critic = ValueOperator(UnstackedCritic(), in_keys=["q_camera", "q_robot", "action"])
+    with pytest.raises(ValueError, match="InvertingGradientTD3Loss; fast=True"):
+        make_td3_update(make_touch_actor(SPEC), critic, SPEC, DDPGConfig(compile=True))
+    ddpg = make_ddpg_update(make_touch_actor(SPEC), make_touch_critic(SPEC), SPEC)
+    with pytest.raises(ValueError, match="policy_delay=1"):  # DDPG's compiled update has no delayed actor
+        DDPGUpdate(ddpg.loss, actor_lr=1e-4, critic_lr=1e-3, tau=0.001, policy_delay=2, compile=True)
     # the fixation networks share the encoder between actor and critic: refused at construction
     from stagewise_trl.models.fixation import make_target_fixation_actor_critic
     from stagewise_trl.objectives.update import make_ddpg_update
@@ -366,8 +398,7 @@ def test_compile_is_refused_where_it_does_not_apply():
     actor, critic, _ = make_target_fixation_actor_critic(pixel_spec)
     with pytest.raises(ValueError, match="without shared parameters"):
         make_ddpg_update(actor, critic, pixel_spec, DDPGConfig(compile=True))
-    with pytest.raises(Exception, match="algorithm=ddpg only"):
-        TouchConfig(ddpg=DDPGConfig(compile=True), algorithm="td3")
+    assert TouchConfig(ddpg=DDPGConfig(compile=True), algorithm="td3").compiled
 
 
 def test_touch_compile_auto_compiles_only_runs_planned_long_enough_to_repay_it():
@@ -384,7 +415,8 @@ def test_touch_compile_auto_compiles_only_runs_planned_long_enough_to_repay_it()
     assert laptop.ddpg.compile == "auto" and laptop.planned_updates() < COMPILE_MIN_UPDATES <= paper.planned_updates()
     assert not laptop.compiled and not builds_compiled(laptop)
     assert paper.compiled and builds_compiled(paper)
-    assert not TouchConfig(train_episodes=4000, algorithm="td3").compiled
+    assert TouchConfig(train_episodes=4000, algorithm="td3").compiled  # TD3 compiles too
+    assert not TouchConfig(protocol="P2", algorithm="td3", train_episodes=1000).compiled  # 99 000 planned
     assert not TouchConfig(train_episodes=4000, ddpg=DDPGConfig(compile="false")).compiled
     forced = TouchConfig(ddpg=DDPGConfig(compile=True))  # a bool (Python, or YAML's true) reads as its name
     assert forced.ddpg.compile == "true" and forced.compiled

@@ -162,6 +162,16 @@ class _LeanCache:
     def _distance(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         return td_distance(self.loss_function, pred, target)
 
+    def lean_args(self, tensordict: TensorDictBase) -> tuple:
+        """The lean path's tensors from a batch: (actor inputs, critic observations, action, the same two
+        of the next step, reward, terminated)."""
+        lean, keys = self.lean(), self.tensor_keys
+        nxt = tensordict.get("next")
+        critic_obs, actor_in = lean["critic_obs"], lean["actor_in"]
+        return ([tensordict.get(k) for k in actor_in], [tensordict.get(k) for k in critic_obs],
+                tensordict.get(self.action_key), [nxt.get(k) for k in actor_in], [nxt.get(k) for k in critic_obs],
+                nxt.get(keys.reward), nxt.get(keys.terminated))
+
 
 class InvertingGradientDDPGLoss(_LeanCache, DDPGLoss):
     """``DDPGLoss`` whose actor gradient is inverted at the action bounds (linear actor output).
@@ -286,16 +296,6 @@ class InvertingGradientDDPGLoss(_LeanCache, DDPGLoss):
         loss_value, loss_actor, pred, target = lean["core"](*self.lean_args(tensordict), self._value_estimator.gamma)
         return self.lean_output(tensordict, loss_value, loss_actor, pred, target)
 
-    def lean_args(self, tensordict: TensorDictBase) -> tuple:
-        """The lean path's tensors from a batch: (actor inputs, critic observations, action, the same two
-        of the next step, reward, terminated)."""
-        lean, keys = self.lean(), self.tensor_keys
-        nxt = tensordict.get("next")
-        critic_obs, actor_in = lean["critic_obs"], lean["actor_in"]
-        return ([tensordict.get(k) for k in actor_in], [tensordict.get(k) for k in critic_obs],
-                tensordict.get(self.action_key), [nxt.get(k) for k in actor_in], [nxt.get(k) for k in critic_obs],
-                nxt.get(keys.reward), nxt.get(keys.terminated))
-
     def lean_output(self, tensordict: TensorDictBase, loss_value: torch.Tensor, loss_actor: torch.Tensor,
                     pred: torch.Tensor, target: torch.Tensor) -> TensorDict:
         """The loss's output TensorDict (and the batch's priority entry) from the lean path's tensors."""
@@ -373,30 +373,36 @@ class InvertingGradientTD3Loss(_LeanCache, TD3Loss):
 
     def _lean_forward(self, lean: dict, tensordict: TensorDictBase) -> TensorDict:
         """``TD3Loss.forward``'s numbers (the same random draw, in the same order) without TensorDict work."""
-        keys, critic = self.tensor_keys, lean["critic"]
-        nxt = tensordict.get("next")
-        actor_in = [tensordict.get(k) for k in lean["actor_in"]]
-        critic_obs = [tensordict.get(k) for k in lean["critic_obs"]]
-        action = tensordict.get(self.action_key)
+        args = self.lean_args(tensordict)
+        return self.lean_output(tensordict, *self._lean_core(lean, self.target_noise(args[2]), *args))
+
+    def target_noise(self, action: torch.Tensor) -> torch.Tensor:
+        """Target-policy smoothing noise, clipped (drawn from the global generator, as ``TD3Loss`` does)."""
+        return (torch.randn_like(action) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
+
+    def _lean_core(self, lean: dict, noise, actor_in, critic_obs, action, next_actor_in, next_critic_obs, reward,
+                   terminated) -> tuple[torch.Tensor, ...]:
+        critic = lean["critic"]
         # actor: -Q_1(s, pi(s)), the critic detached, the action gradient inverted at the bounds
         pi = invert_gradients(lean["actor"](*actor_in), self.action_low, self.action_high)
         q_actor = critic.stacked_forward(lean["first_detached"], *critic_obs, pi)[0].squeeze(-1)
         loss_actor = -q_actor.mean()
         # critics: both against r + gamma (1 - terminated) min(Q'_1, Q'_2)(s', clip(pi'(s') + clipped noise))
-        noise = (torch.randn_like(action) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
         with torch.no_grad():
-            next_action = (lean["target_actor"](*[nxt.get(k) for k in lean["actor_in"]]) + noise).clamp(
-                self.min_action, self.max_action)
-            next_q = critic.stacked_forward(lean["target_params"], *[nxt.get(k) for k in lean["critic_obs"]],
-                                            next_action).squeeze(-1).min(0)[0]
+            next_action = (lean["target_actor"](*next_actor_in) + noise).clamp(self.min_action, self.max_action)
+            next_q = critic.stacked_forward(lean["target_params"], *next_critic_obs, next_action).squeeze(-1).min(0)[0]
             gamma = self._value_estimator.gamma
-            target = nxt.get(keys.reward).squeeze(-1) + gamma * (~nxt.get(keys.terminated)).squeeze(-1).to(
-                next_q.dtype) * next_q
+            target = reward.squeeze(-1) + gamma * (~terminated).squeeze(-1).to(next_q.dtype) * next_q
         pred = critic.stacked_forward(lean["params"], *critic_obs, action).squeeze(-1)  # (n, B)
         loss_qvalue = self._distance(pred, target.expand_as(pred)).sum(0).mean()
+        return loss_qvalue, loss_actor, next_q, pred, target
+
+    def lean_output(self, tensordict: TensorDictBase, loss_qvalue: torch.Tensor, loss_actor: torch.Tensor,
+                    next_q: torch.Tensor, pred: torch.Tensor, target: torch.Tensor) -> TensorDict:
+        """The loss's output TensorDict (and the batch's priority entry) from the lean path's tensors."""
         with torch.no_grad():
             td_error = (pred - target).pow(2)
-        tensordict.set(keys.priority, td_error.max(0)[0])
+        tensordict.set(self.tensor_keys.priority, td_error.max(0)[0])
         return TensorDict({"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "next_state_value": next_q,
                            "pred_value": pred.detach(), "target_value": target}, batch_size=[])
 

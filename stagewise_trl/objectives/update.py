@@ -27,7 +27,7 @@ from stagewise_trl.objectives.inverting_ddpg import (
     InvertingGradientDDPGLoss,
     InvertingGradientTD3Loss,
 )
-from stagewise_trl.objectives.whole_update import WholeDDPGStep
+from stagewise_trl.objectives.whole_update import WholeDDPGStep, WholeTD3Step
 
 __all__ = ["Update", "NonFiniteError", "DDPGConfig", "DDPGUpdate", "make_ddpg_update", "make_td3_update",
            "COMPILE_MODES", "COMPILE_MIN_UPDATES"]
@@ -35,9 +35,10 @@ __all__ = ["Update", "NonFiniteError", "DDPGConfig", "DDPGUpdate", "make_ddpg_up
 log = logging.getLogger("stagewise_trl.objectives.update")
 
 COMPILE_MODES = ("auto", "true", "false")
-# Our choice: compile=auto compiles from this many planned updates. The compiled update saves ~1 ms per
-# update on a CPU (benchmarks/ddpg_speed.py); compiling takes ~5 s with inductor's disk cache warm, ~20 s
-# cold; a touch run ends early when it touches, so only runs planned well past that are sure to repay it.
+# Our choice: compile=auto compiles from this many planned updates. The compiled update saves ~0.7-1 ms
+# per update on a CPU (benchmarks/ddpg_speed.py, benchmarks/touch_speed.py); compiling takes ~5 s with
+# inductor's disk cache warm, ~20 s cold (TD3: two graphs); a touch run ends early when it touches, so
+# only runs planned well past that are sure to repay it.
 COMPILE_MIN_UPDATES = 100_000
 
 
@@ -57,9 +58,9 @@ class DDPGConfig:
     loss_function: str = param("l2", "critic TD loss: l2 | smooth_l1 | l1 (our choice)", legacy="l2")
     fast_loss: bool = param(True, "lean tensor path in the loss (same numbers, ~1.5x faster updates; our choice)",
                             legacy=True)
-    compile: str = param("false", "torch.compile the whole update (losses, gradients, Adam, soft targets): "
+    compile: str = param("false", "torch.compile the update's losses and gradients in one graph: "
                                   f"auto | true | false; auto = when the run plans >= {COMPILE_MIN_UPDATES} updates, "
-                                  "which repay the compilation (our choice: false; touch: auto); DDPG only",
+                                  "which repay the compilation (our choice: false; touch: auto)",
                          affects_result=False)
 
     def __post_init__(self) -> None:
@@ -73,11 +74,10 @@ class DDPGConfig:
         require(self.fast_loss or self.compile != "true",
                 "compile=True compiles the lean loss's update: it needs fast_loss=True")
 
-    def compiles(self, planned_updates: int | None = None, *, algorithm: str = "ddpg") -> bool:
-        """Whether the update runs compiled: compile=true, or auto for a DDPG run planned long enough."""
+    def compiles(self, planned_updates: int | None = None) -> bool:
+        """Whether the update runs compiled: compile=true, or auto for a run planned long enough."""
         if self.compile == "auto":
-            return (algorithm == "ddpg" and self.fast_loss and planned_updates is not None
-                    and planned_updates >= COMPILE_MIN_UPDATES)
+            return self.fast_loss and planned_updates is not None and planned_updates >= COMPILE_MIN_UPDATES
         return self.compile == "true"
 
 
@@ -107,11 +107,12 @@ class DDPGUpdate:
     stacked in the loss): with ``policy_delay`` k the actor and the targets step every k-th update
     only (TD3's delayed policy updates; an actor gradient left unset is skipped by Adam).
 
-    ``compile=True`` runs the whole update (losses, gradients, Adam, soft targets) as one
-    ``torch.compile`` d function (:class:`~stagewise_trl.objectives.whole_update.WholeDDPGStep`):
-    the same numbers up to float rounding, the same checkpoints; the first update pays the
-    compilation (``compile_seconds``). DDPG's lean loss only. Where compilation fails: one
-    ``RuntimeWarning`` and this eager update from then on (``compiled`` turns False).
+    ``compile=True`` computes the losses and all gradients in one ``torch.compile`` d function
+    (:mod:`~stagewise_trl.objectives.whole_update`: ``WholeDDPGStep``, ``WholeTD3Step``) in place of the
+    forward and backward; the same optimizer step and soft targets follow. The same numbers up to float
+    rounding, the same checkpoints; the first update pays the compilation (``compile_seconds``; TD3
+    compiles its critic-only update at its second call). Both losses' lean paths. Where compilation
+    fails: one ``RuntimeWarning`` and this eager update from then on (``compiled`` turns False).
     """
 
     def __init__(self, loss: Any, *, actor_lr: float, critic_lr: float, tau: float,
@@ -119,10 +120,12 @@ class DDPGUpdate:
                  hparams: Mapping[str, Any] | None = None, compile: bool = False) -> None:
         if policy_delay < 1:
             raise ValueError(f"policy_delay must be >= 1, got {policy_delay}")
-        if compile and (policy_delay != 1 or not isinstance(loss, InvertingGradientDDPGLoss) or loss.lean() is None):
-            raise ValueError("compile=True is implemented for DDPG's lean loss (InvertingGradientDDPGLoss with "
-                             "fast=True, TD(0), single-module actor and critic) with policy_delay=1 only; "
-                             "set compile=False")
+        td3 = isinstance(loss, InvertingGradientTD3Loss)
+        if compile and (not (td3 or isinstance(loss, InvertingGradientDDPGLoss)) or loss.lean() is None
+                        or (not td3 and policy_delay != 1)):
+            raise ValueError("compile=True is implemented for the lean losses (InvertingGradientDDPGLoss with "
+                             "policy_delay=1, or InvertingGradientTD3Loss; fast=True, TD(0), single-module actor "
+                             "and critic, the TD3 critic with stacked_forward); set compile=False")
         self.loss = loss
         if hasattr(loss, "qvalue_network_params"):  # TD3: the trained (stacked) critics live in the loss
             critic_params = list(loss.qvalue_network_params.values(True, True))
@@ -141,8 +144,11 @@ class DDPGUpdate:
         self.target_updater = FastSoftUpdate(loss, tau=tau)
         self.policy_delay = int(policy_delay)
         self.count = 0
-        self.whole_step = WholeDDPGStep(loss, self.optimizer, tau) if compile else None
-        self.compile_seconds: float | None = None  # wall time of the compiling first update, once measured
+        self.whole_step = (WholeTD3Step if td3 else WholeDDPGStep)(loss) if compile else None
+        twin = hasattr(loss, "qvalue_network_params")  # TD3's critics: TorchRL names their loss loss_qvalue
+        self._value_key, self._name = ("loss_qvalue", "TD3") if twin else ("loss_value", "DDPG")
+        self.compile_seconds: float | None = None  # wall time of the compiling calls, once measured
+        self._traced: set = set()  # the compiled graphs built (TD3: one per actor turn, True / False)
         self._hparams = dict(hparams or {"actor_lr": actor_lr, "critic_lr": critic_lr, "tau": tau,
                                          "critic_weight_decay": critic_weight_decay, "policy_delay": policy_delay})
 
@@ -152,25 +158,40 @@ class DDPGUpdate:
         return self.whole_step is not None
 
     def _compiled_call(self, batch: TensorDictBase, frame: int | None) -> TensorDictBase | None:
-        """One compiled update; None when compilation failed (the caller runs the eager one)."""
+        """One update on the compiled losses and gradients; None when compilation failed (the caller runs
+        the eager one)."""
         args = self.loss.lean_args(batch)
-        if self.compile_seconds is None:  # the first call compiles: a failure changes nothing yet
+        actor_turn = self.count % self.policy_delay == 0
+        variant = None
+        if isinstance(self.whole_step, WholeTD3Step):  # the noise is the eager draw; the actor's turn a constant
+            variant = actor_turn
+            args = (actor_turn, self.loss.target_noise(args[2]), *args)
+        if variant not in self._traced:  # a first call compiles: a failure changes nothing yet
             t0 = time.perf_counter()
             try:
                 result = self.whole_step(*args)
             except Exception as err:  # noqa: BLE001 - any compiler failure: the eager update computes the same
-                msg = f"torch.compile of the DDPG update failed ({type(err).__name__}: {err}); running it eagerly"
+                msg = (f"torch.compile of the {self._name} update failed ({type(err).__name__}: {err}); "
+                       "running it eagerly")
                 log.warning(msg)
                 warnings.warn(msg, RuntimeWarning, stacklevel=3)
                 self.whole_step = None
                 return None
-            self.compile_seconds = time.perf_counter() - t0
-            log.info("compiled the DDPG update in %.1f s", self.compile_seconds)
+            seconds = time.perf_counter() - t0
+            self.compile_seconds = (self.compile_seconds or 0.0) + seconds
+            self._traced.add(variant)
+            log.info("compiled the %s update in %.1f s", self._name, seconds)
         else:
             result = self.whole_step(*args)
-        out = self.loss.lean_output(batch, *result)
-        self._check_finite(out, "loss_value", frame)  # a non-finite step left every tensor as it was
-        self.count += 1
+        *losses, actor_grads, critic_grads = result
+        out = self.loss.lean_output(batch, *losses)
+        self._check_finite(out, self._value_key, frame)
+        self.optimizer.zero_grad(set_to_none=True)
+        for named, grads in zip(self.whole_step.parameters(), (actor_grads, critic_grads), strict=True):
+            if grads is not None:  # TD3 off the actor's turn: no actor gradient, so Adam skips the actor
+                for name, tensor in named.items():  # fused Adam reads a gradient in its parameter's layout
+                    tensor.grad = grads[name].contiguous()
+        self._step(actor_turn)
         return out
 
     def _check_finite(self, out: TensorDictBase, value_key: str, frame: int | None) -> None:
@@ -179,6 +200,13 @@ class DDPGUpdate:
             raise NonFiniteError(f"non-finite loss {which} at update {self.count} (frame {frame}); "
                                  "stopped before the optimizer step")
 
+    def _step(self, actor_turn: bool) -> None:
+        """The optimizer step on the gradients set, the soft targets on the actor's turns."""
+        self.optimizer.step()
+        if actor_turn:
+            self.target_updater.step()
+        self.count += 1
+
     def __call__(self, batch: TensorDictBase, *, frame: int | None = None) -> TensorDictBase:
         if self.whole_step is not None and not (  # priority weights take the loss's TorchRL path
                 self.loss.use_prioritized_weights and batch.get(self.loss.tensor_keys.priority_weight, None) is not None):
@@ -186,16 +214,13 @@ class DDPGUpdate:
             if out is not None:
                 return out
         out = self.loss(batch)
-        value_key = "loss_qvalue" if "loss_qvalue" in out.keys() else "loss_value"
+        value_key = self._value_key
         actor_turn = self.count % self.policy_delay == 0
         total = out[value_key] + out["loss_actor"] if actor_turn else out[value_key]
         self._check_finite(out, value_key, frame)
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
-        self.optimizer.step()
-        if actor_turn:
-            self.target_updater.step()
-        self.count += 1
+        self._step(actor_turn)
         return out
 
     def hparams(self) -> dict:
@@ -208,8 +233,6 @@ class DDPGUpdate:
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.count = int(state["count"])
-        if self.whole_step is not None:
-            self.whole_step.invalidate()  # the optimizer's state tensors are new objects
 
 
 def _hparams(config: DDPGConfig) -> dict:
@@ -234,15 +257,18 @@ def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_s
 
 
 def make_td3_update(actor: TensorDictModule, critic: TensorDictModule, action_spec: Any,
-                    config: DDPGConfig | None = None, *, policy_delay: int = 2, **loss_kwargs: Any) -> DDPGUpdate:
+                    config: DDPGConfig | None = None, *, policy_delay: int = 2, planned_updates: int | None = None,
+                    **loss_kwargs: Any) -> DDPGUpdate:
     """TD3 (Fujimoto et al. 2018) with inverting gradients: twin critics, target-policy smoothing,
-    the actor and targets updated every ``policy_delay`` steps (TD3's 2); same optimizer settings as DDPG."""
+    the actor and targets updated every ``policy_delay`` steps (TD3's 2); same optimizer settings as DDPG.
+
+    ``planned_updates``: the run's length, which ``compile=auto`` decides on.
+    """
     config = config or DDPGConfig()
-    if config.compile == "true":
-        raise ValueError("compile=True is implemented for DDPG's lean loss only; TD3 runs eagerly: set compile=False")
     loss = InvertingGradientTD3Loss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
                                     fast=config.fast_loss, **loss_kwargs)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
     return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
                       critic_weight_decay=config.critic_weight_decay, policy_delay=policy_delay,
-                      hparams={"algorithm": "td3", "policy_delay": policy_delay, **_hparams(config)})
+                      hparams={"algorithm": "td3", "policy_delay": policy_delay, **_hparams(config)},
+                      compile=config.compiles(planned_updates))

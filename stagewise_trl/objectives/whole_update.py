@@ -1,24 +1,29 @@
-"""The whole DDPG update as one compiled function: losses, gradients, Adam, soft targets.
+"""The DDPG or TD3 losses and their gradients as one compiled function; Adam and the targets follow eagerly.
 
 For the paper's small touch networks on a CPU an update is bound by per-operation overhead
-(Python, the autograd engine, the optimizer's loops), not by arithmetic. Compiling the loss
-alone (forward and backward through AOTAutograd) left that overhead in place and measured no
-gain; compiling the update whole removes it: ``torch.func.grad`` gives the gradients inside
-the traced function, and Adam's rule and the soft target update follow in the same graph, so
-inductor emits one kernel sequence per update (``benchmarks/ddpg_speed.py`` reports the ratio).
+(Python, the autograd engine), not by arithmetic. Compiling the loss alone (forward and backward
+through AOTAutograd) left that overhead in place and measured no gain; tracing the gradients
+themselves removes it: ``torch.func.grad`` gives them inside the traced function, so inductor
+emits one kernel sequence for both losses and all gradients. Adam stays the optimizer's own
+fused step: inductor's code for Adam's rule measured 2-2.5x slower than ``torch.optim.Adam(fused=True)``
+on the twin critics' tensors (0.38-0.52 against 0.16-0.23 ms per step). ``benchmarks/ddpg_speed.py``
+and ``benchmarks/touch_speed.py`` report the ratios.
 
-What it computes is :class:`~stagewise_trl.objectives.update.DDPGUpdate`'s eager update on the loss's
-lean path (``InvertingGradientDDPGLoss``), on the same tensors:
+What it computes is the losses' lean paths, on the same tensors:
 
-* critic: ``distance(Q(s, a), r + gamma (1 - terminated) Q'(s', pi'(s')))``, mean;
-* actor: the gradient of ``-Q(s, pi(s))`` (critic held fixed) at the action, inverted at the
-  bounds as :class:`~stagewise_trl.objectives.InvertGradientFn` does, carried back through pi;
-* Adam (``torch.optim.Adam``'s rule, the optimizer's own ``step`` / ``exp_avg`` /
-  ``exp_avg_sq`` tensors, so checkpoints are the eager update's and a run resumes either way);
-* targets: ``target <- target + tau (source - target)``.
+* DDPG (:class:`WholeDDPGStep`, ``InvertingGradientDDPGLoss``): critic
+  ``distance(Q(s, a), r + gamma (1 - terminated) Q'(s', pi'(s')))``, mean; actor: the gradient of
+  ``-Q(s, pi(s))`` (critic held fixed) at the action, inverted at the bounds as
+  :class:`~stagewise_trl.objectives.InvertGradientFn` does, carried back through pi;
+* TD3 (:class:`WholeTD3Step`, ``InvertingGradientTD3Loss``): both critics against
+  ``r + gamma (1 - terminated) min(Q'_1, Q'_2)(s', clip(pi'(s') + noise))``, the noise drawn outside the
+  compiled code by the loss itself (the eager draw, so both paths see the same numbers); the actor on
+  ``-Q_1(s, pi(s))``, its gradient only on an actor turn (TD3's delayed policy update: the turn is a
+  static argument, so two graphs are compiled).
 
-A non-finite loss leaves every tensor as it was (the step is applied under ``torch.where``), and
-the caller raises on the returned losses, as the eager update stops before its optimizer step.
+Each returns the losses, the critic's prediction and target, and the gradients by parameter name;
+:class:`~stagewise_trl.objectives.update.DDPGUpdate` checks the losses, then steps its optimizer and
+the soft targets, as its eager update does: one optimizer, one checkpoint format.
 """
 
 from __future__ import annotations
@@ -26,90 +31,77 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from torch import nn
 from torch.func import functional_call, grad, grad_and_value
 
 from stagewise_trl.objectives.inverting_ddpg import critic_inputs, inverted_gradient
 
-__all__ = ["WholeDDPGStep"]
+__all__ = ["WholeDDPGStep", "WholeTD3Step"]
 
 
-def _alias(module: nn.Module) -> dict[str, torch.Tensor]:
-    """Name -> a grad-free alias of each parameter (same storage: in-place updates reach the module)."""
-    return {name: p.detach() for name, p in module.named_parameters()}
+class _WholeStep:
+    """What both compiled steps share: the trained parameters by name (grad-free aliases, the traced
+    function's inputs), refreshed when the loss's lean cache is rebuilt (a resume replaces the tensors).
 
-
-class WholeDDPGStep:
-    """``torch.compile`` of one DDPG + inverting-gradients update of ``loss`` with ``optimizer``.
-
-    ``loss`` is an ``InvertingGradientDDPGLoss`` on its lean path whose actor and critic share no
-    parameter (the touch networks); ``optimizer`` is the update's Adam, group 0 the actor's
-    parameters and group 1 the critic's; ``tau`` the soft update rate. Call with the loss's lean
-    inputs (``loss.lean_args(batch)``); returns ``(loss_value, loss_actor, pred, target)``.
-    Compilation happens at the first call (its errors surface there, before anything changed).
+    A subclass names its lean modules' parameters (``_networks``) and traces the gradients (``_step``).
     """
 
-    def __init__(self, loss: Any, optimizer: torch.optim.Adam, tau: float) -> None:
-        lean = loss.lean()
-        self.loss, self.optimizer, self.tau = loss, optimizer, float(tau)
-        self.actor, self.critic, self.action_pos = lean["actor"], lean["critic"], lean["action_pos"]
-        actor_ids = {id(p) for p in self.actor.parameters()}
-        critic_ids = {id(p) for p in self.critic.parameters()}
-        if actor_ids & critic_ids:
+    def __init__(self, loss: Any) -> None:
+        self.loss = loss
+        actor, critic, _ = self._networks(loss.lean())
+        if {id(p) for p in actor.values()} & {id(p) for p in critic.values()}:
             raise ValueError("the compiled update needs an actor and a critic without shared parameters "
                              "(the touch networks); run this update eagerly (compile=False)")
-        groups = optimizer.param_groups
-        if (len(groups) != 2 or {id(p) for p in groups[0]["params"]} != actor_ids
-                or {id(p) for p in groups[1]["params"]} != critic_ids):
-            raise ValueError("the compiled update needs Adam with the actor's parameters in group 0 and the "
-                             "critic's in group 1 (as DDPGUpdate builds it)")
-        for group in groups:
-            unsupported = [k for k in ("amsgrad", "maximize", "capturable", "differentiable") if group.get(k)]
-            if unsupported:
-                raise ValueError(f"the compiled update implements plain Adam; unsupported: {', '.join(unsupported)}")
         self._refs: tuple | None = None
         self._fn = torch.compile(self._step, fullgraph=True, dynamic=False)
 
-    def invalidate(self) -> None:
-        """Forget the tensors held (after a ``load_state_dict`` replaced them); the compiled code is kept."""
-        self._refs = None
+    def _networks(self, lean: dict) -> tuple[dict, dict, tuple[dict, dict]]:
+        """(actor parameters by name, critic parameters by name, (target actor, target critic) tensors)."""
+        raise NotImplementedError
 
-    def _state(self, p: torch.Tensor) -> dict:
-        state = self.optimizer.state[p]
-        if not state:  # as Adam's lazy initialisation (fused: a float32 step tensor on the parameter's device)
-            state["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
-            state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-            state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-        return state
+    def _step(self, *args: Any) -> tuple:
+        raise NotImplementedError
+
+    def parameters(self) -> tuple[dict, dict]:
+        """The trained parameters by name, (actor, critic): what the returned gradients belong to."""
+        return self._references()[1]
 
     def _references(self) -> tuple:
         lean = self.loss.lean()
         if self._refs is None or self._refs[0] is not lean:
-            names = {"actor": {id(p): n for n, p in self.actor.named_parameters()},
-                     "critic": {id(p): n for n, p in self.critic.named_parameters()}}
-            params, states = {}, {}
-            for group, net in zip(self.optimizer.param_groups, ("actor", "critic"), strict=True):
-                ordered = group["params"]
-                params[net] = {names[net][id(p)]: p.detach() for p in ordered}
-                st = [self._state(p) for p in ordered]
-                states[net] = ([s["step"] for s in st], [s["exp_avg"] for s in st], [s["exp_avg_sq"] for s in st])
-            targets = (_alias(lean["target_actor"]), _alias(lean["target_critic"]))
-            self._refs = (lean, params, states, targets)
+            actor, critic, targets = self._networks(lean)
+            aliases = tuple({n: p.detach() for n, p in named.items()} for named in (actor, critic, *targets))
+            self._refs = (lean, (actor, critic), aliases)
         return self._refs
 
-    def _hyper(self) -> tuple:
-        # Read per call, as the eager optimizer does (a changed lr recompiles: its value is a constant here).
-        g = self.optimizer.param_groups
-        return tuple((float(x["lr"]), *map(float, x["betas"]), float(x["eps"]), float(x["weight_decay"])) for x in g)
-
-    def __call__(self, *lean_args: Any) -> tuple[torch.Tensor, ...]:
-        _, params, states, targets = self._references()
+    def _call(self, *extra: Any) -> tuple:
+        aliases = self._references()[2]
         gamma = float(self.loss._value_estimator.gamma)  # read per call, as the lean loss does
-        return self._fn(params["actor"], params["critic"], targets[0], targets[1], states["actor"], states["critic"],
-                        self._hyper(), gamma, *lean_args)
+        return self._fn(*aliases, gamma, *extra)
+
+
+class WholeDDPGStep(_WholeStep):
+    """``torch.compile`` of DDPG + inverting gradients' losses and gradients for ``loss``.
+
+    ``loss`` is an ``InvertingGradientDDPGLoss`` on its lean path whose actor and critic share no
+    parameter (the touch networks). Call with the loss's lean inputs (``loss.lean_args(batch)``);
+    returns ``(loss_value, loss_actor, pred, target, actor_grads, critic_grads)``. Compilation happens
+    at the first call (its errors surface there, before anything changed).
+    """
+
+    def __init__(self, loss: Any) -> None:
+        lean = loss.lean()
+        self.actor, self.critic, self.action_pos = lean["actor"], lean["critic"], lean["action_pos"]
+        super().__init__(loss)
+
+    def _networks(self, lean: dict) -> tuple[dict, dict, tuple[dict, dict]]:
+        return (dict(self.actor.named_parameters()), dict(self.critic.named_parameters()),
+                (dict(lean["target_actor"].named_parameters()), dict(lean["target_critic"].named_parameters())))
+
+    def __call__(self, *lean_args: Any) -> tuple:
+        return self._call(*lean_args)
 
     # -- the traced function ----------------------------------------------------------------------
-    def _step(self, actor_p, critic_p, target_actor_p, target_critic_p, actor_state, critic_state, hyper, gamma,
+    def _step(self, actor_p, critic_p, target_actor_p, target_critic_p, gamma,
               actor_in, critic_obs, action, next_actor_in, next_critic_obs, reward, terminated):
         loss, actor, critic, action_pos = self.loss, self.actor, self.critic, self.action_pos
         low, high = loss.action_low, loss.action_high
@@ -137,23 +129,64 @@ class WholeDDPGStep:
             return loss_value + (inverted.detach() * pi).sum(), (loss_value, loss_actor, pred.detach())
 
         grads, (loss_value, loss_actor, pred) = grad(objective, argnums=(0, 1), has_aux=True)(actor_p, critic_p)
-        finite = torch.isfinite(loss_value) & torch.isfinite(loss_actor)
+        return loss_value, loss_actor, pred, target, grads[0], grads[1]
+
+
+class WholeTD3Step(_WholeStep):
+    """``torch.compile`` of TD3 + inverting gradients' losses and gradients for ``loss``.
+
+    ``loss`` is an ``InvertingGradientTD3Loss`` on its lean path (twin critics held stacked). Call
+    with ``actor_turn`` (whether this update steps the actor: TD3's delayed policy update), the
+    target-policy noise (``loss.target_noise(action)``) and the loss's lean inputs; returns
+    ``(loss_qvalue, loss_actor, next_q, pred, target, actor_grads, critic_grads)``, ``actor_grads``
+    None off the actor's turn (its loss is then only reported, as the eager update does).
+    """
+
+    def __init__(self, loss: Any) -> None:
+        lean = loss.lean()
+        self.actor, self.critic = lean["actor"], lean["critic"]
+        super().__init__(loss)
+
+    def _networks(self, lean: dict) -> tuple[dict, dict, tuple[dict, dict]]:
+        return (dict(self.actor.named_parameters()), dict(lean["params"]),
+                (dict(lean["target_actor"].named_parameters()), dict(lean["target_params"])))
+
+    def __call__(self, actor_turn: bool, noise: torch.Tensor, *lean_args: Any) -> tuple:
+        return self._call(bool(actor_turn), noise, *lean_args)
+
+    # -- the traced function ----------------------------------------------------------------------
+    def _step(self, actor_p, critic_p, target_actor_p, target_critic_p, gamma,
+              actor_turn, noise, actor_in, critic_obs, action, next_actor_in, next_critic_obs, reward, terminated):
+        loss, actor, critic = self.loss, self.actor, self.critic
+        low, high = loss.action_low, loss.action_high
         with torch.no_grad():
-            for p, g, (steps, exp_avgs, exp_avg_sqs), (lr, beta1, beta2, eps, wd) in zip(
-                    (actor_p, critic_p), grads, (actor_state, critic_state), hyper, strict=True):
-                for k, (name, param) in enumerate(p.items()):
-                    g_k = g[name] if wd == 0.0 else g[name] + wd * param
-                    step = steps[k] + 1
-                    exp_avg = exp_avgs[k].lerp(g_k, 1 - beta1)
-                    exp_avg_sq = exp_avg_sqs[k] * beta2 + (1 - beta2) * g_k * g_k
-                    denom = (exp_avg_sq.sqrt() / (1 - beta2 ** step).sqrt()) + eps
-                    new = param - (lr / (1 - beta1 ** step)) * exp_avg / denom
-                    param.copy_(torch.where(finite, new, param))
-                    exp_avgs[k].copy_(torch.where(finite, exp_avg, exp_avgs[k]))
-                    exp_avg_sqs[k].copy_(torch.where(finite, exp_avg_sq, exp_avg_sqs[k]))
-                    steps[k].copy_(torch.where(finite, step, steps[k]))
-            tau = self.tau
-            for tgt, src in ((target_actor_p, actor_p), (target_critic_p, critic_p)):
-                for name, t in tgt.items():
-                    t.copy_(torch.where(finite, t.lerp(src[name], tau), t))
-        return loss_value, loss_actor, pred, target
+            next_action = (functional_call(actor, target_actor_p, tuple(next_actor_in)) + noise).clamp(
+                loss.min_action, loss.max_action)
+            next_q = critic.stacked_forward(target_critic_p, *next_critic_obs, next_action).squeeze(-1).min(0)[0]
+            target = reward.squeeze(-1) + gamma * (~terminated).squeeze(-1).to(next_q.dtype) * next_q
+        first_fixed = {k: v[:1].detach() for k, v in critic_p.items()}  # Q_1 alone, held fixed
+
+        def actor_objective(a):  # -Q_1(s, a): its gradient at pi(s) is dL/da
+            return -critic.stacked_forward(first_fixed, *critic_obs, a)[0].squeeze(-1).mean()
+
+        def critic_objective(c_params):
+            pred = critic.stacked_forward(c_params, *critic_obs, action).squeeze(-1)  # (n, B)
+            return loss._distance(pred, target.expand_as(pred)).sum(0).mean(), pred.detach()
+
+        if not actor_turn:
+            critic_grads, (loss_qvalue, pred) = grad_and_value(critic_objective, has_aux=True)(critic_p)
+            with torch.no_grad():
+                loss_actor = actor_objective(functional_call(actor, actor_p, tuple(actor_in)))
+            return loss_qvalue, loss_actor, next_q, pred, target, None, critic_grads
+
+        def objective(a_params, c_params):
+            loss_qvalue, pred = critic_objective(c_params)
+            pi = functional_call(actor, a_params, tuple(actor_in))
+            pi_fixed = pi.detach()
+            dl_da, loss_actor = grad_and_value(actor_objective)(pi_fixed)
+            inverted = inverted_gradient(dl_da, pi_fixed, low, high)
+            return loss_qvalue + (inverted.detach() * pi).sum(), (loss_qvalue, loss_actor, pred)
+
+        grads, (loss_qvalue, loss_actor, pred) = grad(objective, argnums=(0, 1), has_aux=True)(actor_p, critic_p)
+        return loss_qvalue, loss_actor, next_q, pred, target, grads[0], grads[1]
+

@@ -134,8 +134,6 @@ class TouchConfig:
         choice("reward", self.reward, REWARDS)
         choice("protocol", self.protocol, PROTOCOLS)
         choice("algorithm", self.algorithm, ALGORITHMS)
-        require(not (self.ddpg.compile == "true" and self.algorithm != "ddpg"),
-                f"ddpg.compile=true is implemented for algorithm=ddpg only, got algorithm={self.algorithm}")
         choice("ball", self.ball, BALLS)
         choice("touch_event", self.touch_event, TOUCH_EVENTS)
         choice("wandb_mode", self.wandb_mode, WANDB_MODES)
@@ -187,8 +185,8 @@ class TouchConfig:
 
     @property
     def compiled(self) -> bool:
-        """Whether the update is compiled: ddpg.compile=true, or auto with enough updates to repay it (DDPG only)."""
-        return self.ddpg.compiles(self.planned_updates(), algorithm=self.algorithm)
+        """Whether the update is compiled: ddpg.compile=true, or auto with enough updates to repay it."""
+        return self.ddpg.compiles(self.planned_updates())
 
     def test_plan(self) -> dict[str, tuple[int, float]]:
         """Test name -> (episodes, P1 perturbation in degrees)."""
@@ -342,7 +340,7 @@ class _TouchRun:
         torch.manual_seed(cfg.seed)
         self.actor, critic = make_touch_actor(self.spec), make_touch_critic(self.spec)
         if cfg.algorithm == "td3":
-            update = make_td3_update(self.actor, critic, self.spec, cfg.ddpg)
+            update = make_td3_update(self.actor, critic, self.spec, cfg.ddpg, planned_updates=cfg.planned_updates())
         else:
             update = make_ddpg_update(self.actor, critic, self.spec, cfg.ddpg, planned_updates=cfg.planned_updates())
         self.counter = TrainSuccessCounter(self.success_key, window=cfg.window)
