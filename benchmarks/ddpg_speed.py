@@ -16,8 +16,8 @@
     N robots per step (TorchRL batched env / SB3 DummyVecEnv of direct adapters), one update per
     transition. ``nan`` when stable-baselines3 is not installed.
 
-(c) The same update with ``compile=True`` (``torch.compile`` of the whole update: losses,
-    gradients, Adam, soft targets), its compilation time measured at the first call, and stage 1's
+(c) The same update with ``compile=True`` (``torch.compile`` of the losses and their
+    gradients in one graph, the fused Adam and the soft targets after it), its compilation time measured at the first call, and stage 1's
     pixel update against its plain-PyTorch twin, against itself with the detector regression's
     own encoder pass (the order before ``AuxiliaryUpdate`` shared one feature scope), and with its
     convolutions in bf16 (``conv_precision="bf16"``; fp32 otherwise). The encoder has stage 1's
