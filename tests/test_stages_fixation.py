@@ -22,7 +22,7 @@ from stagewise_trl.stages.fixation import (
     run_hand_fixation,
     run_object_fixation,
 )
-from stagewise_trl.stages.qfix import compute_q_fix
+from stagewise_trl.stages.qfix import compute_q_fix, compute_q_fix_pool
 
 torch.set_num_threads(1)
 
@@ -62,6 +62,12 @@ def test_stage_1_runs_end_to_end_and_is_cached(tmp_path, autoencoder):
     # q_fix from the stage-1 artifact on the touch scene's ball
     q = compute_q_fix(out["artifact"], starts=3, steps=5)
     assert len(q["q_fix"]) == 3 and _finite(q) and q["starts"] == 3
+    # ball=random's pool: one env fixates the positions in turn; its first episode is compute_q_fix's own
+    other = (0.5, -0.2)
+    pool = compute_q_fix_pool(out["artifact"], [(0.6, 0.1), other], starts=3, steps=5)
+    assert pool["q_fix"][0] == q["q_fix"] and pool["error_deg"][0] == q["error_deg"]
+    assert pool["ball_xy"] == [[0.6, 0.1], list(other)] and _finite(pool)
+    assert pool["q_fix"][1] != q["q_fix"]  # the second episode showed the other ball (qfix checks where it was)
     actor, payload = load_fixation_policy(out["artifact"], "object")
     assert payload["env"]["image_size"] == 32
     # the policy is rebuilt with the convolution precision it trained with

@@ -45,29 +45,56 @@ def compute_q_fix(policy_path: str | Path, *, ball_xy: tuple[float, float] = (0.
 @torch.no_grad()
 def compute_q_fix_pool(policy_path: str | Path, positions, *, starts: int = 10, steps: int = 30,
                        seed: int = 0, progress: bool = False) -> dict[str, Any]:
-    """``compute_q_fix`` at each ball position (N, 2) (``ball=random`` of stage 3): q_fix (N, 3) and its errors."""
+    """``compute_q_fix`` at each ball position (N, 2) (``ball=random`` of stage 3): q_fix (N, 3) and its errors.
+
+    One env of ``starts`` robots fixates the positions in turn (``ball_fixation``'s ``ball_sequence``:
+    episode k shows position k), so its renderers are made once, not once per position (their making
+    is most of a short rollout's cost: ≈ 0.6 s per robot against ≈ 4 ms per later reset).
+    """
     if starts < 1 or steps < 1:
         raise ValueError(f"starts and steps must be >= 1, got {starts}, {steps}")
     actor, payload = load_fixation_policy(policy_path, "object")
     cfg = policy_config(payload, episode_length=steps)
     detector = fixation_detector(payload, "object", source=str(policy_path))
-    positions = [tuple(float(v) for v in xy) for xy in positions]
-    fixes = [_fixate(actor, cfg, detector and detector.clone(), xy, starts, steps, seed + i)
-             for i, xy in enumerate(tqdm(positions, desc="q_fix", unit="ball", disable=not progress))]
+    positions = tuple(tuple(float(v) for v in xy) for xy in positions)
+    env = _ball_env(cfg, detector, starts, seed, ball_sequence=positions)
+    try:
+        fixes = [_fixation_summary(_roll(env, actor, steps), cfg, xy, starts, steps)
+                 for xy in tqdm(positions, desc="q_fix", unit="ball", disable=not progress)]
+    finally:
+        env.close()
     errors = torch.tensor([f["error_deg"] for f in fixes])
     return {"q_fix": [f["q_fix"] for f in fixes], "ball_xy": [list(xy) for xy in positions],
             "error_deg": errors.tolist(), "median_error_deg": float(errors.median()),
             "p90_error_deg": float(errors.quantile(0.9)), "starts": starts, "steps": steps}
 
 
-def _fixate(actor, cfg: ObjectFixationConfig, detector, ball_xy, starts: int, steps: int, seed: int
-            ) -> dict[str, Any]:
-    env = make_policy_env(cfg, seed=seed, num_envs=starts, task="ball_fixation", keep_privileged=True,
-                          detector=detector, ball_xy=tuple(float(v) for v in ball_xy))
+def _ball_env(cfg: ObjectFixationConfig, detector, starts: int, seed: int, **options: Any):
+    return make_policy_env(cfg, seed=seed, num_envs=starts, task="ball_fixation", keep_privileged=True,
+                           detector=detector, **options)
+
+
+def _roll(env, actor, steps: int):
+    """One noise-free episode of every robot (a rollout resets first and ends without resetting)."""
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         roll = env.rollout(steps, actor, break_when_any_done=False)
-    env.close()
-    roll = roll.reshape(-1, roll.shape[-1])
+    return roll.reshape(-1, roll.shape[-1])
+
+
+def _fixate(actor, cfg: ObjectFixationConfig, detector, ball_xy, starts: int, steps: int, seed: int
+            ) -> dict[str, Any]:
+    ball_xy = tuple(float(v) for v in ball_xy)
+    env = _ball_env(cfg, detector, starts, seed, ball_xy=ball_xy)
+    try:
+        return _fixation_summary(_roll(env, actor, steps), cfg, ball_xy, starts, steps)
+    finally:
+        env.close()
+
+
+def _fixation_summary(roll, cfg: ObjectFixationConfig, ball_xy, starts: int, steps: int) -> dict[str, Any]:
+    shown = roll[:, 0]["privileged", "object_pos"][:, :2]
+    if not torch.allclose(shown, torch.tensor(ball_xy, dtype=shown.dtype).expand_as(shown), atol=1e-5):
+        raise RuntimeError(f"q_fix: the episode showed the ball at {shown[0].tolist()}, not at {list(ball_xy)}")
     final = roll[:, -1]["next"]
     finals = final["q_camera"]  # (starts, 3)
     q_fix = finals.median(0).values

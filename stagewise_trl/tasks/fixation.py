@@ -24,6 +24,7 @@ from stagewise_trl.tasks.common import (
     SceneTask,
     TaskOptions,
     check_ball_xy,
+    check_pool,
     flag,
     image,
     privileged,
@@ -67,10 +68,14 @@ class ObjectFixationOptions(FixationOptions):
 @dataclasses.dataclass(frozen=True)
 class BallFixationOptions(FixationOptions):
     ball_xy: tuple[float, float] = scene.DEFAULT_BALL_XY  # our choice, as the touch task's (m; check_ball_xy)
+    # our choice: episode k's ball at ball_sequence[k mod n] instead of ball_xy (one env fixates a pool of
+    # positions in turn: ball=random's q_fix); empty: ball_xy in every episode
+    ball_sequence: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self):
         super().__post_init__()
         self._set("ball_xy", check_ball_xy(self.ball_xy))
+        self._set("ball_sequence", check_pool("ball_sequence", self.ball_sequence, lambda _, xy: check_ball_xy(xy)))
 
 
 class _FixationTask(SceneTask):
@@ -247,6 +252,7 @@ class BallFixationTask(_ObjectSceneTask):
     | ``action_bound`` | 0.1 rad | max \|Δq_camera\| per joint and step (our choice) |
     | ``initial_gaze`` | ``near_target`` | ``near_target``: analytic fixation of the ball + U(±20°) per head joint; ``uniform``: U over (10…40°, −45…5°, −45…5°) (our choice) |
     | ``ball_xy`` | (0.6, 0.1) m | ball centre on the table, as the touch task's (our choice; valid range: ``check_ball_xy``) |
+    | ``ball_sequence`` | () | episode k's ball at ``ball_sequence[k mod n]`` instead of ``ball_xy`` (our choice: one env fixates a pool in turn) |
     """
 
     name = "ball_fixation"
@@ -255,8 +261,13 @@ class BallFixationTask(_ObjectSceneTask):
     def __init__(self, random=None, **options):
         super().__init__(random=random, **options)
         self.ball_xy = np.asarray(self.options.ball_xy, dtype=np.float64)
+        self._sequence = [np.asarray(xy, dtype=np.float64) for xy in self.options.ball_sequence]
+        self._episodes = 0
 
     def draw_object(self):
+        if self._sequence:
+            self.ball_xy = self._sequence[self._episodes % len(self._sequence)]
+        self._episodes += 1
         return touch_ball(self.ball_xy)
 
 
