@@ -404,6 +404,10 @@ class OffPolicyTrainer:
         t1 = time.perf_counter()
         out = None
         if self.frames >= cfg.init_random_frames and len(self.replay) >= cfg.batch_size:
+            set_progress = getattr(self.update, "set_progress", None)  # an Update may decay its rates over the run
+            if set_progress is not None:
+                set_progress(self.episodes / cfg.total_episodes if cfg.total_episodes > 0
+                             else self.frames / cfg.total_frames)
             self.update_credit += cfg.updates_per_frame * data.numel()
             n = int(self.update_credit)
             self.update_credit -= n

@@ -178,3 +178,27 @@ def test_make_td3_update_delays_the_actor_and_learns_the_toy_task(tmp_path):
     summary = trainer.train()
     assert summary["best_score"] >= 0.6, summary["eval_history"]
     assert trainer.full_config["update"]["algorithm"] == "td3"
+
+
+def test_lr_final_share_decays_both_learning_rates_over_the_runs_progress(tmp_path):
+    from toy_env import make_toy_trainer
+
+    from stagewise_trl.config import ConfigError
+    from stagewise_trl.objectives.update import DDPGConfig
+
+    with pytest.raises(ConfigError, match=r"lr_final_share must be in \(0, 1\], got 0"):
+        DDPGConfig(lr_final_share=0)
+    ddpg = DDPGConfig(tau=0.005, actor_lr=1e-3, critic_lr=2e-3, lr_final_share=0.1)
+    cfg = _cfg(tmp_path, total_frames=400, frames_per_batch=100, init_random_frames=100)
+    trainer = make_toy_trainer(cfg, ddpg=ddpg)
+    update = trainer.update
+    assert update.hparams()["lr_final_share"] == 0.1  # a resume under another decay is refused
+    for progress, factor in ((0.0, 1.0), (0.5, 0.55), (1.0, 0.1), (3.0, 0.1)):
+        update.set_progress(progress)
+        assert [g["lr"] for g in update.optimizer.param_groups] == pytest.approx([1e-3 * factor, 2e-3 * factor])
+    update.set_progress(0.0)
+    trainer.train()
+    # the last update phase follows the last batch: progress 400 / 400 frames (no episode bound), the final rates
+    assert [g["lr"] for g in update.optimizer.param_groups] == pytest.approx([1e-4, 2e-4])
+    # at the default (1: constant rates, the paper's) the update's resume key is the one from before the option
+    assert "lr_final_share" not in make_toy_trainer(_cfg(tmp_path / "b")).update.hparams()

@@ -123,6 +123,9 @@ class AuxiliaryUpdate:
         out.update({k: v.detach() for k, v in aux.items()})
         return out
 
+    def set_progress(self, progress: float) -> None:
+        self.update.set_progress(progress)  # the RL update's decay; the auxiliary rate stays
+
     def hparams(self) -> dict:
         return {**self.update.hparams(), "aux_lr": self.lr, "aux": type(self.aux_loss).__name__}
 

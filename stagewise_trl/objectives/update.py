@@ -55,6 +55,9 @@ class DDPGConfig:
     actor_lr: float = param(1e-4, "actor Adam learning rate (our choice, as Lillicrap et al.)")
     critic_lr: float = param(1e-3, "critic Adam learning rate (our choice, as Lillicrap et al.)")
     critic_weight_decay: float = param(0.0, "critic L2 weight decay (our choice)", legacy=0.0)
+    lr_final_share: float = param(1.0, "both learning rates at the end of training as a share of actor_lr / critic_lr, "
+                                       "reached linearly over the run (its episodes, else its frames; our choice: 1, "
+                                       "constant, as the paper)", legacy=1.0)
     loss_function: str = param("l2", "critic TD loss: l2 | smooth_l1 | l1 (our choice)", legacy="l2")
     fast_loss: bool = param(True, "lean tensor path in the loss (same numbers, ~1.5x faster updates; our choice)",
                             legacy=True)
@@ -68,6 +71,7 @@ class DDPGConfig:
         require(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
         require(self.actor_lr > 0 and self.critic_lr > 0, "learning rates must be > 0")
         require(self.critic_weight_decay >= 0, "critic_weight_decay must be >= 0")
+        require(0.0 < self.lr_final_share <= 1.0, f"lr_final_share must be in (0, 1], got {self.lr_final_share}")
         choice("loss_function", self.loss_function, ("l2", "smooth_l1", "l1"))
         self.compile = str(self.compile).lower()  # a bool from Python or YAML reads as its name
         choice("compile", self.compile, COMPILE_MODES)
@@ -86,7 +90,9 @@ class Update(Protocol):
 
     ``__call__`` returns a mapping of tensors; its 0-dim entries are logged under ``train/`` and a
     ``pred_value`` entry is logged as ``train/q_mean``. ``hparams()`` enters the checkpoint's
-    configuration, so a resume under other hyperparameters is refused.
+    configuration, so a resume under other hyperparameters is refused. An update may also have
+    ``set_progress(p)``, which the trainer calls with the run's progress in [0, 1] before each update
+    phase (``DDPGUpdate``'s learning-rate decay).
     """
 
     count: int
@@ -107,6 +113,10 @@ class DDPGUpdate:
     stacked in the loss): with ``policy_delay`` k the actor and the targets step every k-th update
     only (TD3's delayed policy updates; an actor gradient left unset is skipped by Adam).
 
+    ``lr_final_share`` s < 1 decays both learning rates linearly to s times their value as the trainer's
+    :meth:`set_progress` goes from 0 to 1 (a function of the run's progress alone, so a resumed run sets
+    the same rates).
+
     ``compile=True`` computes the losses and all gradients in one ``torch.compile`` d function
     (:mod:`~stagewise_trl.objectives.whole_update`: ``WholeDDPGStep``, ``WholeTD3Step``) in place of the
     forward and backward; the same optimizer step and soft targets follow. The same numbers up to float
@@ -116,10 +126,13 @@ class DDPGUpdate:
     """
 
     def __init__(self, loss: Any, *, actor_lr: float, critic_lr: float, tau: float,
-                 critic_weight_decay: float = 0.0, policy_delay: int = 1,
+                 critic_weight_decay: float = 0.0, policy_delay: int = 1, lr_final_share: float = 1.0,
                  hparams: Mapping[str, Any] | None = None, compile: bool = False) -> None:
         if policy_delay < 1:
             raise ValueError(f"policy_delay must be >= 1, got {policy_delay}")
+        if not 0.0 < lr_final_share <= 1.0:
+            raise ValueError(f"lr_final_share must be in (0, 1], got {lr_final_share}")
+        self.lr_final_share = float(lr_final_share)
         td3 = isinstance(loss, InvertingGradientTD3Loss)
         if compile and (not (td3 or isinstance(loss, InvertingGradientDDPGLoss)) or loss.lean() is None
                         or (not td3 and policy_delay != 1)):
@@ -142,6 +155,7 @@ class DDPGUpdate:
         except (RuntimeError, TypeError):  # fused Adam unsupported for this device/dtype
             self.optimizer = torch.optim.Adam(groups, foreach=True)
         self.target_updater = FastSoftUpdate(loss, tau=tau)
+        self._base_lrs = [float(g["lr"]) for g in self.optimizer.param_groups]
         self.policy_delay = int(policy_delay)
         self.count = 0
         self.whole_step = (WholeTD3Step if td3 else WholeDDPGStep)(loss) if compile else None
@@ -223,6 +237,14 @@ class DDPGUpdate:
         self._step(actor_turn)
         return out
 
+    def set_progress(self, progress: float) -> None:
+        """The run's progress in [0, 1] (the trainer's, before each update phase): sets the decayed learning rates."""
+        if self.lr_final_share == 1.0:
+            return
+        factor = 1.0 - (1.0 - self.lr_final_share) * min(max(float(progress), 0.0), 1.0)
+        for group, base in zip(self.optimizer.param_groups, self._base_lrs, strict=True):
+            group["lr"] = base * factor
+
     def hparams(self) -> dict:
         return dict(self._hparams)
 
@@ -235,9 +257,15 @@ class DDPGUpdate:
         self.count = int(state["count"])
 
 
+# Fields added after the update's resume key was first written: in the key only away from their legacy
+# value, so the checkpoints and stage caches made before them still match.
+_LATER_FIELDS = ("lr_final_share",)
+
+
 def _hparams(config: DDPGConfig) -> dict:
     """The config a resumed run must match (compile changes how fast, not what is computed)."""
-    return result_key(config, leave_out_legacy=False)
+    full, away_from_legacy = result_key(config, leave_out_legacy=False), result_key(config, leave_out_legacy=True)
+    return {k: v for k, v in full.items() if k not in _LATER_FIELDS or k in away_from_legacy}
 
 
 def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_spec: Any,
@@ -252,7 +280,8 @@ def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_s
                                      fast=config.fast_loss, **loss_kwargs)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
     return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
-                      critic_weight_decay=config.critic_weight_decay, hparams={"algorithm": "ddpg", **_hparams(config)},
+                      critic_weight_decay=config.critic_weight_decay, lr_final_share=config.lr_final_share,
+                      hparams={"algorithm": "ddpg", **_hparams(config)},
                       compile=config.compiles(planned_updates))
 
 
@@ -270,5 +299,5 @@ def make_td3_update(actor: TensorDictModule, critic: TensorDictModule, action_sp
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
     return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
                       critic_weight_decay=config.critic_weight_decay, policy_delay=policy_delay,
-                      hparams={"algorithm": "td3", "policy_delay": policy_delay, **_hparams(config)},
+                      lr_final_share=config.lr_final_share, hparams={"algorithm": "td3", "policy_delay": policy_delay, **_hparams(config)},
                       compile=config.compiles(planned_updates))
