@@ -1,0 +1,11 @@
+- out_dir=/work/runs/p2
+- protocol=P2
+- reward=r_cart
+- progress=false
+- touch.updates_per_frame=0.25
+- touch.batch_size=128
+- touch.num_envs=16
+- touch.train_episodes=3000
+- touch.ddpg.compile=true
+- touch.ddpg.lr_final_share=0.1
+- seed=1

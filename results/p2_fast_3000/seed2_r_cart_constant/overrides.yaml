@@ -1,0 +1,10 @@
+- out_dir=/work/runs/p2
+- protocol=P2
+- progress=false
+- touch.updates_per_frame=0.25
+- touch.batch_size=128
+- touch.num_envs=16
+- touch.train_episodes=3000
+- touch.ddpg.compile=true
+- reward=r_cart
+- seed=2
