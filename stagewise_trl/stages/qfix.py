@@ -49,7 +49,8 @@ def compute_q_fix_pool(policy_path: str | Path, positions, *, starts: int = 10, 
 
     One env of ``starts`` robots fixates the positions in turn (``ball_fixation``'s ``ball_sequence``:
     episode k shows position k), so its renderers are made once, not once per position (their making
-    is most of a short rollout's cost: ≈ 0.6 s per robot against ≈ 4 ms per later reset).
+    is more than half of a short rollout's cost: 16 positions took 79.5 s one env each, 33.7 s in turn,
+    ``benchmarks/qfix_pool_speed.py``).
     """
     if starts < 1 or steps < 1:
         raise ValueError(f"starts and steps must be >= 1, got {starts}, {steps}")
