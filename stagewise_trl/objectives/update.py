@@ -163,8 +163,10 @@ class DDPGUpdate:
         self._value_key, self._name = ("loss_qvalue", "TD3") if twin else ("loss_value", "DDPG")
         self.compile_seconds: float | None = None  # wall time of the compiling calls, once measured
         self._traced: set = set()  # the compiled graphs built (TD3: one per actor turn, True / False)
+        decay = {"lr_final_share": self.lr_final_share} if self.lr_final_share != 1.0 else {}  # the key from before it
         self._hparams = dict(hparams or {"actor_lr": actor_lr, "critic_lr": critic_lr, "tau": tau,
-                                         "critic_weight_decay": critic_weight_decay, "policy_delay": policy_delay})
+                                         "critic_weight_decay": critic_weight_decay, "policy_delay": policy_delay,
+                                         **decay})
 
     @property
     def compiled(self) -> bool:
