@@ -206,3 +206,17 @@ def test_bf16_convolutions_give_the_encoder_s_output_closely_and_train_its_float
     assert resolve_conv_precision("auto") == ("bf16" if native and torch.backends.mkldnn.is_available() else "fp32")
     with pytest.raises(ValueError, match="unknown conv precision 'fp16'; valid: 'auto', 'fp32', 'bf16'"):
         TargetEncoder(conv_precision="fp16")
+
+
+def test_auxiliary_update_passes_the_runs_progress_to_the_rl_update_and_keeps_its_own_rate():
+    from stagewise_trl.models.fixation import make_target_fixation_actor_critic
+    from stagewise_trl.objectives.auxiliary import AuxiliaryUpdate, DetectorRegression
+    from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update
+
+    spec = Bounded(low=-0.1, high=0.1, shape=(3,))
+    actor, critic, encoder = make_target_fixation_actor_critic(spec)
+    joint = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, DDPGConfig(lr_final_share=0.5)),
+                            DetectorRegression(encoder))
+    joint.set_progress(1.0)
+    assert [g["lr"] for g in joint.update.optimizer.param_groups] == pytest.approx([0.5e-4, 0.5e-3])
+    assert joint.optimizer.param_groups[0]["lr"] == joint.lr
