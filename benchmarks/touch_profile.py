@@ -1,6 +1,7 @@
 """Where stage 3's training time goes: one P2 run of the touch stage, its wall time split by part.
 
     python benchmarks/touch_profile.py [--quick] [--algorithm ddpg|td3] [--episodes N] [--torchrl-loss]
+                                       [--upf F] [--batch B] [--num-envs N] [--compile] [--threads T]
 
 It runs ``stages.touch`` as the recipe does (P2, r_cart: no stage 0-2 needed, the same env, networks,
 update and trainer as r_cam), with timers wrapped around the parts of the loop:
@@ -115,14 +116,21 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=400)
     parser.add_argument("--torchrl-loss", action="store_true",
                         help="the loss's TorchRL path (ddpg.fast_loss=false) instead of its lean one")
+    parser.add_argument("--upf", type=float, default=1.0, help="updates per robot-step (the recipe's P2: 1)")
+    parser.add_argument("--batch", type=int, default=32, help="minibatch size (the recipe's P2: 32)")
+    parser.add_argument("--num-envs", type=int, default=4, help="robots per env call (the recipe's: 4)")
+    parser.add_argument("--compile", action="store_true", help="the compiled update (its compilation counts in 'update')")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (2 measured slower here: RESULTS.md)")
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     episodes = 60 if args.quick else args.episodes
     with tempfile.TemporaryDirectory() as out:
         cfg = TouchConfig(out_dir=out, reward="r_cart", protocol="P2", algorithm=args.algorithm,
                           train_episodes=episodes, eval_every_episodes=max(10, episodes // 8), test_episodes=1,
-                          video_episodes=0, wandb_mode="disabled", progress=False,
-                          ddpg=DDPGConfig(fast_loss=not args.torchrl_loss, compile="false"))
+                          video_episodes=0, wandb_mode="disabled", progress=False, threads=args.threads,
+                          updates_per_frame=args.upf, batch_size=args.batch, num_envs=args.num_envs,
+                          ddpg=DDPGConfig(fast_loss=not args.torchrl_loss,
+                                          compile="true" if args.compile else "false"))
         plan = stage3.BallPlan.of(cfg, None)
         run = stage3._TouchRun(cfg, plan, stage3.make_reward(cfg.reward))
         instrument(run.trainer)

@@ -56,8 +56,8 @@ def test_overrides_reach_the_library_dataclasses_of_every_stage(touch):
     assert (cfg.stage1.out_dir, cfg.stage2.out_dir, cfg.touch.out_dir) == (
         "runs/x/seed1/stages/stage1", "runs/x/seed1/stages/stage2", cfg.run_dir)
     assert list(cfg.touch.ball_xy) == [0.6, 0.1]
-    # the laptop budget (P2: 1000 episodes), and the fixation schedule that follows total_frames (1/8 evals, 1/4 checkpoints)
-    assert (cfg.stage0.num_images, cfg.stage1.total_frames, cfg.touch.train_episodes) == (12_000, 24_000, 1000)
+    # the laptop budget (P2: 6000 episodes), and the fixation schedule that follows total_frames (1/8 evals, 1/4 checkpoints)
+    assert (cfg.stage0.num_images, cfg.stage1.total_frames, cfg.touch.train_episodes) == (12_000, 24_000, 6000)
     assert (cfg.stage1.eval_every_frames, cfg.stage1.checkpoint_every_frames) == (3000, 6000)
     longer = compose("touch", ["stage1.total_frames=48000"])
     assert (longer.stage1.eval_every_frames, longer.stage2.eval_every_frames) == (6000, 3000)
@@ -120,7 +120,13 @@ def test_field_help_keeps_each_fields_documentation(touch):
 def test_the_laptop_budget_runs_p2_with_td3_at_its_learning_rates_and_p1_with_the_papers_ddpg(touch):
     p1, p2 = compose("touch", []), compose("touch", ["protocol=P2"])
     assert (p1.algorithm, p1.touch.train_episodes, p1.touch.ddpg.actor_lr, p1.touch.ddpg.tau) == ("ddpg", 600, 1e-4, 0.001)
-    assert (p2.algorithm, p2.touch.train_episodes, p2.touch.ddpg.actor_lr, p2.touch.ddpg.tau) == ("td3", 1000, 1e-3, 0.005)
+    assert (p2.algorithm, p2.touch.train_episodes, p2.touch.ddpg.actor_lr, p2.touch.ddpg.tau) == ("td3", 6000, 1e-3, 0.005)
+    # P2's cheaper updates, its decayed rates and its longer evaluations; P1 keeps the paper's update
+    assert (p2.touch.updates_per_frame, p2.touch.batch_size, p2.touch.num_envs) == (0.25, 128, 16)
+    assert (p2.touch.ddpg.lr_final_share, p2.touch.ddpg.compile) == (0.1, "true")
+    assert (p2.touch.eval_every_episodes, p2.touch.eval_episodes) == (100, 40)
+    assert (p1.touch.updates_per_frame, p1.touch.batch_size, p1.touch.num_envs) == (1.0, 32, 4)
+    assert (p1.touch.ddpg.lr_final_share, p1.touch.ddpg.compile, p1.touch.eval_episodes) == (1.0, "auto", 20)
     assert p2.run_dir == "runs/touch/seed0/r_cam_P2_td3"  # the budget's own values: no tag
     ddpg = compose("touch", ["protocol=P2", "algorithm=ddpg"])  # DDPG keeps its own settings
     assert (ddpg.touch.algorithm, ddpg.touch.ddpg.actor_lr, ddpg.touch.ddpg.tau) == ("ddpg", 1e-4, 0.001)

@@ -147,14 +147,23 @@ BUDGETS = {
     # laptop: stage 0 at the recipe's defaults, since stage 1 needs a good detector (2400 x 40 and
     # 6000 x 20 renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed; 30
     # cosine epochs are 40 % cheaper, with a blunter detector: benchmarks/RESULTS.md)
-    # P2 (ours): TD3 at actor lr 1e-3, τ 0.005 for 1000 episodes, which learned P2 on 3 seeds where the
-    # paper's DDPG at 600 did not (results/p2_td3_1000/); algorithm=ddpg keeps DDPG's own settings
+    # P2 (ours): TD3 at actor lr 1e-3, τ 0.005, both rates decayed to a tenth, 0.25 updates of batch 128
+    # per robot-step on 16 robots, compiled, for 6000 episodes: ≥ 95 % on 3 seeds for r_cam and r_cart
+    # (results/p2_fast_6000/) at ≈ 8 min of stage 3; the 20-episode evaluations could not tell a 95 % policy
+    # from an 85 % one, so 40 every 100 episodes (the same cost). algorithm=ddpg keeps DDPG's own rates.
     "laptop": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 24_000},
                "stage2": {"total_frames": 24_000},
                "algorithm": {"by": "protocol", "P1": "ddpg", "P2": "td3"},
-               "touch": {"train_episodes": {"by": "protocol", "P1": 600, "P2": 1000},
+               "touch": {"train_episodes": {"by": "protocol", "P1": 600, "P2": 6000},
+                         "updates_per_frame": {"by": "protocol", "P1": 1.0, "P2": 0.25},
+                         "batch_size": {"by": "protocol", "P1": 32, "P2": 128},
+                         "num_envs": {"by": "protocol", "P1": 4, "P2": 16},
+                         "eval_every_episodes": {"by": "protocol", "P1": 50, "P2": 100},
+                         "eval_episodes": {"by": "protocol", "P1": 20, "P2": 40},
                          "ddpg": {"actor_lr": {"by": "algorithm", "ddpg": 1e-4, "td3": 1e-3},
-                                  "tau": {"by": "algorithm", "ddpg": 0.001, "td3": 0.005}}}},
+                                  "tau": {"by": "algorithm", "ddpg": 0.001, "td3": 0.005},
+                                  "lr_final_share": {"by": "protocol", "P1": 1.0, "P2": 0.1},
+                                  "compile": {"by": "protocol", "P1": "auto", "P2": "true"}}}},
     "paper": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 48_000},
               "stage2": {"total_frames": 48_000},
               "touch": {"train_episodes": {"by": "protocol", "P1": 4000, "P2": 40_000}}},
@@ -168,7 +177,8 @@ BUDGETS = {
                        "video_episodes": 0}},
 }
 BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 50 epochs, stages 1-2 24 000 steps, touch P1 600 "
-               "episodes with DDPG, P2 1000 with TD3 at actor lr 1e-3 and tau 0.005) | paper (stage 0 12 000 x 50, "
+               "episodes with DDPG, P2 6000 with TD3 at actor lr 1e-3 and tau 0.005 decayed to a tenth, 0.25 updates "
+               "of batch 128 per robot-step on 16 robots, compiled) | paper (stage 0 12 000 x 50, "
                "stages 1-2 48 000, touch P1 4000 / P2 40 000 episodes: paper Table II) | tiny (a smoke run of "
                "seconds: CI)")
 
