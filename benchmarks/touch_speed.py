@@ -8,7 +8,8 @@ networks, trainer and evaluations of every reward) in this one process, one afte
 * ``paper``: DDPG, one update of batch 32 per robot-step (the paper's N_b), eager;
 * ``ours``: TD3 with ``--upf`` updates per robot-step of batch ``--batch``, ``--num-envs`` robots per env
   call, actor lr 1e-3 and τ 0.005, the whole update compiled (``ddpg.compile=true``; ``--no-compile``:
-  eager). A compiled run's one-off compilation (``compile_s``, ≈ 5-25 s: two graphs, actor turn or not)
+  eager): at the defaults, the update of ``protocol=P2``'s laptop budget (whose learning-rate decay and
+  40-episode evaluations change no step's cost; both settings here share one evaluation schedule). A compiled run's one-off compilation (``compile_s``, ≈ 5-25 s: two graphs, actor turn or not)
   is reported apart and left out of its per-1000-episode figure, which is what a long run pays.
 
 Then our TD3 loop against Stable-Baselines3's TD3 (the ``bench`` extra; ``nan`` without it) on the same
