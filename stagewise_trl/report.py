@@ -1,7 +1,8 @@
 """The results of a grid of touch runs: read every run's ``results.json``, summarise, write the table.
 
 ``aggregate(out_dir, results_dir)`` reads every stage-3 run under ``out_dir`` and writes ``summary.json``
-({protocol: {reward: {test_success: [per seed], ...}}}), ``README.md`` (the table beside the paper's Table II,
+({protocol: {reward: {test_success: [per seed], ...}}}; runs of another terminal event than the paper's palm
+touch apart, under {event: {protocol: {reward: ...}}}, e.g. ``summary["push"]["P1"]["cam"]``), ``README.md`` (the table beside the paper's Table II,
 budgets, wall times, machine, the commands), Fig. 4/5-style curves (``plots.plot_grid_curves``) and one test
 video per reward and protocol. ``recipes/reproduce.py`` drives it; it also works on runs made by hand.
 """
@@ -26,6 +27,7 @@ import torch
 from stagewise_trl.artifacts import atomic_write_text
 from stagewise_trl.plots import plot_grid_curves
 from stagewise_trl.stages.touch import ALGORITHMS
+from stagewise_trl.tasks.touch import TOUCH_EVENTS
 
 log = logging.getLogger("stagewise_trl.report")
 
@@ -37,6 +39,8 @@ KEYS = {"r_cam": "cam", "r_cart": "cart", "r_sparsePen": "sparse_pen", "r_cam_or
 PAPER = {"P1": {"cam": "100 %", "cart": "100 %", "sparse_pen": "≈ 0 (training)", "cam_oracle": "— (ours)"},
          "P2": {"cam": "94.9 %", "cart": "95.4 %", "sparse_pen": "≈ 0 (training)", "cam_oracle": "— (ours)"}}
 PAPER_EPISODES = {"P1": (4000, 300), "P2": (40_000, 1000)}  # Table II: training, test
+PAPER_EVENT = "palm"  # the paper's terminal event; runs of another (push, strict) are summarised apart
+EVENT_KEYS = {**KEYS, "r_sparsePen": "sparse"}  # the other events' summary names (the push experiment's schema)
 
 def machine_info() -> dict:
     """The machine a run ran on (for the results table): CPU, cores, GPU, versions."""
@@ -83,8 +87,12 @@ def load_runs(out_dir: str | Path) -> list[dict]:
     return runs
 
 
+def _event(res: dict) -> str:
+    return res.get("touch_event", PAPER_EVENT)
+
+
 def _key(res: dict) -> str:
-    key = KEYS.get(res["reward"], res["reward"])
+    key = (KEYS if _event(res) == PAPER_EVENT else EVENT_KEYS).get(res["reward"], res["reward"])
     return key if res.get("algorithm", "ddpg") == "ddpg" else f"{key}_{res['algorithm']}"
 
 
@@ -109,7 +117,15 @@ def _stage_wall(summary: dict) -> float | None:
 
 
 def summarise(runs: Sequence[dict]) -> dict:
-    """{protocol: {reward key: per-seed lists}}: the shape of results/summary.json."""
+    """{protocol: {reward key: per-seed lists}}: the shape of results/summary.json; the runs of another
+    terminal event under {event: {protocol: {reward key: ...}}}."""
+    out: dict[str, Any] = _summarise_event([r for r in runs if _event(r["results"]) == PAPER_EVENT])
+    for event in sorted({_event(r["results"]) for r in runs} - {PAPER_EVENT}):
+        out[event] = _summarise_event([r for r in runs if _event(r["results"]) == event])
+    return out
+
+
+def _summarise_event(runs: Sequence[dict]) -> dict:
     out: dict[str, dict[str, dict]] = {}
     groups: dict[tuple[str, str], list[dict]] = {}
     for run in runs:
@@ -191,9 +207,30 @@ def git_commit() -> str:
         return "unknown"
 
 
+def _event_lines(summary: dict) -> list[str]:
+    """The other terminal events' tables: per reward and protocol, the best and last policy per seed."""
+    lines: list[str] = []
+    rewards = {v: k for k, v in EVENT_KEYS.items()}
+    for event in (e for e in summary if e in TOUCH_EVENTS and e != PAPER_EVENT):
+        lines += ["", f"## Another terminal event: `touch_event={event}`", "",
+                  "The same rewards and stages with another event ending the episode and earning r_sparse "
+                  "(the shaping unchanged).", "",
+                  "| reward | protocol | best policy (mean) | per seed (%) | last policy per seed (%) | "
+                  "perturbed, best (mean) | training episodes |", "|---|---|---|---|---|---|---|"]
+        for protocol, entries in summary[event].items():
+            for key, e in entries.items():
+                mean, seeds = success_cell(e)
+                last = ", ".join(f"{100 * x:.0f}" for x in e["test_success_last"] if x is not None)
+                perturbed = _pct(_mean(e.get("test_success_perturbed", []))) if protocol == "P1" else "—"
+                lines.append(f"| {_label(key, rewards)} | {protocol} | {mean} | {seeds} | {last} | {perturbed} | "
+                             f"{e['episodes']} |")
+    return lines
+
+
 def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, command: str,
                  multiruns: Sequence[str], out_dir: str, curves: Sequence[str], videos: Sequence[str]) -> None:
-    protocols = [p for p in ("P1", "P2") if p in summary] + [p for p in summary if p not in ("P1", "P2")]
+    tables = [p for p in summary if p not in TOUCH_EVENTS]  # the paper's event, by protocol
+    protocols = [p for p in ("P1", "P2") if p in tables] + [p for p in tables if p not in ("P1", "P2")]
     keys = [k for k in KEYS.values() if any(k in summary[p] for p in protocols)]
     keys += sorted({k for p in protocols for k in summary[p]} - set(keys))
     rewards = {v: k for k, v in KEYS.items()}
@@ -231,6 +268,7 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
     lines += ["", "Palm facing: the palm's normal within 45° of the direction to the ball at the touch step; "
               "strict touch: the pad's contact normal within 45° of the pad's normal (`touch_event=strict`'s "
               "event); other-link contact: the share of test episodes in which another link touched the ball."]
+    lines += _event_lines(summary)
     lines += ["", "## Budgets", "",
               "| protocol | training episodes (ours) | paper | test episodes (ours) | paper |", "|---|---|---|---|---|"]
     for p in protocols:
@@ -305,9 +343,11 @@ def aggregate(out_dir: str | Path, results_dir: str | Path, *, name: str = "grid
     if not runs:
         raise FileNotFoundError(f"no stage-3 results.json under {out_dir}: run the grid first (run=true)")
     summary = summarise(runs)
-    by: dict[str, dict[str, list[dict]]] = {}
+    by: dict[str, dict[str, list[dict]]] = {}  # the curves and videos: the paper's event
     for run in runs:
         res = run["results"]
+        if _event(res) != PAPER_EVENT:
+            continue
         by.setdefault(res["protocol"], {}).setdefault(_key(res), []).append(run)
     curves = plot_grid_curves(by, results_dir)
     videos = []

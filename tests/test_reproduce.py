@@ -64,9 +64,10 @@ def test_a_bad_touch_override_fails_before_any_run(reproduce):
         reproduce.validate_jobs(cfg)
 
 
-def _fake_run(out: Path, reward: str, protocol: str, seed: int, success: float, built: bool) -> None:
+def _fake_run(out: Path, reward: str, protocol: str, seed: int, success: float, built: bool,
+              event: str | None = None) -> None:
     """A stage-3 run's results.json and the touch recipe's summary.json, as touch.py writes them."""
-    run = out / f"seed{seed}" / f"{reward}_{protocol}_ddpg"
+    run = out / f"seed{seed}" / f"{reward}_{protocol}_ddpg{'-' + event if event else ''}"
     run.mkdir(parents=True)
     test = ({"exact": {"success_rate": success, "episodes": 300, "palm_facing_share": 0.9,
                        "other_link_contact_rate": 0.1},
@@ -78,7 +79,8 @@ def _fake_run(out: Path, reward: str, protocol: str, seed: int, success: float, 
     (run / "results.json").write_text(json.dumps({
         "reward": reward, "protocol": protocol, "algorithm": "ddpg", "seed": seed, "train_episodes": 20,
         "frames": 2000, "wall_s": 60.0 + seed, "test": {"last": test, "best": test},
-        "random_policy_touch_rate": 0.03, "train_curve": curve, "eval_history": []}))
+        "random_policy_touch_rate": 0.03, "train_curve": curve, "eval_history": [],
+        **({"touch_event": event} if event else {})}))
     stages = {"3": {}}
     if reward == "r_cam":
         stages.update({k: {"reused": not built, "wall_s": 100.0} for k in ("0", "1", "2")})
@@ -97,13 +99,20 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
             _fake_run(grid, "r_cam", protocol, seed, 0.95 if seed == 1 else 0.9, built=protocol == "P1")
             _fake_run(grid, "r_cart", protocol, seed, 1.0, built=False)
         _fake_run(grid, "r_sparsePen", protocol, 0, 0.0, built=False)
+    for seed in (0, 1):  # another terminal event's runs in the same folder: summarised apart, never mixed in
+        _fake_run(grid, "r_cam", "P1", seed, 0.5, built=False, event="push")
+    _fake_run(grid, "r_sparsePen", "P1", 0, 0.0, built=False, event="push")
     (grid / "seed0" / "stages").mkdir()
     (grid / "seed0" / "stages" / "results.json").write_text("{}")  # not a stage-3 result: skipped
     out = tmp_path / "results"
     summary = report.aggregate(grid, out, name="g", command="python recipes/reproduce.py name=g")
     written = json.loads((out / "summary.json").read_text())
     assert written == json.loads(json.dumps(summary, default=str).replace("NaN", "null"))
-    assert set(written) == {"P1", "P2"} and set(written["P1"]) == {"cam", "cart", "sparse_pen"}
+    assert set(written) == {"P1", "P2", "push"} and set(written["P1"]) == {"cam", "cart", "sparse_pen"}
+    push = written["push"]["P1"]  # the push experiment's schema: cam, cart, sparse
+    assert set(written["push"]) == {"P1"} and set(push) == {"cam", "sparse"}
+    assert push["cam"]["test_success"] == [0.5, 0.5] and push["cam"]["test_success_perturbed"] == [0.25, 0.25]
+    assert push["sparse"]["test_success"] == [0.0] and push["cam"]["episodes"] == 20
     cam = written["P1"]["cam"]
     assert cam["test_success"] == [0.9, 0.95, 0.9] and cam["seeds"] == [0, 1, 2] and cam["episodes"] == 20
     assert cam["wall_s"] == [60.0, 61.0, 62.0] and cam["stages_wall_s"] == [300.0] * 3
@@ -112,7 +121,8 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
     assert written["P1"]["sparse_pen"]["test_success"] == [0.0] and written["P2"]["cart"]["test_episodes"] == 1000
     readme = (out / "README.md").read_text()
     for text in ("94.9 %", "95.4 %", "100 %", "≈ 0", "python recipes/reproduce.py name=g", "| P2 | 20 | 40000 |",
-                 "Test CPU, 2 cores", "wandb sync", "`r_sparsePen`", "91.7 ± 2.9 %"):
+                 "Test CPU, 2 cores", "wandb sync", "`r_sparsePen`", "91.7 ± 2.9 %",
+                 "## Another terminal event: `touch_event=push`", "| `r_cam` | P1 | 50.0 ± 0.0 % | 50, 50 | 50, 50 | 25.0 % | 20 |"):
         assert text in readme, text
     if importlib.util.find_spec("matplotlib") is not None:
         assert (out / "curves_P1.png").stat().st_size > 1000 and (out / "curves_P2.png").is_file()
