@@ -148,8 +148,8 @@ BUDGETS = {
     # 6000 x 20 renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed; 30
     # cosine epochs are 40 % cheaper, with a blunter detector: benchmarks/RESULTS.md)
     # P2 (ours): TD3 at actor lr 1e-3, τ 0.005, both rates decayed to a tenth, 0.25 updates of batch 128
-    # per robot-step on 16 robots, compiled, for 6000 episodes: ≥ 95 % on 3 seeds for r_cam and r_cart
-    # (results/p2_fast_6000/) at ≈ 8 min of stage 3; the 20-episode evaluations could not tell a 95 % policy
+    # per robot-step on 16 robots, compiled, for 6000 episodes: best policy ≥ 96 % on 3 seeds for r_cam
+    # (each seed's default stages) and r_cart (results/p2_fast_6000/) in 5-8 min of stage 3; the 20-episode evaluations could not tell a 95 % policy
     # from an 85 % one, so 40 every 100 episodes (the same cost). algorithm=ddpg keeps DDPG's own rates.
     "laptop": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 24_000},
                "stage2": {"total_frames": 24_000},

@@ -1,0 +1,13 @@
+- out_dir=/work/runs/p2
+- protocol=P2
+- progress=false
+- touch.updates_per_frame=0.25
+- touch.batch_size=128
+- touch.num_envs=16
+- touch.train_episodes=6000
+- touch.ddpg.compile=true
+- touch.ddpg.lr_final_share=0.1
+- touch.eval_every_episodes=100
+- touch.eval_episodes=40
+- reward=r_cam_oracle
+- seed=0
