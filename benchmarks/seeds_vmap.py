@@ -5,8 +5,9 @@
 K independent TD3 + inverting-gradient updates of the touch networks (one per seed, each its own networks
 and its own batch), timed two ways in one process, rounds alternating so that a load change hits both:
 
-* ``apart``: K ``DDPGUpdate`` s with the compiled step (``ddpg.compile=true``), called one after the other:
-  what K runs in K processes, or one after the other, pay per update;
+* ``apart``: one ``DDPGUpdate`` with the compiled step (``ddpg.compile=true``) called K times on K batches:
+  what K runs, each in its own process, pay per update (K compiled updates in one process would pay more:
+  Dynamo then checks every instance's cached graph at each call);
 * ``vmapped``: the same traced step (``WholeTD3Step._step``: both losses and all gradients) under
   ``torch.func.vmap`` over the seeds' stacked parameters and batches, compiled once, then one fused Adam
   step over the K seeds' stacked tensors: what one process training K seeds would pay.
@@ -109,7 +110,8 @@ def main() -> None:
     noises = [[u.loss.target_noise(b["action"]) for u, b in zip(updates, bs, strict=True)] for bs in batches]
 
     def apart(i):
-        for u, b, noise in zip(updates, batches[i % 8], noises[i % 8], strict=True):
+        u = updates[0]
+        for b, noise in zip(batches[i % 8], noises[i % 8], strict=True):
             turn = u.count % u.policy_delay == 0
             out = u.whole_step(turn, noise, *u.loss.lean_args(b))
             if not bool(torch.isfinite(out[0] + out[1])):  # the same check as the vmapped side
@@ -126,8 +128,9 @@ def main() -> None:
 
     # the vmapped step computes what the separate steps compute (first call, same parameters and batches)
     first = together(batches[0], noises[0])
-    for k, u in enumerate(updates):
-        alone = u.whole_step(True, noises[0][k], *u.loss.lean_args(batches[0][k]))
+    for k, u in enumerate(updates):  # eagerly: one compiled instance in the process, as in a run of one seed
+        step = u.whole_step
+        alone = step._step(*step._references()[2], 0.99, True, noises[0][k], *u.loss.lean_args(batches[0][k]))
         assert torch.allclose(alone[0], first[0][k], atol=1e-4), (alone[0], first[0][k])
         assert torch.allclose(alone[1], first[1][k], atol=1e-4), (alone[1], first[1][k])
     for i in range(4):  # both turns compiled on both sides before timing
