@@ -2,8 +2,8 @@
 
 ``aggregate(out_dir, results_dir)`` reads every stage-3 run under ``out_dir`` and writes ``summary.json``
 ({protocol: {reward: {test_success: [per seed], ...}}}; runs of another terminal event than the paper's palm
-touch apart, under {event: {protocol: {reward: ...}}}, e.g. ``summary["push"]["P1"]["cam"]``), ``README.md`` (the table beside the paper's Table II,
-budgets, wall times, machine, the commands), Fig. 4/5-style curves (``plots.plot_grid_curves``) and one test
+touch apart, under {event: {protocol: {reward: ...}}}, e.g. ``summary["push"]["P1"]["cam"]``), ``README.md``
+(the table beside the paper's Table II, budgets, wall times, machine, the commands), Fig. 4/5-style curves (``plots.plot_grid_curves``) and one test
 video per reward and protocol. ``recipes/reproduce.py`` drives it; it also works on runs made by hand.
 """
 
