@@ -64,13 +64,14 @@ def _touch_spec():
     return Bounded(low=-bound, high=bound, shape=(7,))
 
 
-def _batch(gen: torch.Generator) -> TensorDict:
+def touch_batch(gen: torch.Generator, size: int = B) -> TensorDict:
+    """A random replay batch of the touch task's keys (the updates' input; benchmarks/seeds_vmap.py too)."""
     def r(*s):
         return torch.randn(*s, generator=gen)
 
-    return TensorDict({"q_camera": r(B, 3), "q_robot": r(B, 7), "action": r(B, 7) * 0.05,
-                       "next": {"q_camera": r(B, 3), "q_robot": r(B, 7), "reward": r(B, 1),
-                                "done": r(B, 1) > 1.5, "terminated": r(B, 1) > 1.5}}, [B])
+    return TensorDict({"q_camera": r(size, 3), "q_robot": r(size, 7), "action": r(size, 7) * 0.05,
+                       "next": {"q_camera": r(size, 3), "q_robot": r(size, 7), "reward": r(size, 1),
+                                "done": r(size, 1) > 1.5, "terminated": r(size, 1) > 1.5}}, [size])
 
 
 class PlainDDPG:
@@ -137,7 +138,7 @@ def bench_update(rounds: int, n: int, warmup: int = 50) -> dict:
     torch.manual_seed(0)
     spec = _touch_spec()
     gen = torch.Generator().manual_seed(0)
-    td = _batch(gen)
+    td = touch_batch(gen)
     actor, critic = make_touch_actor(spec), make_touch_critic(spec)
     loss = InvertingGradientDDPGLoss(actor, critic)
     loss.make_value_estimator(gamma=0.99)

@@ -25,23 +25,13 @@ import statistics
 import time
 
 import torch
+from ddpg_speed import touch_batch  # this folder's scripts: the same random touch batch
 from tensordict import TensorDict
 from torch.func import vmap
 
 from stagewise_trl.models import make_touch_actor, make_touch_critic
 from stagewise_trl.objectives.update import DDPGConfig, make_td3_update
 from stagewise_trl.tasks import make_env
-
-
-def batch(size: int, seed: int) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-
-    def r(*shape):
-        return torch.randn(*shape, generator=g)
-
-    return TensorDict({"q_camera": r(size, 3), "q_robot": r(size, 7), "action": r(size, 7) * 0.02,
-                       "next": {"q_camera": r(size, 3), "q_robot": r(size, 7), "reward": r(size, 1),
-                                "done": r(size, 1) > 2.0, "terminated": r(size, 1) > 2.0}}, [size])
 
 
 class VmappedSeeds:
@@ -106,7 +96,8 @@ def main() -> None:
         updates.append(make_td3_update(make_touch_actor(spec), make_touch_critic(spec), spec,
                                        DDPGConfig(actor_lr=1e-3, tau=0.005, compile="true")))
     together = VmappedSeeds(updates)
-    batches = [[batch(args.batch, 100 * k + i) for k in range(args.seeds)] for i in range(8)]
+    batches = [[touch_batch(torch.Generator().manual_seed(100 * k + i), args.batch) for k in range(args.seeds)]
+               for i in range(8)]
     noises = [[u.loss.target_noise(b["action"]) for u, b in zip(updates, bs, strict=True)] for bs in batches]
 
     def apart(i):
