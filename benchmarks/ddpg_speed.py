@@ -347,7 +347,7 @@ def bench_pixel_update(rounds: int, n: int, warmup: int = 10) -> dict:
     spec = Bounded(low=-0.1, high=0.1, shape=(3,))
     td = _pixel_batch(torch.Generator().manual_seed(0))
     stage = ObjectFixationConfig()  # the networks and update settings stage 1 trains with (fp32 convolutions)
-    actor, critic, encoder = build_networks(stage, spec)
+    actor, critic, encoder = build_networks(stage, spec, None)  # the pixel policy reads no detector
     actor_copy, critic_copy = copy.deepcopy((actor.module, critic.module))
     plain = PlainPixelUpdate(actor_copy, critic_copy, spec.space.low, spec.space.high)
     ours = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, stage.ddpg),
@@ -367,7 +367,7 @@ def bench_pixel_update(rounds: int, n: int, warmup: int = 10) -> dict:
 
     # the same update with the encoder's convolutions in bf16 (what conv_precision=auto picks where the CPU
     # has native bf16), from the same initial weights
-    bf16_nets = build_networks(dataclasses.replace(stage, conv_precision="bf16"), spec)
+    bf16_nets = build_networks(dataclasses.replace(stage, conv_precision="bf16"), spec, None)
     for twin, source in zip(bf16_nets[:2], (actor, critic), strict=True):
         twin.load_state_dict(source.state_dict())
     ours_bf16 = AuxiliaryUpdate(make_ddpg_update(*bf16_nets[:2], spec, stage.ddpg),
