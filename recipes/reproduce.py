@@ -66,9 +66,12 @@ class ReproduceConfig:
     protocols: tuple[str, ...] = param(("P1", "P2"), "touch protocols (paper: P1 and P2)")
     seeds: tuple[int, ...] = param((0, 1, 2), "seeds (paper: 3 experiments per setting)")
     budget: str = param("laptop", "touch.py's budget for every run: laptop | paper | tiny")
-    algorithm: str = param("ddpg", "stage-3 algorithm: " + " | ".join(ALGORITHMS) + " (paper: ddpg)")
+    algorithm: str = param("", "stage-3 algorithm of every run: " + " | ".join(ALGORITHMS) + " (paper: ddpg); "
+                               "empty: the budget's (laptop: ddpg in P1, td3 in P2; paper: ddpg)")
     overrides: tuple[str, ...] = param((), "more touch.py overrides for every run (single values), e.g. "
                                            "'overrides=[\"touch.batch_size=64\"]'")
+    paper_setting_dir: str = param("", "out_dir of a second grid in the paper's setting (budget=paper), shown "
+                                       "beside this one: summary.json['paper_setting'] (empty: none)")
     run: bool = param(True, "run the multiruns (false: aggregate the runs already under out_dir)")
     aggregate: bool = param(True, "write the results (summary.json, README.md, curves)")
 
@@ -77,7 +80,8 @@ class ReproduceConfig:
             choice("reward", r, REWARDS)
         for p in self.protocols:
             choice("protocol", p, PROTOCOLS)
-        choice("algorithm", self.algorithm, ALGORITHMS)
+        if self.algorithm:
+            choice("algorithm", self.algorithm, ALGORITHMS)
         require(bool(self.protocols), "protocols must not be empty")
         require(bool(self.rewards or self.sparse_seeds), "nothing to run: rewards and sparse_seeds are both empty")
         require(not self.rewards or bool(self.seeds), "seeds must not be empty")
@@ -95,10 +99,16 @@ def _quote(value: str) -> str:
     return value if all(c.isalnum() or c in "/._-~" for c in value) else "'" + value.replace("'", "\\'") + "'"
 
 
+def _common(cfg: ReproduceConfig) -> list[str]:
+    """The overrides every run of the grid shares (no algorithm: the budget's, by protocol)."""
+    algorithm = [f"algorithm={cfg.algorithm}"] if cfg.algorithm else []
+    return [f"out_dir={_quote(cfg.out_dir)}", f"budget={cfg.budget}", *algorithm, f"wandb_group={cfg.name}",
+            *cfg.overrides]
+
+
 def sweeps(cfg: ReproduceConfig) -> list[list[str]]:
     """The touch.py multiruns of the grid, as override lists (seed last: concurrent jobs differ in seed)."""
-    common = [f"out_dir={_quote(cfg.out_dir)}", f"budget={cfg.budget}", f"algorithm={cfg.algorithm}",
-              f"wandb_group={cfg.name}", *cfg.overrides]
+    common = _common(cfg)
     out = []
     protocols = f"protocol={','.join(cfg.protocols)}"
     if cfg.rewards:
@@ -110,8 +120,7 @@ def sweeps(cfg: ReproduceConfig) -> list[list[str]]:
 
 def jobs(cfg: ReproduceConfig) -> list[list[str]]:
     """Every run of the grid as the single-run overrides of touch.py (what the multiruns expand to)."""
-    common = [f"out_dir={_quote(cfg.out_dir)}", f"budget={cfg.budget}", f"algorithm={cfg.algorithm}",
-              f"wandb_group={cfg.name}", *cfg.overrides]
+    common = _common(cfg)
     grid = [(r, p, s) for r in cfg.rewards for p in cfg.protocols for s in cfg.seeds]
     if "r_sparsePen" not in cfg.rewards:
         grid += [("r_sparsePen", p, s) for p in cfg.protocols for s in cfg.sparse_seeds]
@@ -145,12 +154,6 @@ def _display(cmd: Sequence[str]) -> str:
     return shlex.join(shown)
 
 
-
-
-
-
-
-
 def main(cfg: ReproduceConfig, launcher: Sequence[str] | None = None, command: str | None = None) -> dict | None:
     """Run the grid (two touch.py multiruns) and aggregate it; ``launcher``: Hydra launcher overrides."""
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -171,8 +174,11 @@ def main(cfg: ReproduceConfig, launcher: Sequence[str] | None = None, command: s
                 print(f"[reproduce] that multirun exited {rc}: aggregating the runs that finished", flush=True)
     summary = None
     if cfg.aggregate:
-        summary = aggregate(cfg.out_dir, cfg.results_dir, name=cfg.name, command=command, multiruns=shown)
+        summary = aggregate(cfg.out_dir, cfg.results_dir, name=cfg.name, command=command, multiruns=shown,
+                            paper_setting_dir=cfg.paper_setting_dir or None)
         for protocol, by_key in summary.items():
+            if protocol not in PROTOCOLS:  # the paper setting's and other events' summaries nest deeper
+                continue
             for e in by_key.values():
                 print(f"[reproduce] {protocol} {e['reward']:>12}: test success {success_cell(e)[0]} over seeds "
                       f"{e['seeds']} ({e['episodes']} training episodes)")

@@ -2,7 +2,8 @@
 
 ``aggregate(out_dir, results_dir)`` reads every stage-3 run under ``out_dir`` and writes ``summary.json``
 ({protocol: {reward: {test_success: [per seed], ...}}}; runs of another terminal event than the paper's palm
-touch apart, under {event: {protocol: {reward: ...}}}, e.g. ``summary["push"]["P1"]["cam"]``), ``README.md``
+touch apart, under {event: {protocol: {reward: ...}}}, e.g. ``summary["push"]["P1"]["cam"]``; a second grid
+in the paper's own setting under ``summary["paper_setting"][protocol][reward]``), ``README.md``
 (the table beside the paper's Table II, budgets, wall times, machine, the commands), Fig. 4/5-style curves (``plots.plot_grid_curves``) and one test
 video per reward and protocol. ``recipes/reproduce.py`` drives it; it also works on runs made by hand.
 """
@@ -31,7 +32,7 @@ from stagewise_trl.tasks.touch import TOUCH_EVENTS
 
 log = logging.getLogger("stagewise_trl.report")
 
-__all__ = ["KEYS", "PAPER", "PAPER_EPISODES", "machine_info", "git_commit", "load_runs", "summarise", "write_readme",
+__all__ = ["KEYS", "PAPER", "PAPER_EPISODES", "PAPER_SETTING", "machine_info", "git_commit", "load_runs", "summarise", "write_readme",
            "success_cell", "aggregate"]
 
 # summary.json's names of the rewards, and the paper's test success (Table II's setting; §IV-C)
@@ -41,6 +42,7 @@ PAPER = {"P1": {"cam": "100 %", "cart": "100 %", "sparse_pen": "≈ 0 (training)
 PAPER_EPISODES = {"P1": (4000, 300), "P2": (40_000, 1000)}  # Table II: training, test
 PAPER_EVENT = "palm"  # the paper's terminal event; runs of another (push, strict) are summarised apart
 EVENT_KEYS = {**KEYS, "r_sparsePen": "sparse"}  # the other events' summary names (the push experiment's schema)
+PAPER_SETTING = "paper_setting"  # summary.json's key of a second grid's runs: DDPG at the paper's budgets
 
 def machine_info() -> dict:
     """The machine a run ran on (for the results table): CPU, cores, GPU, versions."""
@@ -91,9 +93,12 @@ def _event(res: dict) -> str:
     return res.get("touch_event", PAPER_EVENT)
 
 
-def _key(res: dict) -> str:
-    key = (KEYS if _event(res) == PAPER_EVENT else EVENT_KEYS).get(res["reward"], res["reward"])
-    return key if res.get("algorithm", "ddpg") == "ddpg" else f"{key}_{res['algorithm']}"
+def _reward_key(res: dict) -> str:
+    return (KEYS if _event(res) == PAPER_EVENT else EVENT_KEYS).get(res["reward"], res["reward"])
+
+
+def _algorithm(res: dict) -> str:
+    return res.get("algorithm", "ddpg")
 
 
 def _mean(xs: Sequence[float | None]) -> float | None:
@@ -125,16 +130,31 @@ def summarise(runs: Sequence[dict]) -> dict:
     return out
 
 
-def _summarise_event(runs: Sequence[dict]) -> dict:
-    out: dict[str, dict[str, dict]] = {}
+def _grouped(runs: Sequence[dict]) -> dict[tuple[str, str], list[dict]]:
+    """The runs by (protocol, reward key). A reward's runs in one protocol share its key ("cam") whatever
+    their algorithm (a budget may pick TD3 for P2); only where the same reward and protocol come under two
+    algorithms do the others than DDPG get keys of their own ("cam_td3"): different learners never average."""
+    algorithms: dict[tuple[str, str], set[str]] = {}
+    for run in runs:
+        res = run["results"]
+        algorithms.setdefault((res["protocol"], _reward_key(res)), set()).add(_algorithm(res))
     groups: dict[tuple[str, str], list[dict]] = {}
     for run in runs:
         res = run["results"]
-        groups.setdefault((res["protocol"], _key(res)), []).append(run)
+        protocol, key, algorithm = res["protocol"], _reward_key(res), _algorithm(res)
+        if len(algorithms[protocol, key]) > 1 and algorithm != "ddpg":
+            key = f"{key}_{algorithm}"
+        groups.setdefault((protocol, key), []).append(run)
+    return groups
+
+
+def _summarise_event(runs: Sequence[dict]) -> dict:
+    out: dict[str, dict[str, dict]] = {}
+    groups = _grouped(runs)
     for (protocol, key), members in sorted(groups.items()):
         members.sort(key=lambda r: r["results"]["seed"])
         entry: dict[str, Any] = {"reward": members[0]["results"]["reward"],
-                                 "algorithm": members[0]["results"].get("algorithm", "ddpg"),
+                                 "algorithm": _algorithm(members[0]["results"]),
                                  "seeds": [], "test_success": [], "test_success_last": [], "palm_facing_share": [],
                                  "strict_touch_share": [],
                                  "other_link_contact_rate": [], "random_policy_touch_rate": [], "wall_s": [],
@@ -172,7 +192,7 @@ def _summarise_event(runs: Sequence[dict]) -> dict:
 
 
 def _label(key: str, rewards: dict[str, str]) -> str:
-    """A table's reward cell: `r_cam`, or `r_cam` (td3) for another algorithm's runs (key cam_td3)."""
+    """A table's reward cell: `r_cam`, or `r_cam` (td3) for the runs kept apart under their algorithm (key cam_td3)."""
     base, _, algorithm = key.rpartition("_")
     if key not in rewards and base in rewards and algorithm in ALGORITHMS:
         return f"`{rewards[base]}` ({algorithm})"
@@ -227,9 +247,32 @@ def _event_lines(summary: dict) -> list[str]:
     return lines
 
 
+def _paper_setting_lines(summary: dict) -> list[str]:
+    """The second grid's rows (the paper's own setting) beside this grid's, per protocol and reward."""
+    if PAPER_SETTING not in summary:
+        return []
+    rewards = {v: k for k, v in KEYS.items()}
+    lines = ["", "## The paper's setting beside ours", "",
+             "The same rewards trained with the paper's own setting (`summary.json[\"paper_setting\"]`), beside "
+             "this grid's rows above.", "",
+             "| reward | protocol | setting | training episodes | best policy (mean ± sd) | per seed (%) | "
+             "last policy per seed (%) | stage 3 per 1000 episodes | paper |", "|---|---|---|---|---|---|---|---|---|"]
+    for grid, label in ((summary[PAPER_SETTING], "paper setting"), (summary, "ours")):
+        for protocol in ("P1", "P2"):
+            for key, e in grid.get(protocol, {}).items():
+                if key not in summary[PAPER_SETTING].get(protocol, {}):
+                    continue
+                mean, seeds = success_cell(e)
+                last = ", ".join(f"{100 * x:.0f}" for x in e["test_success_last"] if x is not None)
+                per_1000 = _mean([w / n * 1000 for w, n in zip(e["wall_s"], e["train_episodes"]) if w and n])
+                lines.append(f"| {_label(key, rewards)} | {protocol} | {label} ({e['algorithm']}) | {e['episodes']} | "
+                             f"{mean} | {seeds} | {last} | {_minutes([per_1000])} | {PAPER.get(protocol, {}).get(key, '—')} |")
+    return lines
+
+
 def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, command: str,
                  multiruns: Sequence[str], out_dir: str, curves: Sequence[str], videos: Sequence[str]) -> None:
-    tables = [p for p in summary if p not in TOUCH_EVENTS]  # the paper's event, by protocol
+    tables = [p for p in summary if p not in (*TOUCH_EVENTS, PAPER_SETTING)]  # the paper's event, by protocol
     protocols = [p for p in ("P1", "P2") if p in tables] + [p for p in tables if p not in ("P1", "P2")]
     keys = [k for k in KEYS.values() if any(k in summary[p] for p in protocols)]
     keys += sorted({k for p in protocols for k in summary[p]} - set(keys))
@@ -268,14 +311,18 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
     lines += ["", "Palm facing: the palm's normal within 45° of the direction to the ball at the touch step; "
               "strict touch: the pad's contact normal within 45° of the pad's normal (`touch_event=strict`'s "
               "event); other-link contact: the share of test episodes in which another link touched the ball."]
+    lines += _paper_setting_lines(summary)
     lines += _event_lines(summary)
     lines += ["", "## Budgets", "",
-              "| protocol | training episodes (ours) | paper | test episodes (ours) | paper |", "|---|---|---|---|---|"]
+              "| protocol | algorithm (ours) | paper | training episodes (ours) | paper | test episodes (ours) | paper |",
+              "|---|---|---|---|---|---|---|"]
     for p in protocols:
         eps = sorted({e for entry in summary[p].values() for e in (entry["train_episodes"] or []) if e is not None})
         tests = sorted({entry["test_episodes"] for entry in summary[p].values()})
+        algorithms = sorted({entry["algorithm"] for entry in summary[p].values()})
         paper = PAPER_EPISODES.get(p, ("—", "—"))
-        lines.append(f"| {p} | {', '.join(map(str, eps))} | {paper[0]} | {', '.join(map(str, tests))} | {paper[1]} |")
+        lines.append(f"| {p} | {', '.join(algorithms)} | ddpg | {', '.join(map(str, eps))} | {paper[0]} | "
+                     f"{', '.join(map(str, tests))} | {paper[1]} |")
     cfg = next((r["summary"].get("config") for r in runs if r["summary"].get("config", {}).get("reward") == "r_cam"),
                None) or next((r["summary"].get("config") for r in runs if r["summary"].get("config")), None)
     if cfg and "stage0" in cfg:
@@ -293,14 +340,14 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
         for key, e in summary[p].items():
             per_1000 = _mean([w / n * 1000 for w, n in zip(e["wall_s"], e["train_episodes"]) if w and n])
             projected = per_1000 * paper_episodes / 1000 if per_1000 is not None and paper_episodes else None
-            if projected is not None and key in KEYS.values():  # the paper's grid (its algorithm, DDPG): 3 seeds
+            if projected is not None and key in KEYS.values():  # the paper's rewards: 3 seeds
                 grid_s += projected * (1 if key == "sparse_pen" else 3)  # per reward, r_sparsePen once per protocol
             lines.append(f"| {p} | `{e['reward']}` {e['algorithm']} | {_minutes(e['wall_s'])} | {_minutes([per_1000])} | "
                          f"{_minutes([projected])} | {_minutes(e['stages_wall_s'])} | {', '.join(map(str, e['seeds']))} |")
     stages_s = _mean([w for p in protocols for e in summary[p].values() for w in e["stages_wall_s"]])
     if grid_s:
         grid_s += 3 * (stages_s or 0.0)  # stages 0-2 once per seed
-        lines += ["", f"Projected wall time of the paper's grid (the DDPG rewards above × P1/P2 × 3 seeds, r_sparsePen "
+        lines += ["", f"Projected wall time of the paper's grid (the rewards above, each with its algorithm, × P1/P2 × 3 seeds, r_sparsePen "
                       f"once per protocol, stages 0-2 once per seed) on this machine, one run at a time: "
                       f"{grid_s / 3600:.1f} h; on N machines of this kind under the launcher ≈ {grid_s / 3600:.1f} h / N "
                       "(runs are independent once a seed's stages exist). Linear in episodes: a learned policy "
@@ -335,20 +382,27 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
 
 
 def aggregate(out_dir: str | Path, results_dir: str | Path, *, name: str = "grid", command: str = "",
-              multiruns: Sequence[str] = ()) -> dict:
-    """Read every stage-3 run under ``out_dir``; write summary.json, README.md, curves and videos to ``results_dir``."""
+              multiruns: Sequence[str] = (), paper_setting_dir: str | Path | None = None) -> dict:
+    """Read every stage-3 run under ``out_dir``; write summary.json, README.md, curves and videos to ``results_dir``.
+
+    ``paper_setting_dir``: a second grid's ``out_dir`` (the paper's setting, ``budget=paper``), summarised
+    under ``summary["paper_setting"]`` and shown beside this grid's rows.
+    """
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     runs = load_runs(out_dir)
     if not runs:
         raise FileNotFoundError(f"no stage-3 results.json under {out_dir}: run the grid first (run=true)")
     summary = summarise(runs)
+    if paper_setting_dir:
+        paper_runs = [r for r in load_runs(paper_setting_dir) if _event(r["results"]) == PAPER_EVENT]
+        if not paper_runs:
+            raise FileNotFoundError(f"paper_setting_dir {paper_setting_dir}: no finished touch run (results.json) "
+                                    "under it; give the out_dir of a budget=paper grid, or none")
+        summary[PAPER_SETTING] = _summarise_event(paper_runs)
     by: dict[str, dict[str, list[dict]]] = {}  # the curves and videos: the paper's event
-    for run in runs:
-        res = run["results"]
-        if _event(res) != PAPER_EVENT:
-            continue
-        by.setdefault(res["protocol"], {}).setdefault(_key(res), []).append(run)
+    for (protocol, key), members in _grouped([r for r in runs if _event(r["results"]) == PAPER_EVENT]).items():
+        by.setdefault(protocol, {})[key] = members
     curves = plot_grid_curves(by, results_dir)
     videos = []
     for protocol, by_key in sorted(by.items()):

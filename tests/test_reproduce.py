@@ -30,15 +30,18 @@ def test_the_grid_is_every_reward_protocol_and_seed_with_sparse_once(reproduce):
     assert cfg.out_dir == "runs/g1"
     sweeps = reproduce.sweeps(cfg)
     assert sweeps == [
-        ["out_dir=runs/g1", "budget=laptop", "algorithm=ddpg", "wandb_group=g1", "reward=r_cam,r_cart,r_cam_oracle",
+        ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", "reward=r_cam,r_cart,r_cam_oracle",
          "protocol=P1,P2", "seed=0,1,2"],
-        ["out_dir=runs/g1", "budget=laptop", "algorithm=ddpg", "wandb_group=g1", "reward=r_sparsePen",
+        ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", "reward=r_sparsePen",
          "protocol=P1,P2", "seed=0"]]
     jobs = reproduce.jobs(cfg)
     assert len(jobs) == 3 * 2 * 3 + 2 and len({tuple(j) for j in jobs}) == len(jobs)
     runs = reproduce.validate_jobs(cfg)  # every job's touch.py config, validated before any run
     dirs = sorted(r.run_dir for r in runs)
-    assert "runs/g1/seed0/r_sparsePen_P2_ddpg" in dirs and "runs/g1/seed1/r_sparsePen_P1_ddpg" not in dirs
+    assert "runs/g1/seed0/r_sparsePen_P2_td3" in dirs and "runs/g1/seed1/r_sparsePen_P1_ddpg" not in dirs
+    # no algorithm given: each protocol's is the budget's (laptop: DDPG in P1, TD3 in P2); one given: every run's
+    assert {(r.protocol, r.algorithm) for r in runs} == {("P1", "ddpg"), ("P2", "td3")}
+    assert {r.algorithm for r in reproduce.validate_jobs(compose("reproduce", ["algorithm=ddpg"]))} == {"ddpg"}
     assert {r.stages_dir for r in runs if r.seed == 2} == {"runs/g1/seed2/stages"}  # one cache per seed
     assert all(r.wandb_group == "g1" and r.touch.wandb_group == "g1" for r in runs)
     cmds = reproduce.multirun_commands(cfg, ["hydra/launcher=submitit_slurm", "hydra.launcher.partition=cpu"])
@@ -65,9 +68,9 @@ def test_a_bad_touch_override_fails_before_any_run(reproduce):
 
 
 def _fake_run(out: Path, reward: str, protocol: str, seed: int, success: float, built: bool,
-              event: str | None = None) -> None:
+              event: str | None = None, algorithm: str = "ddpg") -> None:
     """A stage-3 run's results.json and the touch recipe's summary.json, as touch.py writes them."""
-    run = out / f"seed{seed}" / f"{reward}_{protocol}_ddpg{'-' + event if event else ''}"
+    run = out / f"seed{seed}" / f"{reward}_{protocol}_{algorithm}{'-' + event if event else ''}"
     run.mkdir(parents=True)
     test = ({"exact": {"success_rate": success, "episodes": 300, "palm_facing_share": 0.9,
                        "other_link_contact_rate": 0.1},
@@ -77,7 +80,7 @@ def _fake_run(out: Path, reward: str, protocol: str, seed: int, success: float, 
                                 "other_link_contact_rate": 0.2}})
     curve = [min(1.0, success * i / 20) for i in range(1, 21 + seed)]
     (run / "results.json").write_text(json.dumps({
-        "reward": reward, "protocol": protocol, "algorithm": "ddpg", "seed": seed, "train_episodes": 20,
+        "reward": reward, "protocol": protocol, "algorithm": algorithm, "seed": seed, "train_episodes": 20,
         "frames": 2000, "wall_s": 60.0 + seed, "test": {"last": test, "best": test},
         "random_policy_touch_rate": 0.03, "train_curve": curve, "eval_history": [],
         **({"touch_event": event} if event else {})}))
@@ -96,19 +99,29 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
     grid = tmp_path / "grid"
     for protocol in ("P1", "P2"):
         for seed in (0, 1, 2):
-            _fake_run(grid, "r_cam", protocol, seed, 0.95 if seed == 1 else 0.9, built=protocol == "P1")
+            # P2's r_cam with TD3 alone (the laptop budget's): its runs keep the reward's key
+            _fake_run(grid, "r_cam", protocol, seed, 0.95 if seed == 1 else 0.9, built=protocol == "P1",
+                      algorithm="td3" if protocol == "P2" else "ddpg")
             _fake_run(grid, "r_cart", protocol, seed, 1.0, built=False)
         _fake_run(grid, "r_sparsePen", protocol, 0, 0.0, built=False)
+    _fake_run(grid, "r_cart", "P2", 0, 0.5, built=False, algorithm="td3")  # beside DDPG's r_cart: kept apart
     for seed in (0, 1):  # another terminal event's runs in the same folder: summarised apart, never mixed in
         _fake_run(grid, "r_cam", "P1", seed, 0.5, built=False, event="push")
     _fake_run(grid, "r_sparsePen", "P1", 0, 0.0, built=False, event="push")
     (grid / "seed0" / "stages").mkdir()
     (grid / "seed0" / "stages" / "results.json").write_text("{}")  # not a stage-3 result: skipped
+    paper = tmp_path / "paper"  # a second grid in the paper's setting: shown beside this one
+    _fake_run(paper, "r_cart", "P2", 0, 0.96, built=False)
     out = tmp_path / "results"
-    summary = report.aggregate(grid, out, name="g", command="python recipes/reproduce.py name=g")
+    cfg = compose("reproduce", ["name=g", f"out_dir={grid}", f"results_dir={out}", "run=false",
+                                f"paper_setting_dir={paper}"])
+    summary = reproduce.main(cfg, launcher=[], command="python recipes/reproduce.py name=g")
     written = json.loads((out / "summary.json").read_text())
     assert written == json.loads(json.dumps(summary, default=str).replace("NaN", "null"))
-    assert set(written) == {"P1", "P2", "push"} and set(written["P1"]) == {"cam", "cart", "sparse_pen"}
+    assert set(written) == {"P1", "P2", "push", "paper_setting"} and set(written["P1"]) == {"cam", "cart", "sparse_pen"}
+    assert written["paper_setting"]["P2"]["cart"]["test_success"] == [0.96]
+    with pytest.raises(FileNotFoundError, match="paper_setting_dir .*no finished touch run"):
+        report.aggregate(grid, tmp_path / "r2", paper_setting_dir=tmp_path / "empty")
     push = written["push"]["P1"]  # the push experiment's schema: cam, cart, sparse
     assert set(written["push"]) == {"P1"} and set(push) == {"cam", "sparse"}
     assert push["cam"]["test_success"] == [0.5, 0.5] and push["cam"]["test_success_perturbed"] == [0.25, 0.25]
@@ -119,8 +132,13 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
     assert cam["palm_facing_share"] == [0.9] * 3 and cam["test_success_perturbed"] == [0.45, 0.475, 0.45]
     assert written["P2"]["cam"]["stages_wall_s"] == [None] * 3  # P1's runs built the stages, P2's reused them
     assert written["P1"]["sparse_pen"]["test_success"] == [0.0] and written["P2"]["cart"]["test_episodes"] == 1000
+    assert set(written["P2"]) == {"cam", "cart", "cart_td3", "sparse_pen"} and written["P2"]["cam"]["algorithm"] == "td3"
+    assert written["P2"]["cart"]["test_success"] == [1.0] * 3 and written["P2"]["cart_td3"]["test_success"] == [0.5]
     readme = (out / "README.md").read_text()
-    for text in ("94.9 %", "95.4 %", "100 %", "≈ 0", "python recipes/reproduce.py name=g", "| P2 | 20 | 40000 |",
+    for text in ("94.9 %", "95.4 %", "100 %", "≈ 0", "python recipes/reproduce.py name=g", "| P2 | ddpg, td3 | ddpg | 20 | 40000 |",
+                 "| `r_cart` (td3) | not run |  | — | 50.0 ± 0.0 % | 50 | — |",
+                 "| `r_cart` | P2 | paper setting (ddpg) | 20 | 96.0 ± 0.0 % | 96 | 96 | 50.0 min | 95.4 % |",
+                 "| `r_cart` | P2 | ours (ddpg) | 20 | 100.0 ± 0.0 % | 100, 100, 100 | 100, 100, 100 |",
                  "Test CPU, 2 cores", "wandb sync", "`r_sparsePen`", "91.7 ± 2.9 %",
                  "## Another terminal event: `touch_event=push`", "| `r_cam` | P1 | 50.0 ± 0.0 % | 50, 50 | 50, 50 | 25.0 % | 20 |"):
         assert text in readme, text
