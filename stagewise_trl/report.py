@@ -289,6 +289,16 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
             mean, seeds = success_cell(summary[p].get(key))
             row += [mean, seeds, PAPER.get(p, {}).get(key, "—")]
         lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "The last policy's test (the policy at the end of training), per seed:", "",
+              "| reward | " + " | ".join(f"{p} last policy (mean ± sd) | {p} per seed (%)" for p in protocols) + " |",
+              "|---|" + "---|---|" * len(protocols)]
+    for key in keys:
+        row = [_label(key, rewards)]
+        for p in protocols:
+            e = summary[p].get(key)
+            row += list(success_cell({**e, "test_success": e["test_success_last"], "mean": _mean(e["test_success_last"]),
+                                      "std": _std(e["test_success_last"])} if e else None))
+        lines.append("| " + " | ".join(row) + " |")
     any_entry = next(iter(summary[protocols[0]].values())) if protocols else None
     lines += ["", f"Policy tested: {any_entry['policy'] if any_entry else 'best'} (best: the policy of the best "
               "noise-free evaluation during training; the last policy's success is `test_success_last` in summary.json), "
