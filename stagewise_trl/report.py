@@ -235,15 +235,16 @@ def _event_lines(summary: dict) -> list[str]:
         lines += ["", f"## Another terminal event: `touch_event={event}`", "",
                   "The same rewards and stages with another event ending the episode and earning r_sparse "
                   "(the shaping unchanged).", "",
-                  "| reward | protocol | best policy (mean) | per seed (%) | last policy per seed (%) | "
-                  "perturbed, best (mean) | training episodes |", "|---|---|---|---|---|---|---|"]
+                  "| reward | protocol | algorithm | best policy (mean) | per seed (%) | last policy per seed (%) | "
+                  "perturbed, best (mean) | training episodes |", "|---|---|---|---|---|---|---|---|"]
         for protocol, entries in summary[event].items():
             for key, e in entries.items():
                 mean, seeds = success_cell(e)
                 last = ", ".join(f"{100 * x:.0f}" for x in e["test_success_last"] if x is not None)
                 perturbed = _pct(_mean(e.get("test_success_perturbed", []))) if protocol == "P1" else "—"
-                lines.append(f"| {_label(key, rewards)} | {protocol} | {mean} | {seeds} | {last} | {perturbed} | "
-                             f"{e['episodes']} |")
+                eps = e["episodes"] if not isinstance(e["episodes"], list) else f"{min(e['episodes'])}–{max(e['episodes'])}"
+                lines.append(f"| {_label(key, rewards)} | {protocol} | {e['algorithm']} | {mean} | {seeds} | {last} | {perturbed} | "
+                             f"{eps} |")
     return lines
 
 

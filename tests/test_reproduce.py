@@ -140,7 +140,7 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
                  "| `r_cart` | P2 | paper setting (ddpg) | 20 | 96.0 ± 0.0 % | 96 | 96 | 50.0 min | 95.4 % |",
                  "| `r_cart` | P2 | ours (ddpg) | 20 | 100.0 ± 0.0 % | 100, 100, 100 | 100, 100, 100 |",
                  "Test CPU, 2 cores", "| `r_cam` | 91.7 ± 2.9 % | 90, 95, 90 | 91.7 ± 2.9 % | 90, 95, 90 |", "wandb sync", "`r_sparsePen`", "91.7 ± 2.9 %",
-                 "## Another terminal event: `touch_event=push`", "| `r_cam` | P1 | 50.0 ± 0.0 % | 50, 50 | 50, 50 | 25.0 % | 20 |"):
+                 "## Another terminal event: `touch_event=push`", "| `r_cam` | P1 | ddpg | 50.0 ± 0.0 % | 50, 50 | 50, 50 | 25.0 % | 20 |"):
         assert text in readme, text
     if importlib.util.find_spec("matplotlib") is not None:
         assert (out / "curves_P1.png").stat().st_size > 1000 and (out / "curves_P2.png").is_file()
