@@ -203,14 +203,21 @@ def _pct(x: float | None) -> str:
     return "—" if x is None else f"{100 * x:.1f} %"
 
 
-def success_cell(entry: dict | None) -> tuple[str, str]:
-    """A summary entry as table cells: "mean ± sd %" and the per-seed percentages."""
+def success_cell(entry: dict | None, field: str = "test_success") -> tuple[str, str]:
+    """A summary entry's per-seed ``field`` (the best policy's test success, or ``test_success_last``) as
+    table cells: "mean ± sd %" and the per-seed percentages."""
     if not entry:
         return "not run", ""
-    m, s = entry["mean"], entry["std"]
+    xs = entry[field]
+    m, s = _mean(xs), _std(xs)
     mean = "—" if m is None else f"{100 * m:.1f} ± {100 * (s or 0):.1f} %"
-    seeds = ", ".join(f"{100 * x:.0f}" if x is not None else "—" for x in entry["test_success"])
+    seeds = ", ".join(f"{100 * x:.0f}" if x is not None else "—" for x in xs)
     return mean, seeds
+
+
+def _per_1000_episodes(entry: dict) -> float | None:
+    """Mean stage-3 wall seconds per 1000 training episodes over an entry's seeds."""
+    return _mean([w / n * 1000 for w, n in zip(entry["wall_s"], entry["train_episodes"]) if w and n])
 
 
 def _minutes(xs: Sequence[float | None]) -> str:
@@ -240,7 +247,7 @@ def _event_lines(summary: dict) -> list[str]:
         for protocol, entries in summary[event].items():
             for key, e in entries.items():
                 mean, seeds = success_cell(e)
-                last = ", ".join(f"{100 * x:.0f}" for x in e["test_success_last"] if x is not None)
+                last = success_cell(e, "test_success_last")[1]
                 perturbed = _pct(_mean(e.get("test_success_perturbed", []))) if protocol == "P1" else "—"
                 eps = e["episodes"] if not isinstance(e["episodes"], list) else f"{min(e['episodes'])}–{max(e['episodes'])}"
                 lines.append(f"| {_label(key, rewards)} | {protocol} | {e['algorithm']} | {mean} | {seeds} | {last} | {perturbed} | "
@@ -264,8 +271,8 @@ def _paper_setting_lines(summary: dict) -> list[str]:
                 if key not in summary[PAPER_SETTING].get(protocol, {}):
                     continue
                 mean, seeds = success_cell(e)
-                last = ", ".join(f"{100 * x:.0f}" for x in e["test_success_last"] if x is not None)
-                per_1000 = _mean([w / n * 1000 for w, n in zip(e["wall_s"], e["train_episodes"]) if w and n])
+                last = success_cell(e, "test_success_last")[1]
+                per_1000 = _per_1000_episodes(e)
                 lines.append(f"| {_label(key, rewards)} | {protocol} | {label} ({e['algorithm']}) | {e['episodes']} | "
                              f"{mean} | {seeds} | {last} | {_minutes([per_1000])} | {PAPER.get(protocol, {}).get(key, '—')} |")
     return lines
@@ -297,8 +304,7 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
         row = [_label(key, rewards)]
         for p in protocols:
             e = summary[p].get(key)
-            row += list(success_cell({**e, "test_success": e["test_success_last"], "mean": _mean(e["test_success_last"]),
-                                      "std": _std(e["test_success_last"])} if e else None))
+            row += list(success_cell(e, "test_success_last"))
         lines.append("| " + " | ".join(row) + " |")
     any_entry = next(iter(summary[protocols[0]].values())) if protocols else None
     lines += ["", f"Policy tested: {any_entry['policy'] if any_entry else 'best'} (best: the policy of the best "
@@ -349,7 +355,7 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
     for p in protocols:
         paper_episodes = PAPER_EPISODES.get(p, (None,))[0]
         for key, e in summary[p].items():
-            per_1000 = _mean([w / n * 1000 for w, n in zip(e["wall_s"], e["train_episodes"]) if w and n])
+            per_1000 = _per_1000_episodes(e)
             projected = per_1000 * paper_episodes / 1000 if per_1000 is not None and paper_episodes else None
             if projected is not None and key in KEYS.values():  # the paper's rewards: 3 seeds
                 grid_s += projected * (1 if key == "sparse_pen" else 3)  # per reward, r_sparsePen once per protocol
