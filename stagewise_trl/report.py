@@ -93,6 +93,10 @@ def _event(res: dict) -> str:
     return res.get("touch_event", PAPER_EVENT)
 
 
+def _of_event(runs: Sequence[dict], event: str = PAPER_EVENT) -> list[dict]:
+    return [r for r in runs if _event(r["results"]) == event]
+
+
 def _reward_key(res: dict) -> str:
     return (KEYS if _event(res) == PAPER_EVENT else EVENT_KEYS).get(res["reward"], res["reward"])
 
@@ -124,9 +128,9 @@ def _stage_wall(summary: dict) -> float | None:
 def summarise(runs: Sequence[dict]) -> dict:
     """{protocol: {reward key: per-seed lists}}: the shape of results/summary.json; the runs of another
     terminal event under {event: {protocol: {reward key: ...}}}."""
-    out: dict[str, Any] = _summarise_event([r for r in runs if _event(r["results"]) == PAPER_EVENT])
+    out: dict[str, Any] = _summarise_event(_of_event(runs))
     for event in sorted({_event(r["results"]) for r in runs} - {PAPER_EVENT}):
-        out[event] = _summarise_event([r for r in runs if _event(r["results"]) == event])
+        out[event] = _summarise_event(_of_event(runs, event))
     return out
 
 
@@ -215,6 +219,12 @@ def success_cell(entry: dict | None, field: str = "test_success") -> tuple[str, 
     return mean, seeds
 
 
+def _episodes_cell(entry: dict) -> str:
+    """An entry's training episodes: one count, or the range over its seeds."""
+    eps = entry["episodes"]
+    return f"{min(eps)}–{max(eps)}" if isinstance(eps, list) else str(eps)
+
+
 def _per_1000_episodes(entry: dict) -> float | None:
     """Mean stage-3 wall seconds per 1000 training episodes over an entry's seeds."""
     return _mean([w / n * 1000 for w, n in zip(entry["wall_s"], entry["train_episodes"]) if w and n])
@@ -249,9 +259,8 @@ def _event_lines(summary: dict) -> list[str]:
                 mean, seeds = success_cell(e)
                 last = success_cell(e, "test_success_last")[1]
                 perturbed = _pct(_mean(e.get("test_success_perturbed", []))) if protocol == "P1" else "—"
-                eps = e["episodes"] if not isinstance(e["episodes"], list) else f"{min(e['episodes'])}–{max(e['episodes'])}"
                 lines.append(f"| {_label(key, rewards)} | {protocol} | {e['algorithm']} | {mean} | {seeds} | {last} | {perturbed} | "
-                             f"{eps} |")
+                             f"{_episodes_cell(e)} |")
     return lines
 
 
@@ -273,7 +282,7 @@ def _paper_setting_lines(summary: dict) -> list[str]:
                 mean, seeds = success_cell(e)
                 last = success_cell(e, "test_success_last")[1]
                 per_1000 = _per_1000_episodes(e)
-                lines.append(f"| {_label(key, rewards)} | {protocol} | {label} ({e['algorithm']}) | {e['episodes']} | "
+                lines.append(f"| {_label(key, rewards)} | {protocol} | {label} ({e['algorithm']}) | {_episodes_cell(e)} | "
                              f"{mean} | {seeds} | {last} | {_minutes([per_1000])} | {PAPER.get(protocol, {}).get(key, '—')} |")
     return lines
 
@@ -412,13 +421,13 @@ def aggregate(out_dir: str | Path, results_dir: str | Path, *, name: str = "grid
         raise FileNotFoundError(f"no stage-3 results.json under {out_dir}: run the grid first (run=true)")
     summary = summarise(runs)
     if paper_setting_dir:
-        paper_runs = [r for r in load_runs(paper_setting_dir) if _event(r["results"]) == PAPER_EVENT]
+        paper_runs = _of_event(load_runs(paper_setting_dir))
         if not paper_runs:
             raise FileNotFoundError(f"paper_setting_dir {paper_setting_dir}: no finished touch run (results.json) "
                                     "under it; give the out_dir of a budget=paper grid, or none")
         summary[PAPER_SETTING] = _summarise_event(paper_runs)
     by: dict[str, dict[str, list[dict]]] = {}  # the curves and videos: the paper's event
-    for (protocol, key), members in _grouped([r for r in runs if _event(r["results"]) == PAPER_EVENT]).items():
+    for (protocol, key), members in _grouped(_of_event(runs)).items():
         by.setdefault(protocol, {})[key] = members
     curves = plot_grid_curves(by, results_dir)
     videos = []

@@ -68,7 +68,7 @@ def test_a_bad_touch_override_fails_before_any_run(reproduce):
 
 
 def _fake_run(out: Path, reward: str, protocol: str, seed: int, success: float, built: bool,
-              event: str | None = None, algorithm: str = "ddpg") -> None:
+              event: str | None = None, algorithm: str = "ddpg", episodes: int = 20) -> None:
     """A stage-3 run's results.json and the touch recipe's summary.json, as touch.py writes them."""
     run = out / f"seed{seed}" / f"{reward}_{protocol}_{algorithm}{'-' + event if event else ''}"
     run.mkdir(parents=True)
@@ -80,7 +80,7 @@ def _fake_run(out: Path, reward: str, protocol: str, seed: int, success: float, 
                                 "other_link_contact_rate": 0.2}})
     curve = [min(1.0, success * i / 20) for i in range(1, 21 + seed)]
     (run / "results.json").write_text(json.dumps({
-        "reward": reward, "protocol": protocol, "algorithm": algorithm, "seed": seed, "train_episodes": 20,
+        "reward": reward, "protocol": protocol, "algorithm": algorithm, "seed": seed, "train_episodes": episodes,
         "frames": 2000, "wall_s": 60.0 + seed, "test": {"last": test, "best": test},
         "random_policy_touch_rate": 0.03, "train_curve": curve, "eval_history": [],
         **({"touch_event": event} if event else {})}))
@@ -112,6 +112,8 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
     (grid / "seed0" / "stages" / "results.json").write_text("{}")  # not a stage-3 result: skipped
     paper = tmp_path / "paper"  # a second grid in the paper's setting: shown beside this one
     _fake_run(paper, "r_cart", "P2", 0, 0.96, built=False)
+    _fake_run(paper, "r_cam", "P2", 0, 0.9, built=False, episodes=30)
+    _fake_run(paper, "r_cam", "P2", 1, 0.9, built=False, episodes=25)  # seeds of different lengths: a range
     out = tmp_path / "results"
     cfg = compose("reproduce", ["name=g", f"out_dir={grid}", f"results_dir={out}", "run=false",
                                 f"paper_setting_dir={paper}"])
@@ -139,6 +141,7 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
                  "| `r_cart` (td3) | not run |  | — | 50.0 ± 0.0 % | 50 | — |",
                  "| `r_cart` | P2 | paper setting (ddpg) | 20 | 96.0 ± 0.0 % | 96 | 96 | 50.0 min | 95.4 % |",
                  "| `r_cart` | P2 | ours (ddpg) | 20 | 100.0 ± 0.0 % | 100, 100, 100 | 100, 100, 100 |",
+                 "| `r_cam` | P2 | paper setting (ddpg) | 25–30 | 90.0 ± 0.0 % | 90, 90 | 90, 90 |",
                  "Test CPU, 2 cores", "| `r_cam` | 91.7 ± 2.9 % | 90, 95, 90 | 91.7 ± 2.9 % | 90, 95, 90 |", "wandb sync", "`r_sparsePen`", "91.7 ± 2.9 %",
                  "## Another terminal event: `touch_event=push`", "| `r_cam` | P1 | ddpg | 50.0 ± 0.0 % | 50, 50 | 50, 50 | 25.0 % | 20 |"):
         assert text in readme, text
