@@ -106,7 +106,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="a smoke run: 40 episodes, 2000 loop steps")
     parser.add_argument("--episodes", type=int, default=200, help="training episodes per setting")
-    parser.add_argument("--upf", type=float, default=0.25, help="ours: updates per robot-step")
+    parser.add_argument("--upf", type=float, default=0.125, help="ours: updates per robot-step")
     parser.add_argument("--batch", type=int, default=128, help="ours: minibatch size")
     parser.add_argument("--num-envs", type=int, default=16, help="ours: robots per env call")
     parser.add_argument("--loop-frames", type=int, default=6000, help="steps of the TD3 vs SB3 loops")

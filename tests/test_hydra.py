@@ -122,7 +122,7 @@ def test_the_laptop_budget_runs_p2_with_td3_at_its_learning_rates_and_p1_with_th
     assert (p1.algorithm, p1.touch.train_episodes, p1.touch.ddpg.actor_lr, p1.touch.ddpg.tau) == ("ddpg", 600, 1e-4, 0.001)
     assert (p2.algorithm, p2.touch.train_episodes, p2.touch.ddpg.actor_lr, p2.touch.ddpg.tau) == ("td3", 6000, 1e-3, 0.005)
     # P2's cheaper updates, its decayed rates and its longer evaluations; P1 keeps the paper's update
-    assert (p2.touch.updates_per_frame, p2.touch.batch_size, p2.touch.num_envs) == (0.25, 128, 16)
+    assert (p2.touch.updates_per_frame, p2.touch.batch_size, p2.touch.num_envs) == (0.125, 128, 16)
     assert (p2.touch.ddpg.lr_final_share, p2.touch.ddpg.compile) == (0.1, "true")
     assert (p2.touch.eval_every_episodes, p2.touch.eval_episodes) == (100, 40)
     assert (p1.touch.updates_per_frame, p1.touch.batch_size, p1.touch.num_envs) == (1.0, 32, 4)

@@ -147,15 +147,16 @@ BUDGETS = {
     # laptop: stage 0 at the recipe's defaults, since stage 1 needs a good detector (2400 x 40 and
     # 6000 x 20 renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed; 30
     # cosine epochs are 40 % cheaper, with a blunter detector: benchmarks/RESULTS.md)
-    # P2 (ours): TD3 at actor lr 1e-3, τ 0.005, both rates decayed to a tenth, 0.25 updates of batch 128
-    # per robot-step on 16 robots, compiled, for 6000 episodes: best policy ≥ 96 % on 3 seeds for r_cam
-    # (each seed's default stages) and r_cart (results/p2_fast_6000/) in 5-8 min of stage 3; the 20-episode evaluations could not tell a 95 % policy
+    # P2 (ours): TD3 at actor lr 1e-3, τ 0.005, both rates decayed to a tenth, 0.125 updates of batch 128
+    # per robot-step on 16 robots, compiled, for 6000 episodes: 3.4x cheaper per episode than the paper's
+    # loop and no worse than 0.25 updates on 3 seeds of r_cart and r_cam (benchmarks/RESULTS.md); the
+    # 20-episode evaluations could not tell a 95 % policy
     # from an 85 % one, so 40 every 100 episodes (the same cost). algorithm=ddpg keeps DDPG's own rates.
     "laptop": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 24_000},
                "stage2": {"total_frames": 24_000},
                "algorithm": {"by": "protocol", "P1": "ddpg", "P2": "td3"},
                "touch": {"train_episodes": {"by": "protocol", "P1": 600, "P2": 6000},
-                         "updates_per_frame": {"by": "protocol", "P1": 1.0, "P2": 0.25},
+                         "updates_per_frame": {"by": "protocol", "P1": 1.0, "P2": 0.125},
                          "batch_size": {"by": "protocol", "P1": 32, "P2": 128},
                          "num_envs": {"by": "protocol", "P1": 4, "P2": 16},
                          "eval_every_episodes": {"by": "protocol", "P1": 50, "P2": 100},
@@ -177,7 +178,7 @@ BUDGETS = {
                        "video_episodes": 0}},
 }
 BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 50 epochs, stages 1-2 24 000 steps, touch P1 600 "
-               "episodes with DDPG, P2 6000 with TD3 at actor lr 1e-3 and tau 0.005 decayed to a tenth, 0.25 updates "
+               "episodes with DDPG, P2 6000 with TD3 at actor lr 1e-3 and tau 0.005 decayed to a tenth, 0.125 updates "
                "of batch 128 per robot-step on 16 robots, compiled) | paper (stage 0 12 000 x 50, "
                "stages 1-2 48 000, touch P1 4000 / P2 40 000 episodes: paper Table II) | tiny (a smoke run of "
                "seconds: CI)")
