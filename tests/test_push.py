@@ -15,10 +15,12 @@ from test_vector_touch import assert_same
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
+from stagewise_trl.config import ConfigError
 from stagewise_trl.models import HandEyeMLP
-from stagewise_trl.stages.touch import make_reward
-from stagewise_trl.tasks import make_env
+from stagewise_trl.stages.touch import TouchConfig, make_reward
+from stagewise_trl.tasks import make_env, scene
 from stagewise_trl.tasks.touch import EVENT_FLAGS
+from stagewise_trl.transforms import CameraSpaceShaping, FollowingCameraSpaceShaping
 
 
 def _palm_xy() -> tuple[float, float]:
@@ -89,3 +91,27 @@ def test_the_unchanged_rewards_compose_with_the_push_event(reward):
 def test_a_bad_push_fails_at_construction_naming_what_is_valid(options, message):
     with pytest.raises(ValueError, match=message):
         make_env("touch", **options)
+
+
+def test_the_following_target_stays_with_the_pushed_ball():
+    # the paper's r_cam target stays where the ball lay; the following one moves with the ball, so the
+    # palm pushing it is nearer the following target (analytic gazes at the hand and ball: no f_eta)
+    td, _ = _scripted_push((0.0, 0.004, 0.0), (0.0, 1.0))
+    assert td["ball_pushed"].item()
+    start = torch.as_tensor(scene.fixation_angles(np.array([*_palm_xy(), scene.TABLE_HEIGHT + scene.BALL_RADIUS])),
+                            dtype=torch.float32)
+    hand = ("privileged", "hand_fixation_q_camera")
+    fixed = CameraSpaceShaping(start, q_virt_key=hand, touch_key="ball_pushed")
+    following = FollowingCameraSpaceShaping(start, start, q_virt_key=hand, touch_key="ball_pushed")
+    moved = float(torch.linalg.vector_norm(td["privileged", "object_fixation_q_camera"] - start))
+    assert moved > 0.05                                    # the push moved the gaze at the ball
+    assert following.distance(td).item() < fixed.distance(td).item() - 0.5 * moved
+
+
+def test_the_following_target_is_r_cams_with_a_fixed_ball_only():
+    with pytest.raises(ConfigError, match=r"target_follows_ball.*reward='r_cart'"):
+        TouchConfig(reward="r_cart", target_follows_ball=True)
+    with pytest.raises(ConfigError, match=r"target_follows_ball.*ball='random'"):
+        TouchConfig(ball="random", target_follows_ball=True)
+    transforms = make_reward("r_cam", q_fix=torch.zeros(3), f_eta=HandEyeMLP(), q_start=torch.zeros(3))
+    assert isinstance(transforms[-1], FollowingCameraSpaceShaping)

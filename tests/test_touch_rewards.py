@@ -43,6 +43,7 @@ from stagewise_trl.transforms import (
     CameraSpaceShaping,
     CartesianShaping,
     ContactBacktrack,
+    FollowingCameraSpaceShaping,
     HandEyeLookup,
     SparsePenalty,
 )
@@ -103,12 +104,19 @@ def r_cam_oracle():
                               q_virt_key=("privileged", "hand_fixation_q_camera"))
 
 
+def r_cam_following():
+    # stage 1's q_fix 0.05 rad off the analytic gaze at the ball's start, as a learned one is
+    return Compose(HandEyeLookup(hand_eye()),
+                   FollowingCameraSpaceShaping([q + 0.05 for q in Q_FIX], Q_FIX))
+
+
 def r_cart():
     return CartesianShaping()
 
 
-REWARDS = [r_sparse_pen, r_cam, r_cam_observation, r_cam_oracle, r_cart]
+REWARDS = [r_sparse_pen, r_cam, r_cam_observation, r_cam_oracle, r_cam_following, r_cart]
 WRITES = {r_sparse_pen: [("next", "reward")], r_cam: ["q_virt", ("next", "q_virt"), ("next", "reward")],
+          r_cam_following: ["q_virt", ("next", "q_virt"), ("next", "reward")],
           r_cam_observation: ["q_virt", ("next", "q_virt"), "r_cam", ("next", "r_cam")],
           r_cam_oracle: [("next", "reward")], r_cart: [("next", "reward")]}
 
@@ -158,6 +166,23 @@ def test_camera_space_shaping_nested_keys_and_key_target():
                          "palm_touch"]
     torch.testing.assert_close(t(td)["reward"], torch.tensor([[0.0], [-1.0 / 30]]))
     assert t.q_fix is None and t.q_fix_key == ("privileged", "object_fixation_q_camera")
+
+
+def test_following_target_moves_as_the_gaze_at_the_object_moves():
+    # q_fix keeps stage 1's offset from the analytic start gaze; the target moves by the gaze's motion
+    q_start, q_fix = torch.tensor(Q_FIX), torch.tensor(Q_FIX) + torch.tensor([0.0, 0.1, 0.0])
+    moved = torch.tensor([0.0, 0.3, 0.4])
+    gaze = torch.stack([q_start, q_start + moved])
+    q_virt = torch.stack([q_fix, q_fix])                   # the hand where the ball lay
+    td = TensorDict({"q_virt": q_virt, "privileged": {"object_fixation_q_camera": gaze},
+                     "ball_pushed": torch.tensor([[False], [True]])}, batch_size=[2])
+    t = FollowingCameraSpaceShaping(q_fix, q_start, touch_key="ball_pushed")
+    # at the start the term is 0; after the ball's gaze moved by 0.5 rad the hand is 0.5 rad behind
+    torch.testing.assert_close(t(td)["reward"], torch.tensor([[0.0], [1.0 - 0.5 / 30]]))
+    assert t.in_keys == ["q_virt", ("privileged", "object_fixation_q_camera"), "ball_pushed"]
+    assert set(dict(t.named_buffers())) == {"q_fix", "q_start"} and t.c_cam == pytest.approx(C_CAM)
+    with pytest.raises(ValueError, match=r"q_start must have shape \(3,\).*got \(2,\)"):
+        FollowingCameraSpaceShaping(Q_FIX, [0.0, 0.0])
 
 
 def test_q_fix_is_a_buffer():
@@ -277,7 +302,7 @@ def test_replay_relabel_equals_online(make_transform):
     batch = rb.sample()
     expected = online[batch["index"]]
     for key in written:
-        if make_transform in (r_cam, r_cam_observation):
+        if make_transform in (r_cam, r_cam_observation, r_cam_following):
             # f_eta's matmul on 50 rows may round differently from the env's 2 rows (BLAS
             # blocking): equal to float32 rounding, not bit for bit
             torch.testing.assert_close(batch[key], expected[key], rtol=1e-6, atol=1e-7, msg=str(key))

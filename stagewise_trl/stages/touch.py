@@ -7,6 +7,8 @@ is a transform on the touch env (``stagewise_trl.transforms``):
   no privileged data;
 * ``r_cam_oracle`` (ablation, ours): the same reward with the analytic hand-eye and ball-fixation
   angles, i.e. r_cam with perfect stages 1-2;
+* ``target_follows_ball=true`` (ours, for pushing): r_cam with FollowingCameraSpaceShaping, the
+  target moved as the gaze at the ball moves;
 * ``r_cart`` (baseline): CartesianShaping on the privileged palm and ball positions;
 * ``r_sparsePen`` (baseline): SparsePenalty.
 
@@ -51,6 +53,7 @@ from stagewise_trl.transforms import (
     CameraSpaceShaping,
     CartesianShaping,
     ContactBacktrack,
+    FollowingCameraSpaceShaping,
     HandEyeLookup,
     SparsePenalty,
 )
@@ -100,6 +103,10 @@ class TouchConfig:
     push_direction: tuple[float, ...] = param(PUSH_DIRECTION, "touch_event=push: the push's (x, y) direction on the "
                                                               "table (our choice: +y, sideways)",
                                               legacy=PUSH_DIRECTION)
+    target_follows_ball: bool = param(False, "r_cam: the shaping target moves as the gaze at the ball moves "
+                                             "(FollowingCameraSpaceShaping, ours, for touch_event=push; the motion "
+                                             "read from the analytic gaze) | false: it stays at q_fix (the paper)",
+                                      legacy=False)
     ball_pool_size: int = param(64, "ball=random: training positions, each with its own q_fix (our choice)")
     test_ball_positions: int = param(16, "ball=random: held-out test positions (our choice)")
     backtrack: bool = param(True, "the paper's training-time contact trick (ContactBacktrack)")
@@ -145,6 +152,9 @@ class TouchConfig:
                 "test, init and video episodes must be >= 0")
         require(self.sigma_trans >= 0 and self.sigma_rot >= 0, "exploration sigmas must be >= 0")
         require(len(self.ball_xy) == 2, f"ball_xy needs 2 values (m), got {self.ball_xy}")
+        require(not self.target_follows_ball or (self.reward == "r_cam" and self.ball == "fixed"),
+                f"target_follows_ball moves r_cam's target with ball=fixed; got reward={self.reward!r}, "
+                f"ball={self.ball!r} (r_cam_oracle's and r_cart's targets follow the ball already)")
         make_env("touch", ball_xy=tuple(self.ball_xy), protocol=self.protocol)  # an unreachable ball fails here
         self.trainer_config()
 
@@ -218,19 +228,25 @@ def ball_positions(cfg: TouchConfig) -> dict[str, np.ndarray] | None:
 
 
 def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEyeMLP | None = None,
-                q_fix_key: str | None = None, touch_key: str = "palm_touch") -> list:
+                q_fix_key: str | None = None, touch_key: str = "palm_touch",
+                q_start: torch.Tensor | None = None) -> list:
     """The reward transforms of ``reward`` (see the module docstring).
 
     r_cam reads q_fix from ``q_fix_key`` when given (ball=random: the head is held at each episode's
     q_fix, so ``"q_camera"``), else holds the tensor ``q_fix``. ``touch_key``: the flag that earns
-    r_sparse (``palm_touch_strict`` with the strict touch event).
+    r_sparse (``palm_touch_strict`` with the strict touch event). ``q_start``: the analytic gaze at the
+    ball's start, which makes r_cam's target follow the ball (:class:`FollowingCameraSpaceShaping`).
     """
     choice("reward", reward, REWARDS)
     if reward == "r_cam":
         if (q_fix is None and q_fix_key is None) or f_eta is None:
             raise ValueError("r_cam needs q_fix (stage 1 on the ball) and f_eta (stage 2): run stages 0-2 first")
-        shaping = (CameraSpaceShaping(q_fix_key=q_fix_key, touch_key=touch_key) if q_fix_key is not None
-                   else CameraSpaceShaping(q_fix, touch_key=touch_key))
+        if q_start is not None:
+            shaping = FollowingCameraSpaceShaping(q_fix, q_start, touch_key=touch_key)
+        elif q_fix_key is not None:
+            shaping = CameraSpaceShaping(q_fix_key=q_fix_key, touch_key=touch_key)
+        else:
+            shaping = CameraSpaceShaping(q_fix, touch_key=touch_key)
         return [HandEyeLookup(f_eta), shaping]
     if reward == "r_cam_oracle":
         return [CameraSpaceShaping(q_fix_key=("privileged", "object_fixation_q_camera"),
@@ -301,7 +317,8 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict[str, torch.Tensor]
     plan = BallPlan.of(cfg, q_fix)
     reward = make_reward(cfg.reward, q_fix=q_fix if cfg.ball == "fixed" else None, f_eta=f_eta,
                          q_fix_key="q_camera" if cfg.ball == "random" else None,
-                         touch_key=EVENT_FLAGS[cfg.touch_event])  # fails before any training
+                         touch_key=EVENT_FLAGS[cfg.touch_event],
+                         q_start=_analytic_q_fix(cfg.ball_xy) if cfg.target_follows_ball else None)  # fails early
     run = _TouchRun(cfg, plan, reward)
     try:
         return run.train_test_report(random_rate)

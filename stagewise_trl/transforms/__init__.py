@@ -18,6 +18,7 @@ from stagewise_trl.transforms.touch_rewards import (  # noqa: F401
     SPARSE_SUCCESS,
     CameraSpaceShaping,
     CartesianShaping,
+    FollowingCameraSpaceShaping,
     SparsePenalty,
     sparse_reward,
 )

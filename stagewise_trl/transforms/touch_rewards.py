@@ -4,6 +4,8 @@
 * :class:`CameraSpaceShaping` — r_cam = c_cam * ||q_fix - q_virt||_2 + r_sparse (eqs. 9-10), the
   method's weakly supervised reward: q_virt = f_eta(q_robot) comes from :class:`HandEyeLookup`,
   q_fix from the stage-1 object fixation. It reads no privileged key.
+* :class:`FollowingCameraSpaceShaping` — r_cam whose target moves as the gaze at the object moves
+  (ours, for pushing: the paper's target stays where the object lay).
 * :class:`CartesianShaping` — r_cart = c_cart * ||X_palm - X_target||_2 + r_sparse (§IV-B), the
   baseline that needs 3-D positions: the one reward that reads ``privileged``.
 
@@ -27,7 +29,7 @@ from stagewise_trl.transforms._offline import require_shape
 from stagewise_trl.transforms._reward import RewardTransform
 
 __all__ = ["SPARSE_SUCCESS", "SPARSE_PENALTY", "C_CAM", "C_CART", "sparse_reward",
-           "SparsePenalty", "CameraSpaceShaping", "CartesianShaping"]
+           "SparsePenalty", "CameraSpaceShaping", "FollowingCameraSpaceShaping", "CartesianShaping"]
 
 SPARSE_SUCCESS = 1.0      # paper eq. 8 and §IV-B: the reward of a palm touch
 SPARSE_PENALTY = -0.0125  # paper §IV-B (r_sparsePen): every step without a palm touch
@@ -42,6 +44,21 @@ def sparse_reward(touch: torch.Tensor) -> torch.Tensor:
 
 def _check_slope(value: float, name: str, paper: float) -> float:
     return check_real(name, value, lt=0.0, note=f"paper: {name} < 0, Table I: {paper:.6g}")
+
+
+def _camera_angles(name: str, value) -> torch.Tensor:
+    """A (3,) float32 copy of camera angles (rad: tilt, pan_left, pan_right), or an error naming ``name``."""
+    try:
+        q = torch.as_tensor(value, dtype=torch.float32).detach().clone()
+    except (TypeError, ValueError, RuntimeError) as err:  # torch's message names no argument
+        raise ValueError(f"{name} must be 3 finite numbers (rad: tilt, pan_left, pan_right), got {value!r} "
+                         f"({type(err).__name__}: {err})") from err
+    if q.shape != (3,):
+        raise ValueError(f"{name} must have shape (3,) (tilt, pan_left, pan_right), got {tuple(q.shape)}; "
+                         "for a per-robot or per-episode target give q_fix_key instead")
+    if not torch.isfinite(q).all():
+        raise ValueError(f"{name} must be finite, got {q.tolist()}")
+    return q
 
 
 class SparsePenalty(RewardTransform):
@@ -208,20 +225,7 @@ class CameraSpaceShaping(_DistanceShaping):
             raise ValueError("give exactly one of q_fix (a (3,) constant) and q_fix_key (an observation key); "
                              f"got q_fix={q_fix!r}, q_fix_key={q_fix_key!r}")
         super().__init__(q_virt_key, q_fix_key, slope=c_cam, touch_key=touch_key, out_key=out_key)
-        if q_fix is not None:
-            try:
-                q = torch.as_tensor(q_fix, dtype=torch.float32).detach().clone()
-            except (TypeError, ValueError, RuntimeError) as err:  # torch's message names no argument
-                raise ValueError(f"q_fix must be 3 finite numbers (rad: tilt, pan_left, pan_right), got {q_fix!r} "
-                                 f"({type(err).__name__}: {err})") from err
-            if q.shape != (3,):
-                raise ValueError(f"q_fix must have shape (3,) (tilt, pan_left, pan_right), got {tuple(q.shape)}; "
-                                 "for a per-robot or per-episode target give q_fix_key instead")
-            if not torch.isfinite(q).all():
-                raise ValueError(f"q_fix must be finite, got {q.tolist()}")
-        else:
-            q = None
-        self.register_buffer("q_fix", q)
+        self.register_buffer("q_fix", None if q_fix is None else _camera_angles("q_fix", q_fix))
 
     # the paper's names for the shared attributes (read-only, so they cannot drift apart)
     q_virt_key = property(lambda self: self.point_key)
@@ -233,6 +237,67 @@ class CameraSpaceShaping(_DistanceShaping):
 
     def _target_dim(self, observation_spec: Composite) -> int:
         return 3 if self.q_fix_key is None else super()._target_dim(observation_spec)
+
+
+class FollowingCameraSpaceShaping(_DistanceShaping):
+    """r_cam with a target that follows the object (ours): c_cam * ||q_fix + (q_obj - q_obj0) - q_virt||_2 + r_sparse.
+
+    The paper's r_cam draws the hand to q_fix, the gaze at the object where it lay. That suits a
+    touch; a push moves the object, and then the fixed target pulls the hand back to the push's
+    start. Here the target is stage 1's q_fix moved by as much as the gaze at the object moved since
+    the start (q_obj now minus q_obj0 at the start), so stage 1's own error is kept and only the
+    motion is added: the camera-space counterpart of r_cart, whose target is the object's position
+    now. A weakly supervised q_obj is the head tracking the object with stage 1's policy, which needs
+    the renders at every step; the touch env's ``("privileged", "object_fixation_q_camera")``
+    (the analytic gaze at the ball) stands in for it, so this reward reads one privileged key.
+
+    Args:
+        q_fix: (3,) stage 1's gaze at the object at the start (rad), a buffer.
+        q_start: (3,) the gaze at the object at the start as ``object_gaze_key`` reports it (with the
+            analytic key: the analytic fixation of the ball's start), a buffer.
+        object_gaze_key: the gaze at the object now (default ``("privileged", "object_fixation_q_camera")``).
+        c_cam, q_virt_key, touch_key, out_key: as :class:`CameraSpaceShaping`.
+        in_keys / out_keys: TorchRL's spelling: ``[q_virt_key, object_gaze_key, touch_key]`` / ``[out_key]``.
+
+    Spec: ``Unbounded`` float32 (1,) (at most 1).
+
+    Examples:
+        >>> from stagewise_trl.models import HandEyeMLP
+        >>> from stagewise_trl.tasks import make_env
+        >>> from stagewise_trl.transforms import HandEyeLookup
+        >>> from torchrl.envs import Compose, TransformedEnv
+        >>> shaping = FollowingCameraSpaceShaping(q_fix=[0.5, 0.1, -0.1], q_start=[0.5, 0.1, -0.1])
+        >>> env = TransformedEnv(make_env("touch", num_envs=2), Compose(HandEyeLookup(HandEyeMLP()), shaping))
+        >>> env.rollout(3)["next", "reward"].shape
+        torch.Size([2, 3, 1])
+    """
+
+    slope_name = "c_cam"
+    paper_slope = C_CAM
+    key_names = ("q_virt_key", "object_gaze_key")
+    input_hints = CameraSpaceShaping.input_hints
+
+    def __init__(self, q_fix: torch.Tensor | Sequence[float], q_start: torch.Tensor | Sequence[float], *,
+                 object_gaze_key: NestedKey = ("privileged", "object_fixation_q_camera"), c_cam: float = C_CAM,
+                 q_virt_key: NestedKey = "q_virt", touch_key: NestedKey = "palm_touch", out_key: NestedKey = "reward",
+                 in_keys: Sequence[NestedKey] | None = None, out_keys: Sequence[NestedKey] | None = None):
+        q_virt_key, object_gaze_key, touch_key = torchrl_keys(
+            "FollowingCameraSpaceShaping", "in_keys", in_keys,
+            [("q_virt_key", q_virt_key, "q_virt"),
+             ("object_gaze_key", object_gaze_key, ("privileged", "object_fixation_q_camera")),
+             ("touch_key", touch_key, "palm_touch")])
+        (out_key,) = torchrl_keys("FollowingCameraSpaceShaping", "out_keys", out_keys, [("out_key", out_key, "reward")])
+        super().__init__(q_virt_key, object_gaze_key, slope=c_cam, touch_key=touch_key, out_key=out_key)
+        self.register_buffer("q_fix", _camera_angles("q_fix", q_fix))
+        self.register_buffer("q_start", _camera_angles("q_start", q_start))
+
+    q_virt_key = property(lambda self: self.point_key)
+    object_gaze_key = property(lambda self: self.target_key)
+    c_cam = property(lambda self: self.slope)
+
+    def target(self, tensordict: TensorDictBase) -> torch.Tensor:
+        gaze = super().target(tensordict).to(torch.float32)
+        return self.q_fix.to(gaze.device) + (gaze - self.q_start.to(gaze.device))
 
 
 class CartesianShaping(_DistanceShaping):
