@@ -47,6 +47,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
 from stagewise_trl.artifacts import ArtifactError, atomic_write_text, load_artifact, save_artifact
+from stagewise_trl.averaging import ParameterAverage
 from stagewise_trl.config import choice, flat_dict, param, require, result_key, to_dict
 from stagewise_trl.evaluation import Evaluation
 from stagewise_trl.exploration import NoisyActor
@@ -91,6 +92,10 @@ class TrainerConfig:
                                       "policies are never its best skips their evaluations)", legacy=0)
     best_window: int = param(1, "evaluations averaged into the score the best policy is picked on (our choice: 1, "
                                 "each alone; more tells policies apart beyond one evaluation's noise)", legacy=1)
+    policy_average: float = param(0.0, "weight of each update in an exponential average of the actor's parameters, "
+                                       "which is then the policy evaluated, picked as the best and saved as the "
+                                       "last (our choice: 0, the actor itself; 1e-3 spans about 1000 updates)",
+                                  legacy=0.0)
     checkpoint_every_frames: int = param(10_000, "frames between checkpoints (our choice)")
     checkpoint_replay: bool = param(True, "store the replay buffer in checkpoints (our choice; for pixel stages it is "
                                           "GBs: off makes a resumed run refill the buffer from scratch)")
@@ -129,6 +134,7 @@ class TrainerConfig:
             require(getattr(self, name) % self.frames_per_batch == 0,
                     f"{name}={getattr(self, name)} must be a multiple of frames_per_batch={self.frames_per_batch}")
         require(self.updates_per_frame >= 0, "updates_per_frame must be >= 0")
+        require(0.0 <= self.policy_average < 1.0, f"policy_average must lie in [0, 1), got {self.policy_average}")
         choice("wandb_mode", self.wandb_mode, WANDB_MODES)
 
 
@@ -192,6 +198,10 @@ class OffPolicyTrainer:
         self.evaluation = evaluation
         self.on_batch = list(on_batch)
         self.extra_state = dict(extra_state or {})
+        # the policy a run evaluates and keeps: the actor, or the average of its parameters
+        self.average = ParameterAverage(actor, config.policy_average) if config.policy_average > 0 else None
+        if self.average is not None:
+            self.extra_state["policy_average"] = self.average
         for i, cb in enumerate(self.on_batch):
             if hasattr(cb, "state_dict") and hasattr(cb, "load_state_dict"):
                 self.extra_state.setdefault(f"on_batch.{i}.{type(cb).__name__}", cb)
@@ -228,6 +238,11 @@ class OffPolicyTrainer:
         self.next_checkpoint = config.checkpoint_every_frames
         self.resumed_from: int | None = None
         self.loggers = RunLoggers()
+
+    @property
+    def kept_actor(self) -> TensorDictModule:
+        """The policy evaluated and saved as best and last: the actor, or its parameter average."""
+        return self.actor if self.average is None else self.average.module
 
     @property
     def score_name(self) -> str:
@@ -280,8 +295,9 @@ class OffPolicyTrainer:
             raise ValueError("this trainer has no evaluation (pass evaluation= to OffPolicyTrainer)")
         episodes = self.config.eval_episodes if episodes is None else episodes
         seed = self.config.seed + 1_000_003 * (1 + len(self.eval_history)) if seed is None else seed
+        policy = self.policy if self.average is None else self.average.module  # noise-free either way
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-            return dict(self.evaluation(self.policy, episodes=episodes, seed=seed))
+            return dict(self.evaluation(policy, episodes=episodes, seed=seed))
 
     def _run_eval(self) -> dict:
         res = self.evaluate()
@@ -294,7 +310,7 @@ class OffPolicyTrainer:
         score = float(np.mean([*window, float(res[name])]))
         if score > self.best_score:
             self.best_score = score
-            save_artifact(self.best_policy_path, {"actor": self.actor.state_dict(), name: score,
+            save_artifact(self.best_policy_path, {"actor": self.kept_actor.state_dict(), name: score,
                                                   "score_name": name, "frames": self.frames},
                           kind="policy", config=self.full_config)
         drop = self.best_score - score
@@ -375,7 +391,7 @@ class OffPolicyTrainer:
             if not keep_loggers_open:
                 self.loggers.close()
         # the last policy beside the best one, for replays (recipes/play.py policy=last)
-        save_artifact(self.last_policy_path, {"actor": self.actor.state_dict(), "frames": self.frames},
+        save_artifact(self.last_policy_path, {"actor": self.kept_actor.state_dict(), "frames": self.frames},
                       kind="policy", config=self.full_config)
         return self._write_summary()
 
@@ -414,6 +430,8 @@ class OffPolicyTrainer:
             if n > 0:
                 for batch in self._sample_batches(n):
                     out = self.update(batch, frame=self.frames)
+                if self.average is not None:
+                    self.average.update(n)
         collector.update_policy_weights_()
         self._clock.update_s += time.perf_counter() - t1
         return self._update_metrics(out) if out is not None else {}

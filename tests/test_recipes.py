@@ -101,6 +101,19 @@ def test_strict_touch_event_is_the_terminal_event_the_sparse_reward_and_the_succ
     assert all("strict_touch_share" in t for t in results["test"]["last"].values())
 
 
+def test_a_policy_average_is_what_stage_3_keeps_and_tests(tmp_path):
+    touch = _load("touch")
+    cfg = compose("touch", [f"out_dir={tmp_path}", "reward=r_cart", "touch.policy_average=0.01",
+                            "touch.init_random_episodes=1", *TINY_CHAIN])
+    touch.main(cfg)
+    run = Path(cfg.run_dir)
+    results = json.loads((run / "results.json").read_text())
+    trained = json.loads((run / "train" / "summary.json").read_text())
+    assert results["config"]["policy_average"] == 0.01 and run.name.startswith("r_cart_P1_ddpg_tiny-")
+    assert trained["updates"] > 0 and trained["policy_average"] == {"rate": 0.01, "updates": trained["updates"]}
+    assert set(results["test"]["last"]) == {"exact", "perturbed"}
+
+
 def test_random_ball_baseline_holds_the_head_at_the_analytic_gaze_of_each_ball(tmp_path):
     import numpy as np
 

@@ -15,6 +15,7 @@ from torchrl.envs.transforms import Transform
 from toy_env import PointReachEnv, make_toy_models, make_toy_trainer
 
 from stagewise_trl.artifacts import ArtifactError, load_artifact
+from stagewise_trl.averaging import ParameterAverage
 from stagewise_trl.config import ConfigError
 from stagewise_trl.evaluation import EpisodeSuccess, TrainSuccessCounter
 from stagewise_trl.exploration import make_exploration
@@ -222,6 +223,40 @@ def test_checkpoint_from_another_configuration_is_refused(tmp_path):
     # cosmetic fields (progress bar, wandb mode) may change on resume
     same = make_toy_trainer(_config(tmp_path, **small, progress=True))
     assert same.train()["resumed_from"] == 200
+
+
+def test_the_parameter_average_moves_by_its_rate_per_update():
+    source = torch.nn.Linear(2, 1)
+    average = ParameterAverage(source, 0.1)
+    start = average.module.weight.clone()
+    with torch.no_grad():
+        source.weight.add_(1.0)                          # the source jumps; the average follows geometrically
+    average.update(3)
+    expected = source.weight + (1 - 0.1) ** 3 * (start - source.weight)
+    torch.testing.assert_close(average.module.weight, expected)
+    assert not average.module.weight.requires_grad and average.updates == 3
+    with pytest.raises(ValueError, match=r"policy_average must be a finite number > 0 and < 1.*got 1.0"):
+        ParameterAverage(source, 1.0)
+
+
+def test_a_run_with_a_policy_average_evaluates_keeps_and_resumes_the_average(tmp_path):
+    cfg = _config(tmp_path, policy_average=0.02)
+    trainer = make_toy_trainer(cfg)
+    summary = trainer.train()
+    averaged, online = trainer.kept_actor.state_dict(), trainer.actor.state_dict()
+    assert trainer.kept_actor is not trainer.actor and summary["policy_average"]["updates"] == summary["updates"]
+    assert any(not torch.equal(averaged[k], online[k]) for k in online.keys())
+    last = load_artifact(tmp_path / "run" / "last_policy.pt", kind="policy")["payload"]["actor"]
+    assert all(torch.equal(last[k], averaged[k]) for k in averaged.keys())     # the average is the last policy
+    seed = 99
+    on_average = trainer.evaluation(trainer.kept_actor, episodes=5, seed=seed)["success_rate"]
+    assert trainer.evaluate(episodes=5, seed=seed)["success_rate"] == on_average
+    trainer.close()
+    resumed = make_toy_trainer(_config(tmp_path, policy_average=0.02))
+    resumed.load_checkpoint()
+    assert all(torch.equal(resumed.kept_actor.state_dict()[k], averaged[k]) for k in averaged.keys())
+    with pytest.raises(ConfigError, match=r"policy_average must lie in \[0, 1\), got 1.5"):
+        _config(tmp_path, policy_average=1.5)
 
 
 def test_config_errors_fail_at_start(tmp_path):

@@ -124,6 +124,9 @@ class TouchConfig:
     best_window: int = param(3, "evaluations averaged into the score the best policy is picked on (our choice: 3, "
                                 "60 episodes: one 20-episode evaluation moves by ±0.1 between equal policies)",
                              legacy=1)
+    policy_average: float = param(0.0, "weight of each update in the average of the actor's parameters that is "
+                                       "evaluated and kept as the best and last policy (our choice: 0, the actor; "
+                                       "the trainer's policy_average)", legacy=0.0)
     test_episodes: int = param(0, "test episodes; 0 = the paper's (P1 300 exact + 300 perturbed, P2 1000)")
     window: int = param(50, "training touching frequency over the last N episodes (our choice, the curve)")
     video_episodes: int = param(2, "test episodes of the best policy in test_video.mp4 (head cameras + overview; 0: none)")
@@ -177,7 +180,7 @@ class TouchConfig:
             init_random_frames=self._frames(self.init_random_episodes) if self.init_random_episodes else 0,
             updates_per_frame=self.updates_per_frame, batch_size=self.batch_size, buffer_size=self.buffer_size,
             eval_every_frames=every, eval_episodes=self.eval_episodes, best_window=self.best_window,
-            checkpoint_every_frames=min(total, 5 * every),
+            policy_average=self.policy_average, checkpoint_every_frames=min(total, 5 * every),
             log_every_frames=every, out_dir=str(Path(self.out_dir) / "train"),
             exp_name=f"touch_{self.reward}_{self.protocol}_{self.algorithm}", wandb_mode=self.wandb_mode,
             wandb_group=self.wandb_group, wandb_project=self.wandb_project, wandb_entity=self.wandb_entity,
@@ -345,7 +348,7 @@ class _TouchRun:
                    "random_policy_touch_rate": random_rate["touch_rate"],
                    "eval_history": summary["eval_history"], "train_curve": self.counter.curve(),
                    "resumed_from": summary["resumed_from"], "config": to_dict(cfg)}
-        self.report(results, best_actor or self.actor)
+        self.report(results, best_actor or self.trainer.kept_actor)
         return results
 
     def __init__(self, cfg: TouchConfig, plan: BallPlan, reward: list) -> None:
@@ -406,7 +409,7 @@ class _TouchRun:
         tests: dict[str, dict] = {}
         best_actor = None
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            tests["last"] = test_all(self.actor, "last")
+            tests["last"] = test_all(self.trainer.kept_actor, "last")  # the actor or its average
             if summary.get("best_policy") and Path(summary["best_policy"]).is_file():
                 best_actor = make_touch_actor(self.spec)
                 load_policy(summary["best_policy"], best_actor)
