@@ -17,6 +17,7 @@ from stagewise_trl.transforms import (
     DifferenceDetector,
     DownsampleImages,
     FixationReward,
+    FollowingCameraSpaceShaping,
     HandEyeLookup,
     SparsePenalty,
 )
@@ -29,6 +30,8 @@ SPELLINGS = [
     (lambda: CameraSpaceShaping([0.0, 0.0, 0.0], q_virt_key="v", touch_key="t"),
      lambda: CameraSpaceShaping([0.0, 0.0, 0.0], in_keys=["v", "t"])),
     (lambda: CameraSpaceShaping(q_fix_key="f", q_virt_key="v"), lambda: CameraSpaceShaping(in_keys=["v", "f", "palm_touch"])),
+    (lambda: FollowingCameraSpaceShaping([0.0] * 3, [0.0] * 3, q_virt_key="v", object_gaze_key="g", touch_key="t"),
+     lambda: FollowingCameraSpaceShaping([0.0] * 3, [0.0] * 3, in_keys=["v", "g", "t"])),
     (lambda: CartesianShaping("p", ("a", "b"), touch_key="t"), lambda: CartesianShaping(in_keys=["p", ("a", "b"), "t"])),
     (lambda: ContactBacktrack(q_key="q", blocked_key="b", flag_key="f"),
      lambda: ContactBacktrack(in_keys=["q", "b"], out_keys=["f"])),
@@ -75,10 +78,13 @@ def test_a_cloned_contact_backtrack_has_its_own_buffers():
 
 @pytest.mark.parametrize("reward", [lambda: SparsePenalty(touch_key="terminated"),
                                     lambda: CartesianShaping(touch_key="terminated"),
-                                    lambda: CameraSpaceShaping([0.5, 0.1, -0.1], touch_key="terminated")])
+                                    lambda: CameraSpaceShaping([0.5, 0.1, -0.1], touch_key="terminated"),
+                                    lambda: FollowingCameraSpaceShaping([0.5, 0.1, -0.1], [0.5, 0.1, -0.1],
+                                                                        touch_key="terminated")])
 def test_a_reward_reads_a_touch_flag_from_the_done_spec(reward):
     base = make_env("touch", num_envs=2, seed=0)
-    transforms = [HandEyeLookup(HandEyeMLP())] if isinstance(reward(), CameraSpaceShaping) else []
+    needs_q_virt = isinstance(reward(), (CameraSpaceShaping, FollowingCameraSpaceShaping))
+    transforms = [HandEyeLookup(HandEyeMLP())] if needs_q_virt else []
     env = TransformedEnv(base, Compose(*transforms, reward()))
     check_env_specs(env)
     td = env.rollout(3)
