@@ -148,7 +148,7 @@ BUDGETS = {
     # 6000 x 20 renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed; 30
     # cosine epochs are 40 % cheaper, with a blunter detector: benchmarks/RESULTS.md)
     # P2 (ours): TD3 at actor lr 1e-3, τ 0.005, both rates decayed to a tenth, 0.125 updates of batch 128
-    # per robot-step on 16 robots, compiled, for 6000 episodes: 3.4x cheaper per episode than the paper's
+    # per robot-step on 16 robots, compiled, for 6000 episodes: 3.0-3.4x cheaper per episode than the paper's
     # loop and no worse than 0.25 updates on 3 seeds of r_cart and r_cam (benchmarks/RESULTS.md); the
     # 20-episode evaluations could not tell a 95 % policy
     # from an 85 % one, so 40 every 100 episodes (the same cost). algorithm=ddpg keeps DDPG's own rates.
