@@ -41,8 +41,7 @@ class ParameterAverage:
         if n <= 0:
             return
         weight = 1.0 - (1.0 - self.rate) ** n
-        averaged = [p for p in self.module.parameters()]
-        torch._foreach_lerp_(averaged, [p.detach() for p in self.source.parameters()], weight)
+        torch._foreach_lerp_(list(self.module.parameters()), [p.detach() for p in self.source.parameters()], weight)
         for mine, theirs in zip(self.module.buffers(), self.source.buffers()):
             mine.copy_(theirs)
         self.updates += n
