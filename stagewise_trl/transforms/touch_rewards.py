@@ -46,16 +46,16 @@ def _check_slope(value: float, name: str, paper: float) -> float:
     return check_real(name, value, lt=0.0, note=f"paper: {name} < 0, Table I: {paper:.6g}")
 
 
-def _camera_angles(name: str, value) -> torch.Tensor:
-    """A (3,) float32 copy of camera angles (rad: tilt, pan_left, pan_right), or an error naming ``name``."""
+def _camera_angles(name: str, value, *, shape_hint: str = "") -> torch.Tensor:
+    """A (3,) float32 copy of camera angles (rad: tilt, pan_left, pan_right), or an error naming ``name``
+    (``shape_hint`` added to a wrong shape's message)."""
     try:
         q = torch.as_tensor(value, dtype=torch.float32).detach().clone()
     except (TypeError, ValueError, RuntimeError) as err:  # torch's message names no argument
         raise ValueError(f"{name} must be 3 finite numbers (rad: tilt, pan_left, pan_right), got {value!r} "
                          f"({type(err).__name__}: {err})") from err
     if q.shape != (3,):
-        raise ValueError(f"{name} must have shape (3,) (tilt, pan_left, pan_right), got {tuple(q.shape)}; "
-                         "for a per-robot or per-episode target give q_fix_key instead")
+        raise ValueError(f"{name} must have shape (3,) (tilt, pan_left, pan_right), got {tuple(q.shape)}{shape_hint}")
     if not torch.isfinite(q).all():
         raise ValueError(f"{name} must be finite, got {q.tolist()}")
     return q
@@ -225,7 +225,8 @@ class CameraSpaceShaping(_DistanceShaping):
             raise ValueError("give exactly one of q_fix (a (3,) constant) and q_fix_key (an observation key); "
                              f"got q_fix={q_fix!r}, q_fix_key={q_fix_key!r}")
         super().__init__(q_virt_key, q_fix_key, slope=c_cam, touch_key=touch_key, out_key=out_key)
-        self.register_buffer("q_fix", None if q_fix is None else _camera_angles("q_fix", q_fix))
+        hint = "; for a per-robot or per-episode target give q_fix_key instead"
+        self.register_buffer("q_fix", None if q_fix is None else _camera_angles("q_fix", q_fix, shape_hint=hint))
 
     # the paper's names for the shared attributes (read-only, so they cannot drift apart)
     q_virt_key = property(lambda self: self.point_key)
