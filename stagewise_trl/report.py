@@ -122,7 +122,10 @@ def _stage_wall(summary: dict) -> float | None:
     """Wall time the run spent building stages 0-2 (None when it reused them or needed none)."""
     stages = summary.get("stages", {})
     built = [v.get("wall_s") for k, v in stages.items() if k in ("0", "1", "2") and not v.get("reused", True)]
-    return sum(w for w in built if w is not None) if built else None
+    if not built:
+        return None
+    # stage 2 may have trained beside stage 1: the chain's own clock counts the overlap once
+    return summary.get("stages_wall_s") or sum(w for w in built if w is not None)
 
 
 def summarise(runs: Sequence[dict]) -> dict:

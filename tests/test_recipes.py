@@ -61,7 +61,16 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, caplo
     assert record["stages"]["2"]["median_px_left"] == written["stages"]["2"]["test"]["final_median_px_left"]
     assert record["stages"]["q_fix"]["error_deg"] == summary["stages"]["q_fix"]["error_deg"]
     assert record["stages"]["3"]["test_success"]["last"]["exact"] == test["exact"]["success_rate"]
-    assert record["wall_s"] >= sum(record["stages"][k]["wall_s"] for k in ("0", "1", "2", "q_fix"))
+    # stage 2 trained in a second process, beside stage 1: stages 0-2 took less than their sum
+    assert record["stages"]["2"]["beside"] and record["stages"]["2"]["wall_s"] > 0
+    assert record["wall_s"] >= record["stages_wall_s"] >= sum(record["stages"][k]["wall_s"] for k in ("0", "1"))
+    assert record["stages_wall_s"] > record["stages"]["2"]["wall_s"]
+    from stagewise_trl.stages.fixation import run_hand_fixation
+
+    beside = run_hand_fixation(cfg.stage2)  # the artifact the second process wrote, reused
+    here = run_hand_fixation(dataclasses.replace(cfg.stage2, out_dir=str(tmp_path / "stage2_here")))
+    assert beside["reused"] and not here["reused"] and here["test"] == beside["test"]  # the same stage, to the bit
+    assert all(torch.equal(v, beside["hand_eye"]["model"][k]) for k, v in here["hand_eye"]["model"].items())
     again = touch.main(cfg)  # the same command: every stage's artifact is reused, stage 3 resumes at its end
     assert all(again["stages"][k]["reused"] for k in ("0", "1", "2"))
 
@@ -79,6 +88,21 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, caplo
     assert set(results["test"]["last"]) == {"exact", "perturbed"}
     pool_record = json.loads((random_dir / "chain.json").read_text())["stages"]["q_fix"]
     assert pool_record["test_median_error_deg"] == fix["test"]["median_error_deg"] and pool_record["wall_s"] > 0
+
+
+def test_a_stage_2_failing_in_its_process_is_logged_at_once_and_raised_after_stage_1(tmp_path, caplog):
+    touch = _load("touch")
+    (tmp_path / "a_file").write_text("not a folder")
+    cfg = compose("touch", [f"out_dir={tmp_path}", *TINY_CHAIN, f"stage2.out_dir={tmp_path}/a_file/stage2"])
+    caplog.set_level(logging.INFO, logger="stagewise_trl.chain")
+    with pytest.raises(NotADirectoryError) as err:  # the second process's own error, with its traceback as cause
+        touch.main(cfg)
+    assert "a_file" in str(err.value) and "in stage 2's process" in str(err.value.__cause__)
+    failed = [r for r in caplog.records if r.levelno == logging.ERROR and "[stage 2] failed" in r.getMessage()]
+    said_at = failed[0].created
+    stage1_done = [r.created for r in caplog.records if "test median" in r.getMessage()]
+    assert said_at < stage1_done[0]  # said while stage 1 trained, which is kept for the next run
+    assert (tmp_path / "seed0" / "stages" / "stage1_tiny" / "object_fixation.pt").is_file()
 
 
 def test_touch_recipe_baselines_need_no_learned_stage(tmp_path):

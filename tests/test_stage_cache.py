@@ -49,6 +49,21 @@ def test_stage_0_collects_the_same_renders_whatever_ran_before():
     assert torch.equal(first, stage0.collect_object_free_images(cfg))
 
 
+def test_stage_0_trains_the_same_weights_on_one_thread_and_on_every_core():
+    # what lets the chain give stage 0 every core (stage0.threads=0) while threads stay out of the result key
+    cfg = stage0.PretrainAutoencoderConfig(image_size=64, epochs=2, batch_size=64, num_images=200, progress=False)
+    images = torch.randint(0, 256, (200, 64, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(5))
+    weights = []
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        model, _ = stage0.train(cfg, images)
+        weights.append(model.state_dict())
+    torch.set_num_threads(1)
+    assert all(torch.equal(v, weights[1][k]) for k, v in weights[0].items())
+    with pytest.raises(ConfigError, match=r"threads must be >= 0 \(0: one per core\), got -1"):
+        stage0.PretrainAutoencoderConfig(threads=-1)
+
+
 def test_stage_0_logs_its_losses_to_wandb_offline(tmp_path):
     cfg = stage0.PretrainAutoencoderConfig(image_size=32, num_images=40, epochs=1, steps_per_episode=2, num_envs=2,
                                            out=str(tmp_path / "ae.pt"), log_dir=str(tmp_path / "logs"),

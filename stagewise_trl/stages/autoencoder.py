@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -80,7 +81,9 @@ class PretrainAutoencoderConfig:
                                               "unsure (our choice; the trade-off against missed objects is in "
                                               "the README)")
     seed: int = param(1, "seed of the envs and of the training")
-    threads: int = param(1, "torch threads (1 is fastest on a shared CPU)", affects_result=False)
+    threads: int = param(1, "torch threads; 0: one per core (our choice: 1, the fastest on a shared CPU; on idle "
+                            "cores 2 threads train 1.6-2x faster here, and the weights are the same to the bit)",
+                         affects_result=False)
     out: str = param("artifacts/autoencoder_64.pt", "artifact path", affects_result=False)
     log_dir: str = param("runs", "CSVLogger folder", affects_result=False)
     exp_name: str = param("pretrain_autoencoder", "CSVLogger experiment name", affects_result=False)
@@ -106,7 +109,8 @@ class PretrainAutoencoderConfig:
         require(self.loss in ("l1", "mse"), f"unknown loss {self.loss!r}; valid: 'l1', 'mse'")
         require(self.epochs >= 1 and self.batch_size >= 1 and self.lr > 0, "epochs, batch_size, lr must be > 0")
         choice("lr_schedule", self.lr_schedule, LR_SCHEDULES)
-        require(self.bandwidth > 0 and self.threads >= 1, "bandwidth and threads must be > 0")
+        require(self.bandwidth > 0, "bandwidth must be > 0")
+        require(self.threads >= 0, f"threads must be >= 0 (0: one per core), got {self.threads}")
         require(0.5 <= self.calibration_quantile < 1.0,
                 f"calibration_quantile {self.calibration_quantile} must lie in [0.5, 1)")
         require(self.opening_radius >= 0, "opening_radius must be >= 0")
@@ -250,7 +254,7 @@ def run(cfg: PretrainAutoencoderConfig) -> dict:
 
 
 def _run(cfg: PretrainAutoencoderConfig) -> dict:
-    torch.set_num_threads(cfg.threads)
+    torch.set_num_threads(cfg.threads or len(os.sched_getaffinity(0)))
     config = to_dict(cfg)
     out = Path(cfg.out)
     if out.exists() and not cfg.overwrite:

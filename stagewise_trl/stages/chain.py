@@ -8,17 +8,25 @@ shared top-level keys (seed, image size, reward, protocol, folders); ``BUDGETS``
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
+import os
+import pickle
 import shlex
+import subprocess
 import sys
+import tempfile
+import threading
 import time
+import traceback
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
 
-from stagewise_trl.artifacts import atomic_write_text
+from stagewise_trl.artifacts import atomic_write_bytes, atomic_write_text
 from stagewise_trl.config import choice, node, param, require, to_dict
 from stagewise_trl.hydra_config import register
 from stagewise_trl.models import HandEyeMLP
@@ -71,7 +79,13 @@ class TouchRecipeConfig:
     ball: str = param("fixed", "fixed: the ball at ball_xy (paper) | random: a new ball each episode, q_fix by "
                                "stage 1 at every position of the pool (ours; see touch.ball)")
     q_fix_starts: int = param(10, "q_fix: initial gazes the stage-1 policy fixates the ball from (our choice)")
-    threads: int = param(1, "torch threads per run (1 is fastest on a shared 2-core CPU)", affects_result=False)
+    threads: int = param(1, "torch threads of stages 1-3 (1 is fastest on a shared 2-core CPU); stage 0, which "
+                            "trains alone, has its own stage0.threads (the chain's: 0, one per core)",
+                         affects_result=False)
+    stage2_beside: bool = param(True, "train stage 2 in a second process while stage 1 trains (our choice: it needs "
+                                      "neither stage 0 nor 1, so on two cores the chain saves most of its time; each "
+                                      "process uses `threads`; the artifacts are the same either way) | false: one "
+                                      "stage after the other", affects_result=False)
     wandb_mode: str = param("offline", "wandb: offline | online | disabled (offline: wandb sync later)",
                             affects_result=False)
     wandb_group: str = param("", "wandb group of every stage's run (a grid's name; our choice: none)",
@@ -132,7 +146,8 @@ WIRING = {
     "run_dir": "${out_dir}/seed${seed}/${reward}_${protocol}_${algorithm}"
                "${result_tag:touch,touch,stage0,stage1,stage2,image_size,ball_xy,ball,q_fix_starts}",
     "chain_record": "${run_dir}/chain.json",
-    "stage0": {**_SHARED, **_WANDB, "image_size": "${image_size}", "log_dir": "${stages_dir}/logs",
+    # stage 0 trains alone, before stages 1 and 2 share the cores: every core (the same weights as on one)
+    "stage0": {**_SHARED, "threads": 0, **_WANDB, "image_size": "${image_size}", "log_dir": "${stages_dir}/logs",
                "out": "${stages_dir}/autoencoder_${image_size}${result_tag:touch,stage0}.pt"},
     "stage1": {**_FIXATION, "out_dir": "${stages_dir}/stage1${result_tag:touch,stage0,stage1,image_size}"},
     "stage2": {**_FIXATION, "out_dir": "${stages_dir}/stage2${result_tag:touch,stage2,image_size}"},
@@ -218,7 +233,8 @@ def _fixation_record(stage: dict) -> dict:
 
 def chain_record(summary: dict) -> dict:
     """The chain on one page, from :func:`run_chain`'s summary: per stage its wall seconds (and whether it was
-    reused from the cache, when the seconds are only its loading) and its errors, then the stage-3 test."""
+    reused from the cache, when the seconds are only its loading) and its errors, then the stage-3 test.
+    Stage 2 may have run beside stage 1 (``beside``): ``stages_wall_s`` is what stages 0-2 took together."""
     stages = summary["stages"]
     config = summary["config"]
     record: dict = {"command": summary.get("command"), "commit": summary.get("commit"), "machine": summary["machine"],
@@ -232,7 +248,9 @@ def chain_record(summary: dict) -> dict:
         record["stages"]["1"] = _fixation_record(stages["1"])
         hand_eye = stages["2"]["hand_eye"]["error"]
         record["stages"]["2"] = {**_fixation_record(stages["2"]), "f_eta_median_deg": hand_eye["median_deg"],
-                                 "f_eta_p90_deg": hand_eye["p90_deg"]}
+                                 "f_eta_p90_deg": hand_eye["p90_deg"],
+                                 **{k: stages["2"].get(k) for k in ("beside", "waited_s")}}
+        record["stages_wall_s"] = summary.get("stages_wall_s")
         fix = stages["q_fix"]
         record["stages"]["q_fix"] = ({"wall_s": fix["wall_s"], "error_deg": fix["error_deg"],
                                       "error_deg_per_joint": fix["error_deg_per_joint"]} if "error_deg" in fix else
@@ -243,6 +261,85 @@ def chain_record(summary: dict) -> dict:
                              "test_success": {policy: {name: t["success_rate"] for name, t in tests.items()}
                                               for policy, tests in s3["test"].items()}}
     return record
+
+
+def second_process_main(job: str) -> None:
+    """The second process of :func:`_stage_beside`: ``job`` is a pickle of ``(build, cfg, name)``; it builds the
+    stage and writes whether it was reused and how long it took, or the error and its traceback, to
+    ``<job>.out``."""
+    job_path = Path(job)
+    build, cfg, name = pickle.loads(job_path.read_bytes())
+    logging.basicConfig(level=logging.INFO, format=f"[{name}, second process] %(message)s")
+    logging.captureWarnings(True)
+    t = time.perf_counter()
+    try:
+        outcome = {"reused": bool(build(cfg)["reused"]), "wall_s": time.perf_counter() - t}
+    except BaseException as err:  # noqa: BLE001 - the first process re-raises it, with this one's traceback
+        outcome = {"error": err, "traceback": traceback.format_exc()}
+    try:
+        blob = pickle.dumps(outcome)
+    except Exception:  # an exception that does not pickle: its text
+        blob = pickle.dumps({"error": RuntimeError(f"{type(outcome['error']).__name__}: {outcome['error']}"),
+                             "traceback": outcome["traceback"]})
+    atomic_write_bytes(job_path.with_name(job_path.name + ".out"), blob)
+
+
+@contextlib.contextmanager
+def _stage_beside(build: Callable[..., dict], cfg, *, enabled: bool, name: str) -> Iterator[Callable[[], dict]]:
+    """Start ``build(cfg)`` (a cached stage) in a second Python process while the ``with`` block runs; the
+    yielded function waits for it and returns its output, loaded from the artifact it wrote, with its own
+    ``reused`` and ``wall_s``. Not ``enabled``: the function builds the stage in this process when called.
+
+    A failure of the stage is logged as soon as it happens and raised when waited for; an error in the block
+    ends the second process (the stage resumes from its checkpoint next time).
+    """
+    if not enabled:
+        def build_here() -> dict:
+            t = time.perf_counter()
+            return {**build(cfg), "wall_s": time.perf_counter() - t}
+        yield build_here
+        return
+    # a fresh interpreter, not multiprocessing: a Hydra launcher (joblib's loky) replaces multiprocessing's start
+    # method, and a fork would copy this process's GL contexts and torch threads
+    with tempfile.TemporaryDirectory(prefix="stagewise_trl_") as folder:
+        job = Path(folder) / "job.pkl"
+        job.write_bytes(pickle.dumps((build, dataclasses.replace(cfg, progress=False), name)))
+        package_root = str(Path(__file__).resolve().parents[2])  # importable without an install too
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))}
+        process = subprocess.Popen([sys.executable, "-c", "from stagewise_trl.stages.chain import second_process_main; "
+                                    f"second_process_main({str(job)!r})"], env=env)
+        outcome: dict = {}
+
+        def listen() -> None:  # says at once when the stage failed (the block's stage goes on: it is cached)
+            code = process.wait()
+            try:
+                outcome.update(pickle.loads((Path(folder) / "job.pkl.out").read_bytes()))
+            except Exception as err:  # killed, out of memory, or an error that does not unpickle
+                outcome["error"] = RuntimeError(f"{name}'s process ended without a result (exit code {code}, "
+                                                f"{type(err).__name__}); the same command resumes the stage from "
+                                                "its checkpoint")
+            if "error" in outcome:
+                log.error(f"[{name}] failed in its process: {outcome['error']!r}; the chain stops when the stage "
+                          "beside it is done (it is kept for the next run)")
+
+        listener = threading.Thread(target=listen, name=f"{name} listener", daemon=True)
+        listener.start()
+
+        def wait() -> dict:
+            listener.join()
+            if "error" in outcome:
+                raise outcome["error"] from RuntimeError(f"in {name}'s process:\n{outcome.get('traceback', '')}")
+            # the artifact is on disk: this reads it (the cache finds the same configuration)
+            return {**build(cfg), "reused": outcome["reused"], "wall_s": outcome["wall_s"]}
+
+        try:
+            yield wait
+        except BaseException:
+            process.terminate()
+            raise
+        finally:
+            process.wait()
+            listener.join()
 
 
 def run_chain(cfg: TouchRecipeConfig) -> dict:
@@ -257,26 +354,34 @@ def run_chain(cfg: TouchRecipeConfig) -> dict:
     t0 = time.perf_counter()
     q_fix = f_eta = None
     if needs_stages(cfg.reward):
+        stage2_view = f"the policy reading {_POLICY_VIEW[cfg.stage2.policy_input]}; D and f_eta"
         log.info(f"[stage 0] autoencoder of the object-free scene -> {cfg.stages_dir}")
         t = time.perf_counter()
         s0 = stage0.run(cfg.stage0)
         summary["stages"]["0"] = {"artifact": s0["artifact"], "reused": s0["reused"], "val_loss": s0.get("val_loss"),
                                   "train_time_s": s0.get("train_time_s"), "collect_time_s": s0.get("collect_time_s"),
                                   "wall_s": time.perf_counter() - t}  # wall_s: building, or waiting and reusing
-        log.info(f"[stage 1] object fixation, the policy reading {_POLICY_VIEW[cfg.stage1.policy_input]}")
-        t = time.perf_counter()
-        s1 = run_object_fixation(cfg.stage1, s0["artifact"])
-        summary["stages"]["1"] = {"artifact": s1["artifact"], "reused": s1["reused"], "test": s1["test"]["policy"],
-                                  "lost_share": s1["test"].get("lost_share"), "train_wall_s": s1["train"].get("wall_s"),
-                                  "wall_s": time.perf_counter() - t}
-        _log_fixation_test(s1["test"])
-        log.info(f"[stage 2] hand fixation, the policy reading {_POLICY_VIEW[cfg.stage2.policy_input]}; D and f_eta")
-        t = time.perf_counter()
-        s2 = run_hand_fixation(cfg.stage2)
+        if cfg.stage2_beside:
+            log.info(f"[stage 2] hand fixation, {stage2_view}: in a second process, beside stage 1")
+        with _stage_beside(run_hand_fixation, cfg.stage2, enabled=cfg.stage2_beside, name="stage 2") as stage2:
+            log.info(f"[stage 1] object fixation, the policy reading {_POLICY_VIEW[cfg.stage1.policy_input]}")
+            t = time.perf_counter()
+            s1 = run_object_fixation(cfg.stage1, s0["artifact"])
+            summary["stages"]["1"] = {"artifact": s1["artifact"], "reused": s1["reused"],
+                                      "test": s1["test"]["policy"], "lost_share": s1["test"].get("lost_share"),
+                                      "train_wall_s": s1["train"].get("wall_s"), "wall_s": time.perf_counter() - t}
+            _log_fixation_test(s1["test"])
+            log.info("[stage 2] waiting for the second process" if cfg.stage2_beside else
+                     f"[stage 2] hand fixation, {stage2_view}")
+            t = time.perf_counter()
+            s2 = stage2()
         hand_eye = {k: v for k, v in s2["hand_eye"].items() if k not in ("model", "dataset")}
+        # wall_s: the stage's own time (in the second process, beside stage 1); waited_s: this process's wait
         summary["stages"]["2"] = {"artifact": s2["artifact"], "reused": s2["reused"], "test": s2["test"]["policy"],
                                   "lost_share": s2["test"].get("lost_share"), "train_wall_s": s2["train"].get("wall_s"),
-                                  "hand_eye": hand_eye, "wall_s": time.perf_counter() - t}
+                                  "hand_eye": hand_eye, "wall_s": s2["wall_s"], "beside": cfg.stage2_beside,
+                                  "waited_s": time.perf_counter() - t}
+        summary["stages_wall_s"] = time.perf_counter() - t0  # stages 0-2 from start to end, overlap counted once
         _log_fixation_test(s2["test"])
         log.info("[q_fix] stage-1 policy fixating the ball on the touch scene")
         t = time.perf_counter()
