@@ -103,7 +103,7 @@ def make_collection(target: str, num_envs: int, autoencoder: str | None):
         detector = make_detector(cfg, autoencoder)
     env = make_policy_env(cfg, seed=0, detector=detector)
     spec = make_env(cfg.task, image_size=8).action_spec
-    actor, _, _ = build_networks(cfg, spec)
+    actor, _, _ = build_networks(cfg, spec, detector)
     policy = TensorDictSequential(actor, make_exploration(spec, cfg.noise_sigma, seed=1))
     return env, policy
 

@@ -29,10 +29,11 @@ def test_the_grid_is_every_reward_protocol_and_seed_with_sparse_once(reproduce):
     cfg = compose("reproduce", ["name=g1"])
     assert cfg.out_dir == "runs/g1"
     sweeps = reproduce.sweeps(cfg)
+    one_core = ["stage0.threads=1", "stage2_beside=false"]  # a job per core: each chain keeps to its one
     assert sweeps == [
-        ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", "reward=r_cam,r_cart,r_cam_oracle",
+        ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", *one_core, "reward=r_cam,r_cart,r_cam_oracle",
          "protocol=P1,P2", "seed=0,1,2"],
-        ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", "reward=r_sparsePen",
+        ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", *one_core, "reward=r_sparsePen",
          "protocol=P1,P2", "seed=0"]]
     jobs = reproduce.jobs(cfg)
     assert len(jobs) == 3 * 2 * 3 + 2 and len({tuple(j) for j in jobs}) == len(jobs)
