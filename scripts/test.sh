@@ -6,9 +6,11 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh test
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 .venv/bin/python -m ruff check .
-.venv/bin/python -m pytest -q -p no:cacheprovider
+# one worker per core (pytest-xdist), at most 4: each worker holds its own torch, MuJoCo and renderers
+workers=(-n "${PYTEST_WORKERS:-auto}" --maxprocesses=4)
+.venv/bin/python -m pytest -q -p no:cacheprovider "${workers[@]}"
 set +e
-.venv/bin/python -m pytest -q -p no:cacheprovider -m slow
+.venv/bin/python -m pytest -q -p no:cacheprovider "${workers[@]}" -m slow
 rc=$?
 set -e
 [ "$rc" -eq 0 ] || [ "$rc" -eq 5 ] || exit "$rc"  # 5: no slow test selected
