@@ -6,8 +6,9 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh test
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 .venv/bin/python -m ruff check .
-# one worker per core (pytest-xdist), at most 4: each worker holds its own torch, MuJoCo and renderers
-workers=(-n "${PYTEST_WORKERS:-auto}" --maxprocesses=4)
+# one worker per core (pytest-xdist), at most 4: each worker holds its own torch, MuJoCo and renderers;
+# loadgroup keeps a module marked xdist_group on one worker
+workers=(-n "${PYTEST_WORKERS:-auto}" --maxprocesses=4 --dist loadgroup)
 .venv/bin/python -m pytest -q -p no:cacheprovider "${workers[@]}"
 set +e
 .venv/bin/python -m pytest -q -p no:cacheprovider "${workers[@]}" -m slow

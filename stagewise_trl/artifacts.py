@@ -48,6 +48,9 @@ class ConfigMismatchError(ArtifactError):
         super().__init__(message)
         self.differences = differences
 
+    def __reduce__(self):  # pickles whole (a stage in a second process raises it to the first)
+        return type(self), (str(self), self.differences)
+
 
 def _file_mode() -> int:
     mask = os.umask(0)  # read the umask (set back at once): mkstemp's 0600 would hide results from other users

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import typing
 from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
@@ -96,6 +97,14 @@ def result_key(config: Any, *, leave_out_legacy: bool = True, resumable: bool = 
         raise TypeError(f"{type(config).__name__}: a nested config repeats the fields "
                         f"{sorted({n for n in names if names.count(n) > 1})}")
     return out
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the OS tells it): what ``threads=0`` means."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
 
 def require(condition: bool, message: str) -> None:

@@ -37,7 +37,7 @@ from typing import Any, TypeVar
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from stagewise_trl.artifacts import ConfigMismatchError
-from stagewise_trl.config import ConfigError, affects_result
+from stagewise_trl.config import ConfigError, affects_result, usable_cores
 
 __all__ = ["recipe", "register", "compose", "to_config", "field_help", "check_overrides", "cpu_jobs", "DEFAULT_LAUNCHER"]
 
@@ -51,11 +51,7 @@ DEFAULT_LAUNCHER = "local"  # joblib, sized to this machine (registered below)
 # -- resolvers (usable in any config value: ${every:...}) --------------------------------------------------
 def cpu_jobs(threads: int = 1) -> int:
     """Parallel jobs this machine runs at ``threads`` torch threads each: usable cores // threads (≥ 1)."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, cores // max(1, int(threads)))
+    return max(1, usable_cores() // max(1, int(threads)))
 
 
 def _every(total: int, batch: int, parts: int) -> int:

@@ -361,7 +361,7 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
                       "(the paper: 200 000 iterations on a GPU)."]
     lines += ["", "## Wall times, and the paper's budget projected from them", "",
               "| protocol | reward, algorithm | stage 3 (mean over seeds) | per 1000 training episodes | at the paper's "
-              "episodes (linear) | stages 0-2 (per seed, the run that built them) | seeds |",
+              "episodes (linear) | stages 0-2 (per seed, in the run that built them) | seeds |",
               "|---|---|---|---|---|---|---|"]
     grid_s = 0.0
     for p in protocols:

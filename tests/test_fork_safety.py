@@ -21,6 +21,9 @@ from pathlib import Path
 
 import pytest
 
+# one worker runs the module (pytest-xdist's loadgroup): the module-scoped cases start once, not per worker
+pytestmark = pytest.mark.xdist_group("fork_safety")
+
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 90  # spawn takes ≈ 20 s on a loaded 2-core machine; a hang is cut off here
 

@@ -63,8 +63,7 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, caplo
     assert record["stages"]["3"]["test_success"]["last"]["exact"] == test["exact"]["success_rate"]
     # stage 2 trained in a second process, beside stage 1: stages 0-2 took less than their sum
     assert record["stages"]["2"]["beside"] and record["stages"]["2"]["wall_s"] > 0
-    assert record["wall_s"] >= record["stages_wall_s"] >= sum(record["stages"][k]["wall_s"] for k in ("0", "1"))
-    assert record["stages_wall_s"] > record["stages"]["2"]["wall_s"]
+    assert record["stages_wall_s"] < sum(record["stages"][k]["wall_s"] for k in ("0", "1", "2"))  # they overlapped
     from stagewise_trl.stages.fixation import run_hand_fixation
 
     beside = run_hand_fixation(cfg.stage2)  # the artifact the second process wrote, reused
@@ -90,19 +89,36 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, caplo
     assert pool_record["test_median_error_deg"] == fix["test"]["median_error_deg"] and pool_record["wall_s"] > 0
 
 
-def test_a_stage_2_failing_in_its_process_is_logged_at_once_and_raised_after_stage_1(tmp_path, caplog):
+def test_a_stage_2_failing_in_its_process_is_logged_at_once_and_raised_after_stage_1(tmp_path, caplog, monkeypatch):
+    import threading
+
+    from stagewise_trl.stages import chain
+
     touch = _load("touch")
     (tmp_path / "a_file").write_text("not a folder")
     cfg = compose("touch", [f"out_dir={tmp_path}", *TINY_CHAIN, f"stage2.out_dir={tmp_path}/a_file/stage2"])
     caplog.set_level(logging.INFO, logger="stagewise_trl.chain")
-    with pytest.raises(NotADirectoryError) as err:  # the second process's own error, with its traceback as cause
-        touch.main(cfg)
+    said = threading.Event()
+
+    class Failure(logging.Handler):
+        def emit(self, record):
+            if record.levelno == logging.ERROR and "[stage 2] failed" in record.getMessage():
+                said.set()
+
+    logging.getLogger("stagewise_trl.chain").addHandler(handler := Failure())
+    real_stage1 = chain.run_object_fixation
+    # stage 1 starts once the failure was said (or after a minute): the error must come while stage 1 is on
+    said_before_stage1 = []
+    monkeypatch.setattr(chain, "run_object_fixation",
+                        lambda *a, **k: (said_before_stage1.append(said.wait(60)), real_stage1(*a, **k))[1])
+    try:
+        with pytest.raises(NotADirectoryError) as err:  # the second process's own error, its traceback as cause
+            touch.main(cfg)
+    finally:
+        logging.getLogger("stagewise_trl.chain").removeHandler(handler)
+    assert said_before_stage1 == [True]
     assert "a_file" in str(err.value) and "in stage 2's process" in str(err.value.__cause__)
-    failed = [r for r in caplog.records if r.levelno == logging.ERROR and "[stage 2] failed" in r.getMessage()]
-    said_at = failed[0].created
-    stage1_done = [r.created for r in caplog.records if "test median" in r.getMessage()]
-    assert said_at < stage1_done[0]  # said while stage 1 trained, which is kept for the next run
-    assert (tmp_path / "seed0" / "stages" / "stage1_tiny" / "object_fixation.pt").is_file()
+    assert (tmp_path / "seed0" / "stages" / "stage1_tiny" / "object_fixation.pt").is_file()  # kept for the rerun
 
 
 def test_touch_recipe_baselines_need_no_learned_stage(tmp_path):

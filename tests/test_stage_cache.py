@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from stagewise_trl.config import ConfigError
+from stagewise_trl.config import ConfigError, usable_cores
 from stagewise_trl.models import load_autoencoder
 from stagewise_trl.stages import autoencoder as stage0
 
@@ -53,12 +53,14 @@ def test_stage_0_trains_the_same_weights_on_one_thread_and_on_every_core():
     # what lets the chain give stage 0 every core (stage0.threads=0) while threads stay out of the result key
     cfg = stage0.PretrainAutoencoderConfig(image_size=64, epochs=2, batch_size=64, num_images=200, progress=False)
     images = torch.randint(0, 256, (200, 64, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(5))
-    weights = []
-    for threads in (1, 2):
-        torch.set_num_threads(threads)
-        model, _ = stage0.train(cfg, images)
-        weights.append(model.state_dict())
-    torch.set_num_threads(1)
+    weights, before = [], torch.get_num_threads()
+    try:
+        for threads in (1, max(2, usable_cores())):
+            torch.set_num_threads(threads)
+            model, _ = stage0.train(cfg, images)
+            weights.append(model.state_dict())
+    finally:
+        torch.set_num_threads(before)
     assert all(torch.equal(v, weights[1][k]) for k, v in weights[0].items())
     with pytest.raises(ConfigError, match=r"threads must be >= 0 \(0: one per core\), got -1"):
         stage0.PretrainAutoencoderConfig(threads=-1)
@@ -107,3 +109,14 @@ def test_stage_0_renders_a_share_of_its_views_from_the_heads_whole_range():
     assert torch.equal(a[:12], b[:12]) and not torch.equal(a[12:], b[12:])
     with pytest.raises(ConfigError, match=r"head_range_share must lie in \[0, 1\], got 1.5"):
         dataclasses.replace(near, head_range_share=1.5)
+
+
+def test_a_config_mismatch_error_survives_the_trip_from_a_second_process():
+    # a stage trained in the chain's second process raises it to the first (stages/chain.py)
+    import pickle
+
+    from stagewise_trl.artifacts import ConfigMismatchError
+
+    back = pickle.loads(pickle.dumps(ConfigMismatchError("stage 2 artifact of another config", ["lr", "seed"])))
+    assert type(back) is ConfigMismatchError and str(back) == "stage 2 artifact of another config"
+    assert back.differences == ["lr", "seed"]

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -33,6 +32,7 @@ from stagewise_trl.config import (
     require,
     result_key,
     to_dict,
+    usable_cores,
 )
 from stagewise_trl.loggers import WANDB_MODES, RunLoggers
 from stagewise_trl.models import ConvAutoencoder, load_autoencoder, save_autoencoder, to_float_image
@@ -254,7 +254,7 @@ def run(cfg: PretrainAutoencoderConfig) -> dict:
 
 
 def _run(cfg: PretrainAutoencoderConfig) -> dict:
-    torch.set_num_threads(cfg.threads or len(os.sched_getaffinity(0)))
+    torch.set_num_threads(cfg.threads or usable_cores())
     config = to_dict(cfg)
     out = Path(cfg.out)
     if out.exists() and not cfg.overwrite:

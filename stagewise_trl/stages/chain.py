@@ -264,34 +264,52 @@ def chain_record(summary: dict) -> dict:
 
 
 def second_process_main(job: str) -> None:
-    """The second process of :func:`_stage_beside`: ``job`` is a pickle of ``(build, cfg, name)``; it builds the
-    stage and writes whether it was reused and how long it took, or the error and its traceback, to
-    ``<job>.out``."""
+    """The second process of :func:`_stage_beside`: ``job`` is a pickle of ``(build, cfg, name, parent, log_files)``;
+    it builds the stage and writes whether it was reused and how long it took, or the error and its traceback,
+    to ``<job>.out``."""
     job_path = Path(job)
-    build, cfg, name = pickle.loads(job_path.read_bytes())
-    logging.basicConfig(level=logging.INFO, format=f"[{name}, second process] %(message)s")
+    build, cfg, name, parent, log_files = pickle.loads(job_path.read_bytes())
+    _end_with_parent(parent)
+    form = logging.Formatter(f"[{name}, second process] %(message)s")
+    for handler in [logging.StreamHandler(), *(logging.FileHandler(f) for f in log_files)]:  # the run's log too
+        handler.setFormatter(form)
+        logging.getLogger().addHandler(handler)
+    logging.getLogger().setLevel(logging.INFO)
     logging.captureWarnings(True)
     t = time.perf_counter()
     try:
         outcome = {"reused": bool(build(cfg)["reused"]), "wall_s": time.perf_counter() - t}
     except BaseException as err:  # noqa: BLE001 - the first process re-raises it, with this one's traceback
         outcome = {"error": err, "traceback": traceback.format_exc()}
+        try:  # an exception that does not survive the trip (e.g. a required __init__ argument) goes as text
+            pickle.loads(pickle.dumps(err))
+        except Exception:
+            outcome["error"] = RuntimeError(f"{type(err).__name__}: {err}")
+    atomic_write_bytes(job_path.with_name(job_path.name + ".out"), pickle.dumps(outcome))
+
+
+def _end_with_parent(parent: int) -> None:
+    """Have the kernel end this process when its parent dies (a killed chain leaves no stage training on)."""
     try:
-        blob = pickle.dumps(outcome)
-    except Exception:  # an exception that does not pickle: its text
-        blob = pickle.dumps({"error": RuntimeError(f"{type(outcome['error']).__name__}: {outcome['error']}"),
-                             "traceback": outcome["traceback"]})
-    atomic_write_bytes(job_path.with_name(job_path.name + ".out"), blob)
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG (Linux)
+    except (OSError, AttributeError):  # not Linux: the stage runs to its end, then exits
+        return
+    if os.getppid() != parent:  # the parent died before the request: nothing would send the signal
+        os._exit(1)
 
 
 @contextlib.contextmanager
 def _stage_beside(build: Callable[..., dict], cfg, *, enabled: bool, name: str) -> Iterator[Callable[[], dict]]:
     """Start ``build(cfg)`` (a cached stage) in a second Python process while the ``with`` block runs; the
     yielded function waits for it and returns its output, loaded from the artifact it wrote, with its own
-    ``reused`` and ``wall_s``. Not ``enabled``: the function builds the stage in this process when called.
+    ``reused`` and ``wall_s`` (its interpreter's start-up left out). Not ``enabled``: the function builds the
+    stage in this process when called.
 
     A failure of the stage is logged as soon as it happens and raised when waited for; an error in the block
-    ends the second process (the stage resumes from its checkpoint next time).
+    ends the second process (the stage resumes from its checkpoint next time), as does this process's death.
     """
     if not enabled:
         def build_here() -> dict:
@@ -301,24 +319,27 @@ def _stage_beside(build: Callable[..., dict], cfg, *, enabled: bool, name: str) 
         return
     # a fresh interpreter, not multiprocessing: a Hydra launcher (joblib's loky) replaces multiprocessing's start
     # method, and a fork would copy this process's GL contexts and torch threads
+    log_files = [h.baseFilename for h in logging.getLogger().handlers if isinstance(h, logging.FileHandler)]
     with tempfile.TemporaryDirectory(prefix="stagewise_trl_") as folder:
         job = Path(folder) / "job.pkl"
-        job.write_bytes(pickle.dumps((build, dataclasses.replace(cfg, progress=False), name)))
-        package_root = str(Path(__file__).resolve().parents[2])  # importable without an install too
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))}
-        process = subprocess.Popen([sys.executable, "-c", "from stagewise_trl.stages.chain import second_process_main; "
-                                    f"second_process_main({str(job)!r})"], env=env)
+        job.write_bytes(pickle.dumps((build, dataclasses.replace(cfg, progress=False), name, os.getpid(), log_files)))
+        # found where this process found it; appended, so that an installed copy or the standard library wins
+        package_root = str(Path(__file__).resolve().parents[2])
+        process = subprocess.Popen([sys.executable, "-c", f"import sys; sys.path.append({package_root!r}); "
+                                    "from stagewise_trl.stages.chain import second_process_main; "
+                                    f"second_process_main({str(job)!r})"])
         outcome: dict = {}
+        stopping = threading.Event()  # set when this process ends the stage itself: no failure to report
 
         def listen() -> None:  # says at once when the stage failed (the block's stage goes on: it is cached)
             code = process.wait()
             try:
                 outcome.update(pickle.loads((Path(folder) / "job.pkl.out").read_bytes()))
-            except Exception as err:  # killed, out of memory, or an error that does not unpickle
+            except Exception as err:  # killed, out of memory
                 outcome["error"] = RuntimeError(f"{name}'s process ended without a result (exit code {code}, "
                                                 f"{type(err).__name__}); the same command resumes the stage from "
                                                 "its checkpoint")
-            if "error" in outcome:
+            if "error" in outcome and not stopping.is_set():
                 log.error(f"[{name}] failed in its process: {outcome['error']!r}; the chain stops when the stage "
                           "beside it is done (it is kept for the next run)")
 
@@ -329,12 +350,14 @@ def _stage_beside(build: Callable[..., dict], cfg, *, enabled: bool, name: str) 
             listener.join()
             if "error" in outcome:
                 raise outcome["error"] from RuntimeError(f"in {name}'s process:\n{outcome.get('traceback', '')}")
-            # the artifact is on disk: this reads it (the cache finds the same configuration)
-            return {**build(cfg), "reused": outcome["reused"], "wall_s": outcome["wall_s"]}
+            # the artifact is on disk: this reads it (the cache finds the same configuration; no overwrite twice)
+            built = build(dataclasses.replace(cfg, overwrite=False))
+            return {**built, "reused": outcome["reused"], "wall_s": outcome["wall_s"]}
 
         try:
             yield wait
         except BaseException:
+            stopping.set()
             process.terminate()
             raise
         finally:
