@@ -102,10 +102,8 @@ def _quote(value: str) -> str:
 def _common(cfg: ReproduceConfig) -> list[str]:
     """The overrides every run of the grid shares (no algorithm: the budget's, by protocol)."""
     algorithm = [f"algorithm={cfg.algorithm}"] if cfg.algorithm else []
-    # the launcher runs a job per core: a chain building its stages keeps to its one (no stage 0 on every
-    # core, no stage 2 in a second process); results are the same either way
     return [f"out_dir={_quote(cfg.out_dir)}", f"budget={cfg.budget}", *algorithm, f"wandb_group={cfg.name}",
-            "stage0.threads=1", "stage2_beside=false", *cfg.overrides]
+            *cfg.overrides]
 
 
 def sweeps(cfg: ReproduceConfig) -> list[list[str]]:

@@ -54,6 +54,18 @@ def cpu_jobs(threads: int = 1) -> int:
     return max(1, usable_cores() // max(1, int(threads)))
 
 
+def _alone_or_shared(alone: Any, shared: Any) -> Any:
+    """``shared`` in a job of a Hydra multirun whose launcher runs several jobs at once on this machine (joblib's
+    ``n_jobs`` other than 1), else ``alone``: a chain's use of every core (stage0.threads, stage2_beside) follows it."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if not HydraConfig.initialized() or HydraConfig.get().mode != RunMode.MULTIRUN:
+        return alone
+    n_jobs = OmegaConf.select(HydraConfig.get(), "launcher.n_jobs", default=None)  # none: one job per node
+    return alone if n_jobs is None or int(n_jobs) == 1 else shared
+
+
 def _every(total: int, batch: int, parts: int) -> int:
     """1/parts of ``total``, rounded down to a multiple of ``batch`` (at least one batch): a schedule."""
     total, batch, parts = int(total), int(batch), int(parts)
@@ -152,7 +164,7 @@ def _result_tag(recipe: str, *paths: str, _root_: Any) -> str:
     return tag
 
 
-_RESOLVERS = {"cpu_jobs": cpu_jobs, "every": _every, "relpath": _relpath, "preset": _preset,
+_RESOLVERS = {"cpu_jobs": cpu_jobs, "alone_or_shared": _alone_or_shared, "every": _every, "relpath": _relpath, "preset": _preset,
               "result_tag": _result_tag}
 for _name, _fn in _RESOLVERS.items():
     if not OmegaConf.has_resolver(_name):

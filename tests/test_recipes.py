@@ -247,6 +247,8 @@ def test_a_parallel_sweep_over_a_result_setting_gives_each_job_its_own_folder_an
         hydra_run = yaml.safe_load((folder / ".hydra" / "hydra.yaml").read_text())["hydra"]["runtime"]
         assert hydra_run["output_dir"] == str(folder)
         sizes.add(results["config"]["batch_size"])
+        chain = json.loads((folder / "summary.json").read_text())["config"]  # two jobs at once: one core each
+        assert chain["stage0"]["threads"] == chain["threads"] == 1 and chain["stage2_beside"] is False
     assert sizes == {32, 64}
 
 
@@ -257,6 +259,8 @@ def test_a_run_that_meets_another_configurations_checkpoint_says_so_in_one_line(
     base = [sys.executable, str(RECIPES / "touch.py"), "budget=tiny", "reward=r_cart", f"out_dir={tmp_path}",
             f"run_dir={tmp_path / 'one'}"]
     assert subprocess.run(base, capture_output=True, timeout=600, cwd=RECIPES.parent).returncode == 0
+    chain = json.loads((tmp_path / "one" / "summary.json").read_text())["config"]  # a run alone: every core
+    assert chain["stage0"]["threads"] == 0 and chain["stage2_beside"] is True
     run = subprocess.run([*base, "touch.batch_size=64"], capture_output=True, text=True, timeout=600,
                          cwd=RECIPES.parent)
     assert run.returncode == 1 and "Traceback" not in run.stderr

@@ -29,11 +29,10 @@ def test_the_grid_is_every_reward_protocol_and_seed_with_sparse_once(reproduce):
     cfg = compose("reproduce", ["name=g1"])
     assert cfg.out_dir == "runs/g1"
     sweeps = reproduce.sweeps(cfg)
-    one_core = ["stage0.threads=1", "stage2_beside=false"]  # a job per core: each chain keeps to its one
     assert sweeps == [
-        ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", *one_core, "reward=r_cam,r_cart,r_cam_oracle",
+        ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", "reward=r_cam,r_cart,r_cam_oracle",
          "protocol=P1,P2", "seed=0,1,2"],
-        ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", *one_core, "reward=r_sparsePen",
+        ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", "reward=r_sparsePen",
          "protocol=P1,P2", "seed=0"]]
     jobs = reproduce.jobs(cfg)
     assert len(jobs) == 3 * 2 * 3 + 2 and len({tuple(j) for j in jobs}) == len(jobs)
@@ -165,6 +164,8 @@ def test_a_tiny_grid_shares_one_stage_cache_and_is_aggregated(tmp_path):
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-5000:]
     assert "python recipes/touch.py -m" in run.stdout and "hydra.launcher.n_jobs=2" in run.stdout
     summaries = [json.loads((grid / "seed0" / f"r_cam_{p}_ddpg_tiny" / "summary.json").read_text()) for p in ("P1", "P2")]
+    # two jobs at once: each chain keeps to one core (no stage 0 on every core, no stage 2 in a second process)
+    assert all(s["config"]["stage0"]["threads"] == 1 and not s["config"]["stage2_beside"] for s in summaries)
     for k in ("0", "1", "2"):  # one run trained each stage, the other waited for it and reused it
         assert sorted(s["stages"][k]["reused"] for s in summaries) == [False, True], k
     stages = grid / "seed0" / "stages"

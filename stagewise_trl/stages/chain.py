@@ -80,12 +80,13 @@ class TouchRecipeConfig:
                                "stage 1 at every position of the pool (ours; see touch.ball)")
     q_fix_starts: int = param(10, "q_fix: initial gazes the stage-1 policy fixates the ball from (our choice)")
     threads: int = param(1, "torch threads of stages 1-3 (1 is fastest on a shared 2-core CPU); stage 0, which "
-                            "trains alone, has its own stage0.threads (the chain's: 0, one per core)",
-                         affects_result=False)
+                            "trains alone, has its own stage0.threads (the chain's: 0, one per core; in a multirun "
+                            "running several jobs at once: threads)", affects_result=False)
     stage2_beside: bool = param(True, "train stage 2 in a second process while stage 1 trains (our choice: it needs "
                                       "neither stage 0 nor 1, so on two cores the chain saves most of its time; each "
-                                      "process uses `threads`; the artifacts are the same either way) | false: one "
-                                      "stage after the other", affects_result=False)
+                                      "process uses `threads`; the artifacts are the same either way; false in a "
+                                      "multirun running several jobs at once) | false: one stage after the other",
+                                affects_result=False)
     wandb_mode: str = param("offline", "wandb: offline | online | disabled (offline: wandb sync later)",
                             affects_result=False)
     wandb_group: str = param("", "wandb group of every stage's run (a grid's name; our choice: none)",
@@ -146,8 +147,10 @@ WIRING = {
     "run_dir": "${out_dir}/seed${seed}/${reward}_${protocol}_${algorithm}"
                "${result_tag:touch,touch,stage0,stage1,stage2,image_size,ball_xy,ball,q_fix_starts}",
     "chain_record": "${run_dir}/chain.json",
-    # stage 0 trains alone, before stages 1 and 2 share the cores: every core (the same weights as on one)
-    "stage0": {**_SHARED, "threads": 0, **_WANDB, "image_size": "${image_size}", "log_dir": "${stages_dir}/logs",
+    # a chain alone on the machine: stage 0 on every core (the same weights as on one), then stage 2 beside
+    # stage 1; a job of a multirun running several at once keeps to its one core
+    "stage2_beside": "${alone_or_shared:true,false}",
+    "stage0": {**_SHARED, "threads": "${alone_or_shared:0,${threads}}", **_WANDB, "image_size": "${image_size}", "log_dir": "${stages_dir}/logs",
                "out": "${stages_dir}/autoencoder_${image_size}${result_tag:touch,stage0}.pt"},
     "stage1": {**_FIXATION, "out_dir": "${stages_dir}/stage1${result_tag:touch,stage0,stage1,image_size}"},
     "stage2": {**_FIXATION, "out_dir": "${stages_dir}/stage2${result_tag:touch,stage2,image_size}"},
