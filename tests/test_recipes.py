@@ -121,6 +121,39 @@ def test_a_stage_2_failing_in_its_process_is_logged_at_once_and_raised_after_sta
     assert (tmp_path / "seed0" / "stages" / "stage1_tiny" / "object_fixation.pt").is_file()  # kept for the rerun
 
 
+def _build_that_logs(cfg):  # a stage for the second process below: importable by name, so picklable
+    if cfg.fail:
+        from stagewise_trl.artifacts import ConfigMismatchError
+
+        raise ConfigMismatchError("made with another configuration", ["lr"])
+    logging.getLogger("stagewise_trl.stages.fixation").info("built %s", cfg.name)
+    return {"reused": False}
+
+
+@pytest.mark.parametrize("fail", [False, True])
+def test_the_second_process_logs_once_to_the_runs_file_and_sends_back_its_outcome(tmp_path, fail):
+    import os
+    import pickle
+    import subprocess
+    import sys
+    from types import SimpleNamespace
+
+    log_file, job = tmp_path / "touch.log", tmp_path / "job.pkl"
+    job.write_bytes(pickle.dumps((_build_that_logs, SimpleNamespace(name="stage x", fail=fail), "stage 2",
+                                  os.getpid(), [str(log_file)])))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), str(RECIPES.parent)])}
+    run = subprocess.run([sys.executable, "-c", "from stagewise_trl.stages.chain import second_process_main; "
+                          f"second_process_main({str(job)!r})"], env=env, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-3000:]
+    outcome = pickle.loads((tmp_path / "job.pkl.out").read_bytes())
+    if fail:  # the error itself, whole (its differences too), with the traceback as text
+        assert outcome["error"].differences == ["lr"] and "ConfigMismatchError" in outcome["traceback"]
+    else:
+        assert outcome["reused"] is False and outcome["wall_s"] >= 0
+        assert log_file.read_text().count("[stage 2, second process] built stage x") == 1
+        assert run.stderr.count("built stage x") == 1  # once on the terminal too, whatever imports set up
+
+
 def test_touch_recipe_baselines_need_no_learned_stage(tmp_path):
     touch = _load("touch")
     summary = touch.main(compose("touch", [f"out_dir={tmp_path}", "reward=r_cart", *TINY_CHAIN]))

@@ -273,11 +273,9 @@ def second_process_main(job: str) -> None:
     job_path = Path(job)
     build, cfg, name, parent, log_files = pickle.loads(job_path.read_bytes())
     _end_with_parent(parent)
-    form = logging.Formatter(f"[{name}, second process] %(message)s")
-    for handler in [logging.StreamHandler(), *(logging.FileHandler(f) for f in log_files)]:  # the run's log too
-        handler.setFormatter(form)
-        logging.getLogger().addHandler(handler)
-    logging.getLogger().setLevel(logging.INFO)
+    # force: a handler an imported library set up would print every line twice; the run's log file gets them too
+    logging.basicConfig(level=logging.INFO, format=f"[{name}, second process] %(message)s", force=True,
+                        handlers=[logging.StreamHandler(), *(logging.FileHandler(f) for f in log_files)])
     logging.captureWarnings(True)
     t = time.perf_counter()
     try:
