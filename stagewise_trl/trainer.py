@@ -462,7 +462,9 @@ class OffPolicyTrainer:
         now = self.episodes if cfg.eval_every_episodes else self.frames
         if self.evaluation is not None and cfg.eval_episodes > 0 and self._due(now, self.next_eval):
             self._run_eval()
-            self.next_eval += cfg.eval_every_episodes or cfg.eval_every_frames
+            every = cfg.eval_every_episodes or cfg.eval_every_frames
+            # the next point of the schedule after now: a batch that ends several episodes at once can pass one
+            self.next_eval += every * ((now - self.next_eval) // every + 1)
 
     def _checkpoint_if_due(self, finished: bool) -> None:
         if self._due(self.frames, self.next_checkpoint) or finished:

@@ -78,10 +78,23 @@ def test_training_stops_at_total_episodes_and_evaluates_per_episode(tmp_path):
     per_batch = cfg.frames_per_batch  # at most this many episodes end within one batch
     assert 12 <= summary["episodes"] < 12 + per_batch and summary["frames"] < 100_000
     marks = [h["episodes"] for h in summary["eval_history"]]
-    assert len(marks) >= 3 and all(b - a >= 4 for a, b in zip(marks, marks[1:]))  # every 4 episodes, not 500 frames
+    # on the schedule of every 4 episodes (not 500 frames): the i-th evaluation once 4 * i episodes have ended,
+    # one per point of the schedule, even where a batch ends several episodes at once
+    slots = [m // 4 for m in marks]
+    assert len(marks) >= 3 and all(s >= i + 1 for i, s in enumerate(slots)), marks
+    assert all(b > a for a, b in zip(slots, slots[1:])), marks
     # the final checkpoint holds the stop: the same command resumes to no further training
     again = make_toy_trainer(cfg).train()
     assert (again["frames"], again["episodes"]) == (summary["frames"], summary["episodes"])
+
+
+def test_a_batch_passing_a_point_of_the_schedule_evaluates_once_and_keeps_the_schedule(tmp_path):
+    trainer = make_toy_trainer(_config(tmp_path, total_episodes=40, eval_every_episodes=4))
+    trainer.episodes, trainer.next_eval = 13, 8  # a batch ended episodes 8 to 13: the points 8 and 12 passed
+    trainer._evaluate_if_due()
+    assert len(trainer.eval_history) == 1 and trainer.next_eval == 16
+    trainer._evaluate_if_due()  # nothing more is due before episode 16
+    assert len(trainer.eval_history) == 1
 
 
 def test_collapse_is_logged_and_warned(tmp_path):
