@@ -10,9 +10,12 @@ stage's own actor with its exploration noise. Collection only: no replay, no upd
 Paths, alternated in repeats (the best repeat of each kept, the least disturbed by other processes):
 
 * ``before``: the detector's peak search as it was (20 mean-shift steps, four tensor contractions
-  each: ``_locate_peak_before`` below, kept verbatim as the baseline), ``num_envs`` 4;
-* ``after``: the library's peak search (two batched products per step, each map stopping at
-  1e-4 px), ``num_envs`` 4, the stages' default;
+  each: ``_locate_peak_before`` below, kept verbatim as the baseline), its error-map opening by
+  ``max_pool2d`` over the whole square (``_opening_before``), and the four parked object shapes
+  drawn under the floor in every render; ``num_envs`` 4;
+* ``after``: the library's path (two batched products per mean-shift step, each map stopping at
+  1e-4 px; the opening as two 1-D passes of elementwise maxima; the parked shapes in a geom group
+  the head cameras do not draw: the same positions and images), ``num_envs`` 4, the stages' default;
 * ``robots=N``: the library's path with N robots per env call (reported, not the default: it changes
   a stage's schedule).
 
@@ -46,7 +49,7 @@ from stagewise_trl.stages.fixation import (
     make_detector,
     make_policy_env,
 )
-from stagewise_trl.tasks import make_env
+from stagewise_trl.tasks import make_env, scene
 from stagewise_trl.transforms import AnomalyDetector, detection
 from stagewise_trl.transforms.detection import Peak, kde_density
 
@@ -83,16 +86,27 @@ def _locate_peak_before(error_map, bandwidth=2.0, iterations=20, reference_mass=
     return Peak(torch.stack([x, y], -1).reshape(*lead, 2), conf.reshape(*lead, 1), mass.reshape(*lead, 1))
 
 
+def _opening_before(error_map, radius):
+    """The error-map opening as the detectors ran it before: max_pool2d over the whole square (same values)."""
+    if radius <= 0:
+        return error_map
+    h, w = error_map.shape[-2:]
+    k = 2 * radius + 1
+    x = error_map.reshape(-1, 1, h, w)
+    x = -torch.nn.functional.max_pool2d(-x, k, stride=1, padding=radius)
+    return torch.nn.functional.max_pool2d(x, k, stride=1, padding=radius).reshape(error_map.shape)
+
+
 @contextlib.contextmanager
-def peak_search(before: bool):
-    """The detectors' peak search replaced by the baseline's while ``before``."""
-    current = detection.locate_peak
+def todays_path(before: bool):
+    """While ``before``: the baseline's peak search and opening, and the parked shapes drawn (group 0)."""
+    saved = detection.locate_peak, detection.opening, scene.PARKED_GEOM_GROUP
     if before:
-        detection.locate_peak = _locate_peak_before
+        detection.locate_peak, detection.opening, scene.PARKED_GEOM_GROUP = _locate_peak_before, _opening_before, 0
     try:
         yield
     finally:
-        detection.locate_peak = current
+        detection.locate_peak, detection.opening, scene.PARKED_GEOM_GROUP = saved
 
 
 def make_collection(target: str, num_envs: int, autoencoder: str | None):
@@ -141,7 +155,7 @@ def main() -> None:
         for _ in range(repeats):
             for name, before, robots in [("before", True, 4), ("after", False, 4),
                                          *((f"robots={n}", False, n) for n in extra)]:
-                with peak_search(before):
+                with todays_path(before):  # the groups are set at each reset, i.e. each episode
                     ms = ms_per_frame(*envs[robots], frames)
                 best[name] = min(best.get(name, float("inf")), ms)
         for env, _ in envs.values():

@@ -101,6 +101,18 @@ def test_opening_removes_edge_lines_keeps_blobs():
     assert torch.equal(opening(e, 0), e)
 
 
+@pytest.mark.parametrize("radius", [1, 2, 3, 5])
+@pytest.mark.parametrize("shape", [(4, 2, 64, 64), (3, 17, 23), (64, 64), (5, 1, 7)])
+def test_opening_equals_the_square_min_then_max_of_max_pool2d_to_the_bit(radius, shape):
+    # the reference: erosion and dilation by max_pool2d over the whole (2r+1)^2 square at once
+    e = torch.rand(*shape, generator=torch.Generator().manual_seed(radius)) ** 4 * 3
+    k, h, w = 2 * radius + 1, shape[-2], shape[-1]
+    x = e.reshape(-1, 1, h, w)
+    x = -torch.nn.functional.max_pool2d(-x, k, stride=1, padding=radius)
+    reference = torch.nn.functional.max_pool2d(x, k, stride=1, padding=radius).reshape(shape)
+    assert torch.equal(opening(e, radius), reference)
+
+
 def _reference_mean_shift(e: torch.Tensor, bandwidth: float, steps: int) -> torch.Tensor:
     """The documented climb, written plainly in float64: grid argmax, then ``steps`` mean-shift steps."""
     e = e.double()

@@ -450,6 +450,32 @@ def test_ball_fixation_images_equal_the_object_free_scene_but_on_the_ball():
     assert ball_pixels > 100
 
 
+@pytest.mark.parametrize("name", ["object_fixation", "ball_fixation"])
+def test_parked_objects_are_left_out_of_the_renders_without_changing_a_pixel(name, monkeypatch):
+    def images(env):
+        env.set_seed(3)
+        torch.manual_seed(3)  # rand_step's actions
+        out = []
+        for step in range(24):  # a new scene every 4 steps, head moves in between
+            td = env.reset() if step % 4 == 0 else env.rand_step()["next"]
+            out.append(torch.stack([td[f"pixels_{camera}"] for camera in scene.CAMERAS]))
+        return out
+
+    def parked_groups(env):
+        physics = env.dm_envs[0].physics
+        return {int(physics.model.geom_group[g]) for g in physics.index.object_geom.values()} - {0}
+
+    skipping = make_env(name, seed=0, num_envs=2)
+    skipped = images(skipping)
+    assert parked_groups(skipping) == {scene.PARKED_GEOM_GROUP}  # four of the five shapes wait unseen
+    monkeypatch.setattr(scene, "PARKED_GEOM_GROUP", 0)  # drawn under the floor, as before
+    drawing = make_env(name, seed=0, num_envs=2)
+    drawn = images(drawing)
+    assert parked_groups(drawing) == set()
+    for a, b in zip(skipped, drawn, strict=True):
+        assert torch.equal(a, b)
+
+
 def test_ball_fixation_ball_looks_as_in_the_touch_scene():
     q = scene.fixation_angles(BALL_CENTRE) + np.deg2rad([4, -6, 5])
     ball_env = make_env("ball_fixation", seed=0)

@@ -152,6 +152,7 @@ class _ObjectSceneTask(_FixationTask):
         model, data = physics.model.ptr, physics.data.ptr
         for shape in scene.OBJECT_SHAPES:
             data.mocap_pos[idx.object_mocap[shape]] = scene.PARK_POS
+            model.geom_group[idx.object_geom[shape]] = scene.PARKED_GEOM_GROUP
         shape, size, rgb, position, quat = self.draw_object()
         self._shape = shape
         self._object_pos = scene.PARK_POS.copy()
@@ -159,6 +160,7 @@ class _ObjectSceneTask(_FixationTask):
             geom = idx.object_geom[shape]
             model.geom_size[geom] = size
             model.geom_rgba[geom][:3] = rgb
+            model.geom_group[geom] = 0
             self._object_pos = position
             data.mocap_pos[idx.object_mocap[shape]] = position
             data.mocap_quat[idx.object_mocap[shape]] = quat

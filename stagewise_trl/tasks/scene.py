@@ -54,6 +54,9 @@ RAY_GEOM_GROUPS = np.array([int(g != HEAD_GEOM_GROUP) for g in range(6)], dtype=
 # Object fixation: the shapes a "random object" can take (one mocap body each).
 OBJECT_SHAPES = ("sphere", "box", "capsule", "cylinder", "ellipsoid")
 PARK_POS = np.array([0.0, 0.0, -5.0])  # unused shapes wait under the floor, out of every view
+# ... and in a geom group the head cameras do not draw (MuJoCo draws groups 0-2 by default): the same images,
+# four draws fewer per render (llvmpipe pays ≈ 50-80 µs per geom at 64×64). Rays still see every group but 2.
+PARKED_GEOM_GROUP = 5
 
 # (body, offset along the parent's z, joint axis, capsule (length, radius) or None for a twist link).
 # Twist joints share their location with the preceding bend joint, as on an iiwa; kinematically
@@ -152,7 +155,8 @@ def _fixation_objects_xml() -> str:
                 "cylinder": "0.04 0.03", "ellipsoid": "0.05 0.04 0.03"}[shape]
         out.append(f"""
   <body name="object_{shape}" mocap="true" pos="{PARK_POS[0]} {PARK_POS[1]} {PARK_POS[2]}">
-    <geom name="object_{shape}_geom" type="{shape}" size="{size}" rgba="1 0 0 1" contype="0" conaffinity="0"/>
+    <geom name="object_{shape}_geom" type="{shape}" size="{size}" rgba="1 0 0 1" contype="0" conaffinity="0"
+          group="{PARKED_GEOM_GROUP}"/>
   </body>""")
     return "".join(out)
 

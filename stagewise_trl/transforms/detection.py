@@ -78,12 +78,27 @@ def opening(error_map: torch.Tensor, radius: int) -> torch.Tensor:
     if radius <= 0:
         return error_map
     h, w = error_map.shape[-2:]
-    k = 2 * radius + 1
-    x = error_map.reshape(-1, 1, h, w)
-    # max_pool pads with -inf, so the outside never wins the min (on -x) nor the max
-    x = -F.max_pool2d(-x, k, stride=1, padding=radius)
-    x = F.max_pool2d(x, k, stride=1, padding=radius)
+    x = error_map.reshape(-1, h, w)
+    # a square's max is the max over its rows of the max over its columns, exactly; padding with -inf
+    # keeps the outside from winning the min (on -x) or the max. Elementwise maxima of shifted views
+    # give the same values to the bit as max_pool2d, which is ~10x slower on these small maps
+    x = -_max_filter(-x, radius)
+    x = _max_filter(x, radius)
     return x.reshape(error_map.shape)
+
+
+def _max_filter(x: torch.Tensor, radius: int) -> torch.Tensor:
+    """Max over the (2r+1)^2 square around each pixel of (N, H, W): one 1-D pass per axis."""
+    h, w = x.shape[-2:]
+    padded = F.pad(x, (radius, radius), value=-math.inf)
+    rows = padded[..., 0:w]
+    for shift in range(1, 2 * radius + 1):
+        rows = torch.maximum(rows, padded[..., shift:shift + w])
+    padded = F.pad(rows, (0, 0, radius, radius), value=-math.inf)
+    out = padded[..., 0:h, :]
+    for shift in range(1, 2 * radius + 1):
+        out = torch.maximum(out, padded[..., shift:shift + h, :])
+    return out
 
 
 def _check_peak_options(bandwidth: float, iterations: int, reference_mass: float) -> tuple[float, int, float]:
