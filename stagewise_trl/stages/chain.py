@@ -162,15 +162,18 @@ _POLICY_VIEW = {"pixels": "the camera images", "detector": "the detector's outpu
 
 # budget=...: the sizes of every stage (training episodes of stage 3 per protocol, paper Table II)
 BUDGETS = {
-    # laptop: stage 0 at the recipe's defaults, since stage 1 needs a good detector (2400 x 40 and
-    # 6000 x 20 renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed; 30
-    # cosine epochs are 40 % cheaper, with a blunter detector: benchmarks/RESULTS.md)
+    # laptop: stage 0 on 12 000 renders, since stage 1 needs a good detector (2400 x 40 and 6000 x 20
+    # renders x epochs gave an object p90 error of 27 and 22 px, and stage 1 then failed), for 30 epochs
+    # on the cosine schedule: 40 % cheaper than the stage's 50 constant ones, the object p90 1.2-1.8 px on
+    # 3 seeds against 1.1-1.4, and stage 1 varies as much between runs of one setting as between the
+    # two (benchmarks/RESULTS.md); the whole chain then fits 20 min on 2 cores
     # P2 (ours): TD3 at actor lr 1e-3, τ 0.005, both rates decayed to a tenth, 0.125 updates of batch 128
     # per robot-step on 16 robots, compiled, for 6000 episodes: 3.0-3.4x cheaper per episode than the paper's
     # loop and no worse than 0.25 updates on 3 seeds of r_cart and r_cam (benchmarks/RESULTS.md); the
     # 20-episode evaluations could not tell a 95 % policy
     # from an 85 % one, so 40 every 100 episodes (the same cost). algorithm=ddpg keeps DDPG's own rates.
-    "laptop": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 24_000},
+    "laptop": {"stage0": {"num_images": 12_000, "epochs": 30, "lr": 2e-3, "lr_schedule": "cosine"},
+               "stage1": {"total_frames": 24_000},
                "stage2": {"total_frames": 24_000},
                "algorithm": {"by": "protocol", "P1": "ddpg", "P2": "td3"},
                "touch": {"train_episodes": {"by": "protocol", "P1": 600, "P2": 6000},
