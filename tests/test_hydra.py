@@ -152,9 +152,13 @@ def test_every_folder_tells_apart_the_settings_that_change_its_result(touch):
     assert _folders(["touch.batch_size=48"])[0] != run
     tagged = _folders(["stage1.total_frames=48000"])  # stage 1 and what follows it, not stages 0 and 2
     assert tagged[0] != plain[0] and tagged[2] != plain[2] and (tagged[1], tagged[3]) == (plain[1], plain[3])
-    # the paper's budget trains stage 0 as the laptop's does: one autoencoder for both
+    # the paper's budget trains stage 0 for the stage's 50 constant epochs, the laptop's for 30 cosine ones:
+    # two autoencoders, each in its own file
     paper = _folders(["budget=paper"])
-    assert paper[1] == plain[1] and paper[0] == "r/seed0/r_cam_P1_ddpg_paper" and paper[2].endswith("stage1_paper")
+    assert paper[1] == "r/seed0/stages/autoencoder_64_paper.pt" != plain[1]
+    assert paper[0] == "r/seed0/r_cam_P1_ddpg_paper" and paper[2].endswith("stage1_paper")
+    constant = _folders(["stage0.epochs=50", "stage0.lr=0.001", "stage0.lr_schedule=constant"])
+    assert constant[1] != plain[1] and constant[3] == plain[3]  # stage 2 does not read stage 0
 
 
 # -- Hydra's settings: folders, launchers ------------------------------------------------------------------------

@@ -65,8 +65,8 @@ class PretrainAutoencoderConfig:
     latent_dim: int = param(128, "dense bottleneck size (our choice): small enough not to reconstruct new objects")
     loss: str = param("l1", "reconstruction loss 'l1' or 'mse' (our choice: l1 matches the |I - AE(I)| error used)")
     epochs: int = param(50, "passes over the training renders (our choice: the detector's object p90 error is "
-                            "1.1-1.4 px after 50 at a constant rate; 30 on the cosine schedule give 1.2-1.8 px in 40 % "
-                            "less time: benchmarks/RESULTS.md)")
+                            "1.1-1.4 px after 50 at a constant rate; 30 on the cosine schedule, the laptop budget's, "
+                            "give 1.2-1.8 px in 40 % less time: benchmarks/RESULTS.md)")
     batch_size: int = param(64, "minibatch size (our choice)")
     lr: float = param(1e-3, "Adam learning rate, the peak of a cosine schedule (our choice; cosine: 2e-3)")
     lr_schedule: str = param("constant", "learning rate over the updates: constant | cosine (annealed to 0 by the last "
