@@ -441,6 +441,12 @@ class OffPolicyTrainer:
         """The clocks' one rule: a periodic step is due once its counter reaches its next value."""
         return now >= at
 
+    @staticmethod
+    def _next_point(now: int, at: int, every: int) -> int:
+        """The point of the schedule ``at + k * every`` after ``now`` (k >= 1): a batch that ends several
+        episodes or frames at once may pass more than one point, and the step then runs once, not again."""
+        return at + every * max(1, (now - at) // every + 1)
+
     def _log_if_due(self, metrics: dict[str, float]) -> dict[str, float]:
         """Log ``metrics`` with the loop's counters and timings when due; returns what is left to log."""
         cfg, clock = self.config, self._clock
@@ -462,14 +468,12 @@ class OffPolicyTrainer:
         now = self.episodes if cfg.eval_every_episodes else self.frames
         if self.evaluation is not None and cfg.eval_episodes > 0 and self._due(now, self.next_eval):
             self._run_eval()
-            every = cfg.eval_every_episodes or cfg.eval_every_frames
-            # the next point of the schedule after now: a batch that ends several episodes at once can pass one
-            self.next_eval += every * ((now - self.next_eval) // every + 1)
+            self.next_eval = self._next_point(now, self.next_eval, cfg.eval_every_episodes or cfg.eval_every_frames)
 
     def _checkpoint_if_due(self, finished: bool) -> None:
         if self._due(self.frames, self.next_checkpoint) or finished:
             self.save_checkpoint()
-            self.next_checkpoint += self.config.checkpoint_every_frames
+            self.next_checkpoint = self._next_point(self.frames, self.next_checkpoint, self.config.checkpoint_every_frames)
 
     def _progress_bar(self):
         from tqdm.auto import tqdm

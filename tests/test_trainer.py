@@ -95,6 +95,13 @@ def test_a_batch_passing_a_point_of_the_schedule_evaluates_once_and_keeps_the_sc
     assert len(trainer.eval_history) == 1 and trainer.next_eval == 16
     trainer._evaluate_if_due()  # nothing more is due before episode 16
     assert len(trainer.eval_history) == 1
+    # the checkpoints keep their schedule by the same rule: a batch past two points saves once
+    saved = []
+    trainer.save_checkpoint = lambda: saved.append(trainer.frames)
+    trainer.frames, trainer.next_checkpoint = 1300, 500  # checkpoint_every_frames=500: 500 and 1000 passed
+    trainer._checkpoint_if_due(finished=False)
+    trainer._checkpoint_if_due(finished=False)
+    assert saved == [1300] and trainer.next_checkpoint == 1500
 
 
 def test_collapse_is_logged_and_warned(tmp_path):

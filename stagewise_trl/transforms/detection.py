@@ -89,15 +89,17 @@ def opening(error_map: torch.Tensor, radius: int) -> torch.Tensor:
 
 def _max_filter(x: torch.Tensor, radius: int) -> torch.Tensor:
     """Max over the (2r+1)^2 square around each pixel of (N, H, W): one 1-D pass per axis."""
-    h, w = x.shape[-2:]
-    padded = F.pad(x, (radius, radius), value=-math.inf)
-    rows = padded[..., 0:w]
+    return _max_along(_max_along(x, radius, -1), radius, -2)
+
+
+def _max_along(x: torch.Tensor, radius: int, dim: int) -> torch.Tensor:
+    """Max over the 2r+1 neighbours along ``dim`` (outside the map: -inf)."""
+    n = x.shape[dim]
+    pad = (radius, radius) if dim == -1 else (0, 0, radius, radius)
+    padded = F.pad(x, pad, value=-math.inf)
+    out = padded.narrow(dim, 0, n)
     for shift in range(1, 2 * radius + 1):
-        rows = torch.maximum(rows, padded[..., shift:shift + w])
-    padded = F.pad(rows, (0, 0, radius, radius), value=-math.inf)
-    out = padded[..., 0:h, :]
-    for shift in range(1, 2 * radius + 1):
-        out = torch.maximum(out, padded[..., shift:shift + h, :])
+        out = torch.maximum(out, padded.narrow(dim, shift, n))
     return out
 
 
