@@ -13,7 +13,7 @@ The error statistics are over all views with the target visible, low-confidence 
     .venv/bin/python benchmarks/detection_accuracy.py            # 300 scenes per stage
     .venv/bin/python benchmarks/detection_accuracy.py --quick    # 60 scenes per stage, < 1 min
 
-Last line: ``detection: object_median_px=.. object_p90_px=.. hand_median_px=.. hand_p90_px=..
+Last line: ``detection_accuracy: object_median_px=.. object_p90_px=.. hand_median_px=.. hand_p90_px=..
 images_per_s=..`` (images_per_s: detector throughput, both stages, rendering excluded).
 """
 
@@ -107,7 +107,7 @@ def main(argv=None) -> None:
 
     ips = sum(r["images"] for r in results.values()) / sum(r["seconds"] for r in results.values())
     o, h = results["object"], results["hand"]
-    print(f"detection: object_median_px={o['median']:.3f} object_p90_px={o['p90']:.3f} "
+    print(f"detection_accuracy: object_median_px={o['median']:.3f} object_p90_px={o['p90']:.3f} "
           f"hand_median_px={h['median']:.3f} hand_p90_px={h['p90']:.3f} images_per_s={ips:.1f}")
 
 

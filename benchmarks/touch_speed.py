@@ -1,6 +1,6 @@
 """Stage 3's cost per training episode: the paper-faithful loop against a cheaper setting, side by side.
 
-    python benchmarks/touch_speed.py [--quick] [--episodes N] [--upf F] [--batch B] [--num-envs N] [--no-compile]
+    python benchmarks/touch_speed.py [--quick] [--episodes N] [--upf F] [--batch B] [--num-envs N] [--no-compile] [--loop-env vectorized|dm_control]
 
 Both settings train the same P2 episodes of ``stages.touch`` (r_cart: no stage 0-2 needed; the env,
 networks, trainer and evaluations of every reward) in this one process, one after the other:
@@ -14,13 +14,17 @@ networks, trainer and evaluations of every reward) in this one process, one afte
 
 Then our TD3 loop against Stable-Baselines3's TD3 (the ``bench`` extra; ``nan`` without it) on the same
 P2 touch env through the gymnasium adapter, both at one update of batch 32 per step on one robot; ours
-eagerly and compiled (the compile lever alone: ``compile_speedup``), SB3 against the faster of the two.
+eagerly and compiled (the compile lever alone: ``compile_speedup``), SB3 against the compiled one. The env
+is ``--loop-env``: ``vectorized`` (default: the MuJoCo-batch env stage 3 trains on, here with one robot) or
+``dm_control`` (the suite env it is bit-equal to, slower per step: a cost both loops share, which pulls the
+ratio toward 1).
 
 Whether ``ours`` learns no worse per episode is a training question, answered by test success at a fixed
 episode count on 3 seeds with the recipe (``benchmarks/RESULTS.md``), not by this timing.
 
 Last line: ``touch_speed: paper_s_per_1000=<s> ours_s_per_1000=<s> compile_s=<s> speedup_vs_paper_loop=<x>
-td3_eager_steps_per_s=<f> td3_steps_per_s=<f> compile_speedup=<x> sb3_td3_steps_per_s=<f> td3_ratio_vs_sb3=<x>``.
+td3_eager_steps_per_s=<f> td3_steps_per_s=<f> compile_speedup=<x> sb3_td3_steps_per_s=<f> td3_ratio_vs_sb3=<x>
+loop_env=<env>``.
 """
 
 from __future__ import annotations
@@ -61,7 +65,7 @@ def seconds_per_1000_episodes(episodes: int, **touch) -> tuple[float, dict, floa
     return wall / summary["episodes"] * 1000, summary, compile_s
 
 
-def td3_loop_steps_per_s(frames: int, warmup: int, compile: str) -> float:
+def td3_loop_steps_per_s(frames: int, warmup: int, compile: str, vectorized: bool) -> float:
     """Our TD3 loop on one P2 touch robot: one update of batch 32 per step, no evaluation (compilation left out)."""
     spec = make_env("touch").action_spec
     actor, critic = make_touch_actor(spec), make_touch_critic(spec)
@@ -71,7 +75,8 @@ def td3_loop_steps_per_s(frames: int, warmup: int, compile: str) -> float:
                             checkpoint_every_frames=frames, log_every_frames=frames, out_dir=out,
                             wandb_mode="disabled", progress=False)
         update = make_td3_update(actor, critic, spec, DDPGConfig(actor_lr=1e-3, tau=0.005, compile=compile))
-        trainer = OffPolicyTrainer(cfg, lambda: make_env("touch", protocol="P2", seed=0), actor, update,
+        trainer = OffPolicyTrainer(cfg, lambda: make_env("touch", protocol="P2", seed=0, vectorized=vectorized),
+                                   actor, update,
                                    exploration=make_exploration(spec, touch_sigma()),
                                    replay_buffer=make_replay_buffer(frames))
         t0 = time.perf_counter()
@@ -81,7 +86,7 @@ def td3_loop_steps_per_s(frames: int, warmup: int, compile: str) -> float:
     return frames / wall
 
 
-def sb3_td3_steps_per_s(frames: int, warmup: int) -> float:
+def sb3_td3_steps_per_s(frames: int, warmup: int, vectorized: bool) -> float:
     """Stable-Baselines3's TD3 on the same env through ``GymAdapter``: one update of batch 32 per step."""
     try:
         from stable_baselines3 import TD3
@@ -90,8 +95,8 @@ def sb3_td3_steps_per_s(frames: int, warmup: int) -> float:
         return float("nan")
     from stagewise_trl.gym_env import GymAdapter
 
-    env = GymAdapter(make_env("touch", protocol="P2", seed=0), obs_keys=("q_camera", "q_robot"), flatten=True,
-                     info_keys=())
+    env = GymAdapter(make_env("touch", protocol="P2", seed=0, vectorized=vectorized), obs_keys=("q_camera", "q_robot"),
+                     flatten=True, info_keys=())
     bound = float(np.max(env.action_space.high))
     noise = NormalActionNoise(np.zeros(7), np.array([0.01] * 4 + [0.04] * 3) / bound)  # SB3's [-1, 1] scale
     model = TD3("MlpPolicy", env, learning_rate=1e-3, buffer_size=frames, learning_starts=warmup, batch_size=32,
@@ -111,6 +116,8 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, default=16, help="ours: robots per env call")
     parser.add_argument("--loop-frames", type=int, default=6000, help="steps of the TD3 vs SB3 loops")
     parser.add_argument("--no-compile", action="store_true", help="ours: the eager update")
+    parser.add_argument("--loop-env", choices=("vectorized", "dm_control"), default="vectorized",
+                        help="the one-robot env of the TD3 vs SB3 loops")
     args = parser.parse_args()
     torch.set_num_threads(1)
     episodes, loop_frames = (40, 2000) if args.quick else (args.episodes, args.loop_frames)
@@ -126,14 +133,15 @@ def main() -> None:
           f"compile={compile}): {ours:.1f} s per 1000 episodes ({s_ours['updates']} updates, {s_ours['frames']} "
           f"frames; compilation {compile_s:.1f} s apart)")
     warmup = loop_frames // 10
-    td3_eager = td3_loop_steps_per_s(loop_frames, warmup, "false")
-    td3 = td3_eager if args.no_compile else td3_loop_steps_per_s(loop_frames, warmup, "true")
-    sb3 = sb3_td3_steps_per_s(loop_frames, warmup)
-    print(f"TD3 loop, one robot, 1 update of batch 32 per step: ours eager {td3_eager:.1f} steps/s, compiled "
+    vectorized = args.loop_env == "vectorized"
+    td3_eager = td3_loop_steps_per_s(loop_frames, warmup, "false", vectorized)
+    td3 = td3_eager if args.no_compile else td3_loop_steps_per_s(loop_frames, warmup, "true", vectorized)
+    sb3 = sb3_td3_steps_per_s(loop_frames, warmup, vectorized)
+    print(f"TD3 loop, one robot of the {args.loop_env} env, 1 update of batch 32 per step: ours eager {td3_eager:.1f} steps/s, compiled "
           f"{td3:.1f}, Stable-Baselines3 {sb3:.1f}")
     print(f"touch_speed: paper_s_per_1000={paper:.1f} ours_s_per_1000={ours:.1f} compile_s={compile_s:.1f} "
           f"speedup_vs_paper_loop={paper / ours:.3f} td3_eager_steps_per_s={td3_eager:.1f} td3_steps_per_s={td3:.1f} "
-          f"compile_speedup={td3 / td3_eager:.3f} sb3_td3_steps_per_s={sb3:.1f} td3_ratio_vs_sb3={td3 / sb3:.3f}")
+          f"compile_speedup={td3 / td3_eager:.3f} sb3_td3_steps_per_s={sb3:.1f} td3_ratio_vs_sb3={td3 / sb3:.3f} loop_env={args.loop_env}")
 
 
 if __name__ == "__main__":

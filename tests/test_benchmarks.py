@@ -15,22 +15,54 @@ import pytest
 
 ROOT = Path(__file__).parents[1]
 
-# the benchmarks that need no artifact (detection_accuracy and qfix_pool_speed read a trained stage)
+# the benchmarks that need no artifact
 QUICK_RUNS = {
     "env_speed": ["--quick"],
     "fixation_speed": ["--quick", "--robots", ""],
     "seeds_vmap": ["--quick"],
     "touch_profile": ["--quick"],
+    "touch_speed": ["--quick"],
 }
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("name", sorted(QUICK_RUNS))
-def test_the_benchmark_runs_and_prints_its_summary_line(name):
+def _assert_runs_and_prints_its_summary_line(name: str, *args: str) -> None:
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONPATH": str(ROOT)}
-    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), *QUICK_RUNS[name]], cwd=ROOT,
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), *args], cwd=ROOT,
                          env=env, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-4000:]
     last = run.stdout.strip().splitlines()[-1]
     assert last.startswith(f"{name}: "), last  # the one line a reader greps for
     assert all("=" in item for item in last.split()[1:]) and len(last.split()) > 1, last  # key=value figures
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(QUICK_RUNS))
+def test_the_benchmark_runs_and_prints_its_summary_line(name):
+    _assert_runs_and_prints_its_summary_line(name, *QUICK_RUNS[name])
+
+
+@pytest.fixture(scope="module")
+def tiny_stages(tmp_path_factory):
+    """A tiny stage 0 and stage 1 at 32 px (seconds to train; their accuracy is not what is run here)."""
+    from stagewise_trl.stages import autoencoder as stage0
+    from stagewise_trl.stages.fixation import ObjectFixationConfig, run_object_fixation
+
+    folder = tmp_path_factory.mktemp("stages")
+    autoencoder = folder / "ae_32.pt"
+    stage0.run(stage0.PretrainAutoencoderConfig(image_size=32, num_images=40, epochs=1, steps_per_episode=2,
+                                                num_envs=2, out=str(autoencoder), log_dir=str(folder),
+                                                progress=False))
+    stage1 = run_object_fixation(ObjectFixationConfig(
+        out_dir=str(folder / "s1"), image_size=32, policy_image_size=16, num_envs=2, episode_length=8,
+        total_frames=32, frames_per_batch=16, init_random_frames=32, eval_every_frames=32, eval_episodes=1,
+        test_scenes=2, checkpoint_every_frames=32, buffer_size=100, batch_size=8, channels=4, keypoints=2,
+        wandb_mode="disabled", progress=False), autoencoder)
+    return {"autoencoder": str(autoencoder), "stage1": stage1["artifact"]}
+
+
+@pytest.mark.slow
+def test_the_benchmarks_that_read_a_trained_stage_run_on_one(tiny_stages):
+    _assert_runs_and_prints_its_summary_line("detection_accuracy", "--autoencoder", tiny_stages["autoencoder"],
+                                             "--image_size", "32", "--num_scenes", "8", "--num_envs", "2")
+    _assert_runs_and_prints_its_summary_line("qfix_pool_speed", "--artifact", tiny_stages["stage1"],
+                                             "--positions", "2", "--starts", "2")

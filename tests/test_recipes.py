@@ -154,6 +154,24 @@ def test_the_second_process_logs_once_to_the_runs_file_and_sends_back_its_outcom
         assert run.stderr.count("built stage x") == 1  # once on the terminal too, whatever imports set up
 
 
+def test_a_job_folder_left_by_a_killed_chain_is_removed_by_the_next_and_a_live_ones_is_kept(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from stagewise_trl.stages.chain import JOB_FOLDER_PREFIX, remove_orphaned_job_folders
+
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()  # its pid is now free (a reuse within the test would keep the folder: the safe side)
+    orphan, live = tmp_path / f"{JOB_FOLDER_PREFIX}{gone.pid}_abc", tmp_path / f"{JOB_FOLDER_PREFIX}{os.getpid()}_def"
+    other = tmp_path / "stagewise_trl_hypothesis"  # another folder of the project's: not a job folder
+    for folder in (orphan, live, other):
+        folder.mkdir()
+        (folder / "job.pkl").write_bytes(b"x")
+    assert remove_orphaned_job_folders(tmp_path) == [orphan]
+    assert not orphan.exists() and live.is_dir() and other.is_dir()
+
+
 def test_touch_recipe_baselines_need_no_learned_stage(tmp_path):
     touch = _load("touch")
     summary = touch.main(compose("touch", [f"out_dir={tmp_path}", "reward=r_cart", *TINY_CHAIN]))

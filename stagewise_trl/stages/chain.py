@@ -15,6 +15,7 @@ import logging
 import os
 import pickle
 import shlex
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -305,6 +306,33 @@ def _end_with_parent(parent: int) -> None:
         os._exit(1)
 
 
+#: a second process's job folder: the prefix, then the pid of the process that made it
+JOB_FOLDER_PREFIX = "stagewise_trl_beside_"
+
+
+def remove_orphaned_job_folders(root: str | Path | None = None) -> list[Path]:
+    """Remove the job folders whose maker is gone (a chain killed with SIGKILL cannot remove its own); returns
+    them. A folder whose pid runs again (reused) is left alone: it is a few KB, and a live chain's is never
+    removed."""
+    removed = []
+    for folder in Path(root or tempfile.gettempdir()).glob(f"{JOB_FOLDER_PREFIX}*_*"):
+        pid = folder.name[len(JOB_FOLDER_PREFIX):].split("_", 1)[0]
+        if pid.isdigit() and not _process_exists(int(pid)):
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
+
+
+def _process_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
 @contextlib.contextmanager
 def _stage_beside(build: Callable[..., dict], cfg, *, enabled: bool, name: str) -> Iterator[Callable[[], dict]]:
     """Start ``build(cfg)`` (a cached stage) in a second Python process while the ``with`` block runs; the
@@ -324,7 +352,8 @@ def _stage_beside(build: Callable[..., dict], cfg, *, enabled: bool, name: str) 
     # a fresh interpreter, not multiprocessing: a Hydra launcher (joblib's loky) replaces multiprocessing's start
     # method, and a fork would copy this process's GL contexts and torch threads
     log_files = [h.baseFilename for h in logging.getLogger().handlers if isinstance(h, logging.FileHandler)]
-    with tempfile.TemporaryDirectory(prefix="stagewise_trl_") as folder:
+    remove_orphaned_job_folders()
+    with tempfile.TemporaryDirectory(prefix=f"{JOB_FOLDER_PREFIX}{os.getpid()}_") as folder:
         job = Path(folder) / "job.pkl"
         job.write_bytes(pickle.dumps((build, dataclasses.replace(cfg, progress=False), name, os.getpid(), log_files)))
         # found where this process found it; appended, so that an installed copy or the standard library wins
