@@ -398,8 +398,10 @@ class OffPolicyTrainer:
     # -- the loop's steps -------------------------------------------------------------------
     def _make_collector(self, remaining: int) -> Collector:
         cfg = self.config
+        # the env's device named (not None): the collector then hands each step's data to the env as it is,
+        # where a device-less carrier is copied at every step
         return Collector(self.env, self.policy, frames_per_batch=cfg.frames_per_batch, total_frames=remaining,
-                         init_random_frames=max(0, cfg.init_random_frames - self.frames),
+                         init_random_frames=max(0, cfg.init_random_frames - self.frames), device=self.env.device,
                          exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
 
     def _receive(self, data: TensorDictBase) -> dict[str, float]:

@@ -1,0 +1,16 @@
+- out_dir=/work/runs/push2
+- protocol=P1
+- touch.touch_event=push
+- algorithm=td3
+- touch.updates_per_frame=0.25
+- touch.batch_size=128
+- touch.num_envs=16
+- touch.train_episodes=3000
+- touch.ddpg.compile=true
+- touch.ddpg.lr_final_share=0.01
+- touch.policy_average=0.001
+- progress=false
+- reward=r_cam
+- touch.target_follows_ball=true
+- seed=2
+- stages_dir=/work/runs/p2new/seed2/stages
