@@ -28,24 +28,28 @@ def _palm_xy() -> tuple[float, float]:
     return float(palm[0]), float(palm[1])
 
 
-def _scripted_push(velocity, direction, steps: int = 160):
-    """Lower the P1 palm onto a ball under it, then move it by ``velocity`` (m per step), in both env paths."""
+def _scripted_push(velocity, direction, steps: int = 160, keep_all: bool = False):
+    """Lower the P1 palm onto a ball under it, then move it by ``velocity`` (m per step), in both env paths.
+
+    Returns the last observation (``keep_all``: every transition, stacked as a replay batch) and the last step."""
     options = dict(seed=0, ball_xy=_palm_xy(), touch_event="push", push_direction=direction, episode_length=steps)
     ref, vec = make_env("touch", **options), make_env("touch", vectorized=True, **options)
     td_ref, td_vec = ref.reset(), vec.reset()
     physics, bound = ref.dm_envs[0].physics, float(ref.action_spec.space.high[0])
-    pressed = False
+    pressed, transitions = False, []
     for step in range(steps):
         pressed = pressed or td_ref["palm_touch"].item()
         v = np.asarray(velocity if pressed else (0.0, 0.0, -0.01))
         action = torch.as_tensor(jacobian_step(physics, v, bound), dtype=torch.float32)
         td_ref["action"], td_vec["action"] = action, action.clone()
-        out_ref, out_vec = ref.step(td_ref)["next"], vec.step(td_vec)["next"]
+        full = ref.step(td_ref)
+        out_ref, out_vec = full["next"], vec.step(td_vec)["next"]
         assert_same(out_ref, out_vec, f"push step {step}")  # the event is bit-equal in both paths
+        transitions.append(full.exclude("reward").clone())  # a stored transition: its reward under "next"
         td_ref, td_vec = out_ref, out_vec
         if out_ref["done"].item():
             break
-    return td_ref, step
+    return (torch.stack(transitions) if keep_all else td_ref), step
 
 
 def test_a_sideways_palm_push_is_the_event_and_ends_the_episode():
@@ -115,3 +119,31 @@ def test_the_following_target_is_r_cams_with_a_fixed_ball_only():
         TouchConfig(ball="random", target_follows_ball=True)
     transforms = make_reward("r_cam", q_fix=torch.zeros(3), f_eta=HandEyeMLP(), q_start=torch.zeros(3))
     assert isinstance(transforms[-1], FollowingCameraSpaceShaping)
+
+
+@pytest.mark.parametrize("reward", ["r_cam", "r_cam_oracle", "r_cart"])
+def test_shaping_off_in_contact_lifts_only_the_shaping_at_the_steps_the_palm_touches_the_ball(reward):
+    # a scripted push: the palm on the ball for a stretch of steps, then the push event
+    td, _ = _scripted_push((0.0, 0.004, 0.0), (0.0, 1.0), keep_all=True)
+    contact = td["next", "palm_touch"]
+    assert contact.any() and not contact.all()  # both kinds of step are in the rollout
+    options = dict(q_fix=torch.tensor([0.5, -0.2, -0.1]), f_eta=HandEyeMLP(), touch_key=EVENT_FLAGS["push"])
+    paper, gated = (TransformedEnv(make_env("touch", touch_event="push"),  # specs: the gate adds an input only
+                                   Compose(*make_reward(reward, **options, contact_key=key)))
+                    for key in (None, "palm_touch"))
+    check_env_specs(gated)
+    assert gated.transform[-1].in_keys == [*paper.transform[-1].in_keys, "palm_touch"]
+    # relabelled from the stored transitions, as a replay batch is
+    base, lifted = (env.transform(td.clone())["next", "reward"] for env in (paper, gated))
+    sparse = td["next", "ball_pushed"].float()
+    assert torch.equal(lifted[~contact], base[~contact])    # away from the ball: the paper's reward
+    assert torch.equal(lifted[contact], sparse[contact])    # on it: only the event's r_sparse
+    assert (base[contact] < sparse[contact]).all()          # where the paper's shaping still pulled
+
+
+def test_shaping_off_in_contact_is_for_a_shaped_push_only():
+    with pytest.raises(ConfigError, match=r"shaping_off_in_contact.*touch_event='palm'.*valid: touch_event='push'"):
+        TouchConfig(shaping_off_in_contact=True)
+    with pytest.raises(ConfigError, match=r"shaping_off_in_contact.*reward='r_sparsePen'"):
+        TouchConfig(touch_event="push", reward="r_sparsePen", shaping_off_in_contact=True)
+    assert TouchConfig(touch_event="push", reward="r_cart", shaping_off_in_contact=True).shaping_off_in_contact

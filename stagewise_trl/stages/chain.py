@@ -168,11 +168,14 @@ BUDGETS = {
     # on the cosine schedule: 40 % cheaper than the stage's 50 constant ones, the object p90 1.2-1.8 px on
     # 3 seeds against 1.1-1.4, and stage 1 varies as much between runs of one setting as between the
     # two (benchmarks/RESULTS.md); the whole chain then fits 20 min on 2 cores
-    # P2 (ours): TD3 at actor lr 1e-3, τ 0.005, both rates decayed to a tenth, 0.125 updates of batch 128
+    # P2 (ours): TD3 at actor lr 1e-3, τ 0.005, both rates decayed to a hundredth, 0.125 updates of batch 128
     # per robot-step on 16 robots, compiled, for 6000 episodes: 3.0-3.4x cheaper per episode than the paper's
     # loop and no worse than 0.25 updates on 3 seeds of r_cart and r_cam (benchmarks/RESULTS.md); the
     # 20-episode evaluations could not tell a 95 % policy
-    # from an 85 % one, so 40 every 100 episodes (the same cost). algorithm=ddpg keeps DDPG's own rates.
+    # from an 85 % one, so 40 every 100 episodes (the same cost). The evaluated, kept and tested policy is
+    # an average of the actor's parameters (each update weighs 1e-3): with the decay to a hundredth no
+    # evaluation of the last fifth fell below 0.85 on 6 of 7 runs (r_cart and r_cam on the default stages,
+    # 3 seeds each), against 1 of 6 with the decay to a tenth alone. algorithm=ddpg keeps DDPG's own rates.
     "laptop": {"stage0": {"num_images": 12_000, "epochs": 30, "lr": 2e-3, "lr_schedule": "cosine"},
                "stage1": {"total_frames": 24_000},
                "stage2": {"total_frames": 24_000},
@@ -183,9 +186,10 @@ BUDGETS = {
                          "num_envs": {"by": "protocol", "P1": 4, "P2": 16},
                          "eval_every_episodes": {"by": "protocol", "P1": 50, "P2": 100},
                          "eval_episodes": {"by": "protocol", "P1": 20, "P2": 40},
+                         "policy_average": {"by": "protocol", "P1": 0.0, "P2": 0.001},
                          "ddpg": {"actor_lr": {"by": "algorithm", "ddpg": 1e-4, "td3": 1e-3},
                                   "tau": {"by": "algorithm", "ddpg": 0.001, "td3": 0.005},
-                                  "lr_final_share": {"by": "protocol", "P1": 1.0, "P2": 0.1},
+                                  "lr_final_share": {"by": "protocol", "P1": 1.0, "P2": 0.01},
                                   "compile": {"by": "protocol", "P1": "auto", "P2": "true"}}}},
     "paper": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 48_000},
               "stage2": {"total_frames": 48_000},

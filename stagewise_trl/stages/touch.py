@@ -107,6 +107,10 @@ class TouchConfig:
                                              "(FollowingCameraSpaceShaping, ours, for touch_event=push; the motion "
                                              "read from the analytic gaze) | false: it stays at q_fix (the paper)",
                                       legacy=False)
+    shaping_off_in_contact: bool = param(False, "touch_event=push: no shaping term at the steps the palm touches the "
+                                                "ball (ours: the shaping brings the palm to the ball and the push "
+                                                "event takes over) | false: the shaping at every step (the "
+                                                "paper's form)", legacy=False)
     ball_pool_size: int = param(64, "ball=random: training positions, each with its own q_fix (our choice)")
     test_ball_positions: int = param(16, "ball=random: held-out test positions (our choice)")
     backtrack: bool = param(True, "the paper's training-time contact trick (ContactBacktrack)")
@@ -158,6 +162,10 @@ class TouchConfig:
         require(not self.target_follows_ball or (self.reward == "r_cam" and self.ball == "fixed"),
                 f"target_follows_ball moves r_cam's target with ball=fixed; got reward={self.reward!r}, "
                 f"ball={self.ball!r} (r_cam_oracle's and r_cart's targets follow the ball already)")
+        require(not self.shaping_off_in_contact or (self.touch_event == "push" and self.reward != "r_sparsePen"),
+                f"shaping_off_in_contact lifts a shaping term while the palm is on the ball, for touch_event=push; "
+                f"got touch_event={self.touch_event!r}, reward={self.reward!r} (valid: touch_event='push' with "
+                f"reward in {[r for r in REWARDS if r != 'r_sparsePen']})")
         make_env("touch", ball_xy=tuple(self.ball_xy), protocol=self.protocol)  # an unreachable ball fails here
         self.trainer_config()
 
@@ -232,30 +240,34 @@ def ball_positions(cfg: TouchConfig) -> dict[str, np.ndarray] | None:
 
 def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEyeMLP | None = None,
                 q_fix_key: str | None = None, touch_key: str = "palm_touch",
-                q_start: torch.Tensor | None = None) -> list:
+                q_start: torch.Tensor | None = None, contact_key: str | None = None) -> list:
     """The reward transforms of ``reward`` (see the module docstring).
 
     r_cam reads q_fix from ``q_fix_key`` when given (ball=random: the head is held at each episode's
     q_fix, so ``"q_camera"``), else holds the tensor ``q_fix``. ``touch_key``: the flag that earns
     r_sparse (``palm_touch_strict`` with the strict touch event). ``q_start``: the analytic gaze at the
     ball's start, which makes r_cam's target follow the ball (:class:`FollowingCameraSpaceShaping`).
+    ``contact_key``: the flag at whose steps a shaping term is 0 (``"palm_touch"`` with
+    ``shaping_off_in_contact``); r_sparsePen has none.
     """
     choice("reward", reward, REWARDS)
     if reward == "r_cam":
         if (q_fix is None and q_fix_key is None) or f_eta is None:
             raise ValueError("r_cam needs q_fix (stage 1 on the ball) and f_eta (stage 2): run stages 0-2 first")
+        keys = dict(touch_key=touch_key, contact_key=contact_key)
         if q_start is not None:
-            shaping = FollowingCameraSpaceShaping(q_fix, q_start, touch_key=touch_key)
+            shaping = FollowingCameraSpaceShaping(q_fix, q_start, **keys)
         elif q_fix_key is not None:
-            shaping = CameraSpaceShaping(q_fix_key=q_fix_key, touch_key=touch_key)
+            shaping = CameraSpaceShaping(q_fix_key=q_fix_key, **keys)
         else:
-            shaping = CameraSpaceShaping(q_fix, touch_key=touch_key)
+            shaping = CameraSpaceShaping(q_fix, **keys)
         return [HandEyeLookup(f_eta), shaping]
     if reward == "r_cam_oracle":
         return [CameraSpaceShaping(q_fix_key=("privileged", "object_fixation_q_camera"),
-                                   q_virt_key=("privileged", "hand_fixation_q_camera"), touch_key=touch_key)]
+                                   q_virt_key=("privileged", "hand_fixation_q_camera"), touch_key=touch_key,
+                                   contact_key=contact_key)]
     if reward == "r_cart":
-        return [CartesianShaping(touch_key=touch_key)]
+        return [CartesianShaping(touch_key=touch_key, contact_key=contact_key)]
     return [SparsePenalty(touch_key)]
 
 
@@ -321,7 +333,8 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict[str, torch.Tensor]
     reward = make_reward(cfg.reward, q_fix=q_fix if cfg.ball == "fixed" else None, f_eta=f_eta,
                          q_fix_key="q_camera" if cfg.ball == "random" else None,
                          touch_key=EVENT_FLAGS[cfg.touch_event],
-                         q_start=_analytic_q_fix(cfg.ball_xy) if cfg.target_follows_ball else None)  # fails early
+                         q_start=_analytic_q_fix(cfg.ball_xy) if cfg.target_follows_ball else None,
+                         contact_key="palm_touch" if cfg.shaping_off_in_contact else None)  # fails early
     run = _TouchRun(cfg, plan, reward)
     try:
         return run.train_test_report(random_rate)

@@ -9,6 +9,10 @@
 * :class:`CartesianShaping` — r_cart = c_cart * ||X_palm - X_target||_2 + r_sparse (§IV-B), the
   baseline that needs 3-D positions: the one reward that reads ``privileged``.
 
+Each shaping reward takes ``contact_key`` (ours, for pushing): at a step where that flag is set (the
+palm on the ball, ``"palm_touch"``) the shaping term is 0, so the shaping brings the palm to the object
+and leaves the rest to the terminal event instead of pulling the hand back to where the object lay.
+
 r_sparse (eq. 8) is 1 on a palm touch, 0 otherwise. ``||.||_2`` is the Euclidean norm, not its
 square (as in eqs. 6-7). Each reward is computed from the observation after the step (the palm
 touch and the arm pose that the action led to), so a replay batch relabelled with ``forward`` gets
@@ -118,14 +122,17 @@ class _DistanceShaping(RewardTransform):
     key_names = ("point_key", "target_key")
 
     def __init__(self, point_key: NestedKey, target_key: NestedKey | None, *, slope: float,
-                 touch_key: NestedKey, out_key: NestedKey):
+                 touch_key: NestedKey, out_key: NestedKey, contact_key: NestedKey | None = None):
         slope = _check_slope(slope, self.slope_name, self.paper_slope)
         keys = [check_key(self.key_names[0], point_key)]
         keys += [] if target_key is None else [check_key(self.key_names[1], target_key)]
-        super().__init__(keys + [check_key("touch_key", touch_key)], out_key)
+        keys += [check_key("touch_key", touch_key)]
+        keys += [] if contact_key is None else [check_key("contact_key", contact_key)]
+        super().__init__(keys, out_key)
         self.point_key = self.in_keys[0]
         self.target_key = None if target_key is None else self.in_keys[1]
-        self.touch_key = self.in_keys[-1]
+        self.touch_key = self.in_keys[1 if target_key is None else 2]
+        self.contact_key = None if contact_key is None else self.in_keys[-1]
         self.slope = slope
 
     def target(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -154,7 +161,12 @@ class _DistanceShaping(RewardTransform):
         distance = self.distance(tensordict)
         touch = require_shape(tensordict, self.touch_key, (1,), self._what, lead=distance.shape[:-1],
                               like=self.point_key)
-        return self.slope * distance + sparse_reward(touch)
+        shaping = self.slope * distance
+        if self.contact_key is not None:
+            contact = require_shape(tensordict, self.contact_key, (1,), self._what, lead=distance.shape[:-1],
+                                    like=self.point_key)
+            shaping = torch.where(contact.to(torch.bool), torch.zeros_like(shaping), shaping)
+        return shaping + sparse_reward(touch)
 
     def reward_range(self) -> tuple[None, float]:
         return None, SPARSE_SUCCESS
@@ -190,8 +202,10 @@ class CameraSpaceShaping(_DistanceShaping):
             fixation (e.g. ``q_fix_key=("privileged", "object_fixation_q_camera")``).
         touch_key: bool (1,) palm-touch flag (an observation, or a done key such as ``"terminated"``).
         out_key: ``"reward"`` or an observation key.
+        contact_key: a bool (1,) flag at whose steps the shaping term is 0 (ours, for pushing: the palm on
+            the ball, ``"palm_touch"``, while ``touch_key`` is the push event); ``None`` (the paper's): never.
         in_keys / out_keys: TorchRL's spelling: ``[q_virt_key, touch_key]`` with a constant q_fix,
-            ``[q_virt_key, q_fix_key, touch_key]`` without one / ``[out_key]``.
+            ``[q_virt_key, q_fix_key, touch_key]`` without one / ``[out_key]`` (``contact_key`` is named only).
 
     Spec: ``Unbounded`` float32 (1,) (at most 1; no lower bound since q_virt is unbounded).
 
@@ -214,8 +228,8 @@ class CameraSpaceShaping(_DistanceShaping):
 
     def __init__(self, q_fix: torch.Tensor | Sequence[float] | None = None, *, q_fix_key: NestedKey | None = None,
                  c_cam: float = C_CAM, q_virt_key: NestedKey = "q_virt", touch_key: NestedKey = "palm_touch",
-                 out_key: NestedKey = "reward", in_keys: Sequence[NestedKey] | None = None,
-                 out_keys: Sequence[NestedKey] | None = None):
+                 out_key: NestedKey = "reward", contact_key: NestedKey | None = None,
+                 in_keys: Sequence[NestedKey] | None = None, out_keys: Sequence[NestedKey] | None = None):
         named = [("q_virt_key", q_virt_key, "q_virt")] + ([("q_fix_key", q_fix_key, None)] if q_fix is None else [])
         keys = torchrl_keys("CameraSpaceShaping", "in_keys", in_keys, [*named, ("touch_key", touch_key, "palm_touch")])
         q_virt_key, touch_key = keys[0], keys[-1]
@@ -224,7 +238,8 @@ class CameraSpaceShaping(_DistanceShaping):
         if (q_fix is None) == (q_fix_key is None):
             raise ValueError("give exactly one of q_fix (a (3,) constant) and q_fix_key (an observation key); "
                              f"got q_fix={q_fix!r}, q_fix_key={q_fix_key!r}")
-        super().__init__(q_virt_key, q_fix_key, slope=c_cam, touch_key=touch_key, out_key=out_key)
+        super().__init__(q_virt_key, q_fix_key, slope=c_cam, touch_key=touch_key, out_key=out_key,
+                         contact_key=contact_key)
         hint = "; for a per-robot or per-episode target give q_fix_key instead"
         self.register_buffer("q_fix", None if q_fix is None else _camera_angles("q_fix", q_fix, shape_hint=hint))
 
@@ -257,7 +272,7 @@ class FollowingCameraSpaceShaping(_DistanceShaping):
         q_start: (3,) the gaze at the object at the start as ``object_gaze_key`` reports it (with the
             analytic key: the analytic fixation of the ball's start), a buffer.
         object_gaze_key: the gaze at the object now (default ``("privileged", "object_fixation_q_camera")``).
-        c_cam, q_virt_key, touch_key, out_key: as :class:`CameraSpaceShaping`.
+        c_cam, q_virt_key, touch_key, out_key, contact_key: as :class:`CameraSpaceShaping`.
         in_keys / out_keys: TorchRL's spelling: ``[q_virt_key, object_gaze_key, touch_key]`` / ``[out_key]``.
 
     Spec: ``Unbounded`` float32 (1,) (at most 1).
@@ -281,14 +296,16 @@ class FollowingCameraSpaceShaping(_DistanceShaping):
     def __init__(self, q_fix: torch.Tensor | Sequence[float], q_start: torch.Tensor | Sequence[float], *,
                  object_gaze_key: NestedKey = ("privileged", "object_fixation_q_camera"), c_cam: float = C_CAM,
                  q_virt_key: NestedKey = "q_virt", touch_key: NestedKey = "palm_touch", out_key: NestedKey = "reward",
-                 in_keys: Sequence[NestedKey] | None = None, out_keys: Sequence[NestedKey] | None = None):
+                 contact_key: NestedKey | None = None, in_keys: Sequence[NestedKey] | None = None,
+                 out_keys: Sequence[NestedKey] | None = None):
         q_virt_key, object_gaze_key, touch_key = torchrl_keys(
             "FollowingCameraSpaceShaping", "in_keys", in_keys,
             [("q_virt_key", q_virt_key, "q_virt"),
              ("object_gaze_key", object_gaze_key, ("privileged", "object_fixation_q_camera")),
              ("touch_key", touch_key, "palm_touch")])
         (out_key,) = torchrl_keys("FollowingCameraSpaceShaping", "out_keys", out_keys, [("out_key", out_key, "reward")])
-        super().__init__(q_virt_key, object_gaze_key, slope=c_cam, touch_key=touch_key, out_key=out_key)
+        super().__init__(q_virt_key, object_gaze_key, slope=c_cam, touch_key=touch_key, out_key=out_key,
+                         contact_key=contact_key)
         self.register_buffer("q_fix", _camera_angles("q_fix", q_fix))
         self.register_buffer("q_start", _camera_angles("q_start", q_start))
 
@@ -316,6 +333,7 @@ class CartesianShaping(_DistanceShaping):
             r_cam's).
         touch_key: bool (1,) palm-touch flag (an observation, or a done key such as ``"terminated"``).
         out_key: ``"reward"`` or an observation key.
+        contact_key: as :class:`CameraSpaceShaping`.
         in_keys / out_keys: TorchRL's spelling: ``[palm_key, target_key, touch_key]`` / ``[out_key]``.
 
     Spec: ``Unbounded`` float32 (1,) (at most 1).
@@ -337,13 +355,15 @@ class CartesianShaping(_DistanceShaping):
     def __init__(self, palm_key: NestedKey = ("privileged", "palm_pos"),
                  target_key: NestedKey = ("privileged", "object_pos"), *, c_cart: float = C_CART,
                  touch_key: NestedKey = "palm_touch", out_key: NestedKey = "reward",
-                 in_keys: Sequence[NestedKey] | None = None, out_keys: Sequence[NestedKey] | None = None):
+                 contact_key: NestedKey | None = None, in_keys: Sequence[NestedKey] | None = None,
+                 out_keys: Sequence[NestedKey] | None = None):
         palm_key, target_key, touch_key = torchrl_keys(
             "CartesianShaping", "in_keys", in_keys,
             [("palm_key", palm_key, ("privileged", "palm_pos")), ("target_key", target_key, ("privileged", "object_pos")),
              ("touch_key", touch_key, "palm_touch")])
         (out_key,) = torchrl_keys("CartesianShaping", "out_keys", out_keys, [("out_key", out_key, "reward")])
-        super().__init__(palm_key, target_key, slope=c_cart, touch_key=touch_key, out_key=out_key)
+        super().__init__(palm_key, target_key, slope=c_cart, touch_key=touch_key, out_key=out_key,
+                         contact_key=contact_key)
 
     palm_key = property(lambda self: self.point_key)
     c_cart = property(lambda self: self.slope)
