@@ -203,9 +203,10 @@ BUDGETS = {
              "touch": {"train_episodes": 4, "test_episodes": 4, "eval_episodes": 4, "buffer_size": 10_000,
                        "video_episodes": 0}},
 }
-BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 50 epochs, stages 1-2 24 000 steps, touch P1 600 "
-               "episodes with DDPG, P2 6000 with TD3 at actor lr 1e-3 and tau 0.005 decayed to a tenth, 0.125 updates "
-               "of batch 128 per robot-step on 16 robots, compiled) | paper (stage 0 12 000 x 50, "
+BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 30 cosine epochs, stages 1-2 24 000 steps, touch "
+               "P1 600 episodes with DDPG, P2 6000 with TD3 at actor lr 1e-3 and tau 0.005 decayed to a hundredth, "
+               "0.125 updates of batch 128 per robot-step on 16 robots, compiled, the actor's parameters averaged) | "
+               "paper (stage 0 12 000 x 50, "
                "stages 1-2 48 000, touch P1 4000 / P2 40 000 episodes: paper Table II) | tiny (a smoke run of "
                "seconds: CI)")
 
