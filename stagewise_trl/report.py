@@ -376,8 +376,8 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
     stages_s = _mean([w for p in protocols for e in summary[p].values() for w in e["stages_wall_s"]])
     if grid_s:
         grid_s += 3 * (stages_s or 0.0)  # stages 0-2 once per seed
-        lines += ["", f"Projected wall time of the paper's grid (the rewards above, each with its algorithm, × P1/P2 × 3 seeds, r_sparsePen "
-                      f"once per protocol, stages 0-2 once per seed) on this machine, one run at a time: "
+        lines += ["", f"Projected wall time of the paper's grid (the rewards above, each with its algorithm, × "
+                      f"{'/'.join(protocols)} × 3 seeds, r_sparsePen once per protocol, stages 0-2 once per seed) on this machine, one run at a time: "
                       f"{grid_s / 3600:.1f} h; on N machines of this kind under the launcher ≈ {grid_s / 3600:.1f} h / N "
                       "(runs are independent once a seed's stages exist). Linear in episodes: a learned policy "
                       "touches within a few steps, so its later episodes are cheaper than the early ones measured "
