@@ -145,6 +145,11 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
                  "Test CPU, 2 cores", "| `r_cam` | 91.7 ± 2.9 % | 90, 95, 90 | 91.7 ± 2.9 % | 90, 95, 90 |", "wandb sync", "`r_sparsePen`", "91.7 ± 2.9 %",
                  "## Another terminal event: `touch_event=push`", "| `r_cam` | P1 | ddpg | 50.0 ± 0.0 % | 50, 50 | 50, 50 | 25.0 % | 20 |"):
         assert text in readme, text
+    assert "× P1/P2 × 3 seeds" in readme
+    p2_only = tmp_path / "p2_only"  # a grid of one protocol projects the paper's budget of that protocol only
+    _fake_run(p2_only, "r_cart", "P2", 0, 1.0, built=False)
+    report.aggregate(p2_only, tmp_path / "p2_results")
+    assert "× P2 × 3 seeds" in (tmp_path / "p2_results" / "README.md").read_text()
     if importlib.util.find_spec("matplotlib") is not None:
         assert (out / "curves_P1.png").stat().st_size > 1000 and (out / "curves_P2.png").is_file()
         assert "![curves_P1](curves_P1.png)" in readme
