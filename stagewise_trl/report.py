@@ -253,8 +253,8 @@ def _event_lines(summary: dict) -> list[str]:
     rewards = {v: k for k, v in EVENT_KEYS.items()}
     for event in (e for e in summary if e in TOUCH_EVENTS and e != PAPER_EVENT):
         lines += ["", f"## Another terminal event: `touch_event={event}`", "",
-                  "The same rewards and stages with another event ending the episode and earning r_sparse "
-                  "(the shaping unchanged).", "",
+                  "The same rewards with another event ending the episode and earning r_sparse (the shaping "
+                  "unchanged); each run's settings and stages are in its summary.json.", "",
                   "| reward | protocol | algorithm | best policy (mean) | per seed (%) | last policy per seed (%) | "
                   "perturbed, best (mean) | training episodes |", "|---|---|---|---|---|---|---|---|"]
         for protocol, entries in summary[event].items():
@@ -352,7 +352,9 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
         paper = PAPER_EPISODES.get(p, ("—", "—"))
         lines.append(f"| {p} | {', '.join(algorithms)} | ddpg | {', '.join(map(str, eps))} | {paper[0]} | "
                      f"{', '.join(map(str, tests))} | {paper[1]} |")
-    cfg = next((r["summary"].get("config") for r in runs if r["summary"].get("config", {}).get("reward") == "r_cam"),
+    # the stages of the table's r_cam runs (another event's runs beside them may have read other stages)
+    cfg = next((r["summary"].get("config") for r in (*_of_event(runs), *runs)
+                if r["summary"].get("config", {}).get("reward") == "r_cam"),
                None) or next((r["summary"].get("config") for r in runs if r["summary"].get("config")), None)
     if cfg and "stage0" in cfg:
         lines += ["", f"Stages 0-2 (r_cam only, trained once per seed): stage 0 {cfg['stage0']['num_images']} "

@@ -121,12 +121,12 @@ def test_the_laptop_budget_runs_p2_with_td3_at_its_learning_rates_and_p1_with_th
     p1, p2 = compose("touch", []), compose("touch", ["protocol=P2"])
     assert (p1.algorithm, p1.touch.train_episodes, p1.touch.ddpg.actor_lr, p1.touch.ddpg.tau) == ("ddpg", 600, 1e-4, 0.001)
     assert (p2.algorithm, p2.touch.train_episodes, p2.touch.ddpg.actor_lr, p2.touch.ddpg.tau) == ("td3", 6000, 1e-3, 0.005)
-    # P2's cheaper updates, its decayed rates and its longer evaluations; P1 keeps the paper's update
+    # P2's cheaper updates, its averaged actor and its longer evaluations; P1 keeps the paper's update, its rates decayed as P2's
     assert (p2.touch.updates_per_frame, p2.touch.batch_size, p2.touch.num_envs) == (0.125, 128, 16)
     assert (p2.touch.ddpg.lr_final_share, p2.touch.ddpg.compile, p2.touch.policy_average) == (0.01, "true", 0.001)
     assert (p2.touch.eval_every_episodes, p2.touch.eval_episodes) == (100, 40)
     assert (p1.touch.updates_per_frame, p1.touch.batch_size, p1.touch.num_envs) == (1.0, 32, 4)
-    assert (p1.touch.ddpg.lr_final_share, p1.touch.ddpg.compile, p1.touch.eval_episodes) == (1.0, "auto", 20)
+    assert (p1.touch.ddpg.lr_final_share, p1.touch.ddpg.compile, p1.touch.eval_episodes) == (0.01, "auto", 20)
     assert p1.touch.policy_average == 0.0
     assert p2.run_dir == "runs/touch/seed0/r_cam_P2_td3"  # the budget's own values: no tag
     ddpg = compose("touch", ["protocol=P2", "algorithm=ddpg"])  # DDPG keeps its own settings

@@ -68,7 +68,7 @@ def test_a_bad_touch_override_fails_before_any_run(reproduce):
 
 
 def _fake_run(out: Path, reward: str, protocol: str, seed: int, success: float, built: bool,
-              event: str | None = None, algorithm: str = "ddpg", episodes: int = 20) -> None:
+              event: str | None = None, algorithm: str = "ddpg", episodes: int = 20, stage0_epochs: int = 40) -> None:
     """A stage-3 run's results.json and the touch recipe's summary.json, as touch.py writes them."""
     run = out / f"seed{seed}" / f"{reward}_{protocol}_{algorithm}{'-' + event if event else ''}"
     run.mkdir(parents=True)
@@ -88,7 +88,7 @@ def _fake_run(out: Path, reward: str, protocol: str, seed: int, success: float, 
     if reward == "r_cam":
         stages.update({k: {"reused": not built, "wall_s": 100.0} for k in ("0", "1", "2")})
     (run / "summary.json").write_text(json.dumps({
-        "config": {"reward": reward, "image_size": 64, "stage0": {"num_images": 2400, "epochs": 40},
+        "config": {"reward": reward, "image_size": 64, "stage0": {"num_images": 2400, "epochs": stage0_epochs},
                    "stage1": {"total_frames": 24000}, "stage2": {"total_frames": 24000}},
         "machine": {"cpu": "Test CPU", "cores": 2, "gpu": "none", "platform": "Linux", "python": "3.11",
                     "torch": "2.13.0"},
@@ -108,6 +108,8 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
     for seed in (0, 1):  # another terminal event's runs in the same folder: summarised apart, never mixed in
         _fake_run(grid, "r_cam", "P1", seed, 0.5, built=False, event="push")
     _fake_run(grid, "r_sparsePen", "P1", 0, 0.0, built=False, event="push")
+    # a push run copied in from elsewhere, read first, on other stages: the budget line keeps the table's
+    _fake_run(grid / "a_copied", "r_cam", "P1", 0, 0.5, built=False, event="push", stage0_epochs=50)
     (grid / "seed0" / "stages").mkdir()
     (grid / "seed0" / "stages" / "results.json").write_text("{}")  # not a stage-3 result: skipped
     paper = tmp_path / "paper"  # a second grid in the paper's setting: shown beside this one
@@ -126,7 +128,7 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
         report.aggregate(grid, tmp_path / "r2", paper_setting_dir=tmp_path / "empty")
     push = written["push"]["P1"]  # the push experiment's schema: cam, cart, sparse
     assert set(written["push"]) == {"P1"} and set(push) == {"cam", "sparse"}
-    assert push["cam"]["test_success"] == [0.5, 0.5] and push["cam"]["test_success_perturbed"] == [0.25, 0.25]
+    assert push["cam"]["test_success"] == [0.5, 0.5, 0.5] and push["cam"]["test_success_perturbed"] == [0.25] * 3
     assert push["sparse"]["test_success"] == [0.0] and push["cam"]["episodes"] == 20
     cam = written["P1"]["cam"]
     assert cam["test_success"] == [0.9, 0.95, 0.9] and cam["seeds"] == [0, 1, 2] and cam["episodes"] == 20
@@ -143,7 +145,8 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
                  "| `r_cart` | P2 | ours (ddpg) | 20 | 100.0 ± 0.0 % | 100, 100, 100 | 100, 100, 100 |",
                  "| `r_cam` | P2 | paper setting (ddpg) | 25–30 | 90.0 ± 0.0 % | 90, 90 | 90, 90 |",
                  "Test CPU, 2 cores", "| `r_cam` | 91.7 ± 2.9 % | 90, 95, 90 | 91.7 ± 2.9 % | 90, 95, 90 |", "wandb sync", "`r_sparsePen`", "91.7 ± 2.9 %",
-                 "## Another terminal event: `touch_event=push`", "| `r_cam` | P1 | ddpg | 50.0 ± 0.0 % | 50, 50 | 50, 50 | 25.0 % | 20 |"):
+                 "## Another terminal event: `touch_event=push`", "| `r_cam` | P1 | ddpg | 50.0 ± 0.0 % | 50, 50, 50 | 50, 50, 50 | 25.0 % | 20 |",
+                 "stage 0 2400 renders, 40 epoch(s)"):
         assert text in readme, text
     assert "× P1/P2 × 3 seeds" in readme
     p2_only = tmp_path / "p2_only"  # a grid of one protocol projects the paper's budget of that protocol only

@@ -176,6 +176,9 @@ BUDGETS = {
     # an average of the actor's parameters (each update weighs 1e-3): with the decay to a hundredth no
     # evaluation of the last fifth fell below 0.85 on 6 of 7 runs (r_cart and r_cam on the default stages,
     # 3 seeds each), against 1 of 6 with the decay to a tenth alone. algorithm=ddpg keeps DDPG's own rates.
+    # P1 (the paper's DDPG at its own rates): the rates decay to a hundredth as well: at constant rates 3 of
+    # 9 runs (r_cam, r_cart, r_cam_oracle x 3 seeds) ended on a policy at 0 %, with the decay none (every last
+    # policy 100 % exact, >= 97.7 % perturbed; benchmarks/RESULTS.md); the best policy is 100 % either way.
     "laptop": {"stage0": {"num_images": 12_000, "epochs": 30, "lr": 2e-3, "lr_schedule": "cosine"},
                "stage1": {"total_frames": 24_000},
                "stage2": {"total_frames": 24_000},
@@ -189,7 +192,7 @@ BUDGETS = {
                          "policy_average": {"by": "protocol", "P1": 0.0, "P2": 0.001},
                          "ddpg": {"actor_lr": {"by": "algorithm", "ddpg": 1e-4, "td3": 1e-3},
                                   "tau": {"by": "algorithm", "ddpg": 0.001, "td3": 0.005},
-                                  "lr_final_share": {"by": "protocol", "P1": 1.0, "P2": 0.01},
+                                  "lr_final_share": 0.01,
                                   "compile": {"by": "protocol", "P1": "auto", "P2": "true"}}}},
     "paper": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 48_000},
               "stage2": {"total_frames": 48_000},
@@ -204,7 +207,8 @@ BUDGETS = {
                        "video_episodes": 0}},
 }
 BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 30 cosine epochs, stages 1-2 24 000 steps, touch "
-               "P1 600 episodes with DDPG, P2 6000 with TD3 at actor lr 1e-3 and tau 0.005 decayed to a hundredth, "
+               "P1 600 episodes with DDPG, P2 6000 with TD3 at actor lr 1e-3 and tau 0.005, both rates decayed to a "
+               "hundredth in both, "
                "0.125 updates of batch 128 per robot-step on 16 robots, compiled, the actor's parameters averaged) | "
                "paper (stage 0 12 000 x 50, "
                "stages 1-2 48 000, touch P1 4000 / P2 40 000 episodes: paper Table II) | tiny (a smoke run of "
