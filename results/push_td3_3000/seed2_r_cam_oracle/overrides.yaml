@@ -1,0 +1,13 @@
+- out_dir=/work/runs/push_oracle
+- protocol=P1
+- progress=false
+- touch.touch_event=push
+- algorithm=td3
+- touch.updates_per_frame=0.25
+- touch.batch_size=128
+- touch.num_envs=16
+- touch.train_episodes=3000
+- touch.ddpg.compile=true
+- touch.ddpg.lr_final_share=0.1
+- reward=r_cam_oracle
+- seed=2
