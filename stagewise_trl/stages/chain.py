@@ -176,9 +176,9 @@ BUDGETS = {
     # an average of the actor's parameters (each update weighs 1e-3): with the decay to a hundredth no
     # evaluation of the last fifth fell below 0.85 on 6 of 7 runs (r_cart and r_cam on the default stages,
     # 3 seeds each), against 1 of 6 with the decay to a tenth alone. algorithm=ddpg keeps DDPG's own rates.
-    # P1 (the paper's DDPG at its own rates): the rates decay to a hundredth as well: at constant rates 3 of
-    # 9 runs (r_cam, r_cart, r_cam_oracle x 3 seeds) ended on a policy at 0 %, with the decay none (every last
-    # policy 100 % exact, >= 97.7 % perturbed; benchmarks/RESULTS.md); the best policy is 100 % either way.
+    # P1 (the paper's DDPG at its own rates): the rates decay to a hundredth as well: at constant rates 5 of
+    # 15 runs (r_cam, r_cart, r_cam_oracle on seeds 0-2; r_cart, r_cam_oracle on 3-5) ended on a policy at
+    # 0 % from the exact pose, with the decay 1 (benchmarks/RESULTS.md).
     "laptop": {"stage0": {"num_images": 12_000, "epochs": 30, "lr": 2e-3, "lr_schedule": "cosine"},
                "stage1": {"total_frames": 24_000},
                "stage2": {"total_frames": 24_000},
