@@ -1,0 +1,14 @@
+- out_dir=/work/runs/push_cam
+- stages_dir=/work/runs/p2h/seed1/stages
+- protocol=P1
+- progress=false
+- touch.touch_event=push
+- algorithm=td3
+- touch.updates_per_frame=0.25
+- touch.batch_size=128
+- touch.num_envs=16
+- touch.train_episodes=3000
+- touch.ddpg.compile=true
+- touch.ddpg.lr_final_share=0.1
+- reward=r_cam
+- seed=1
