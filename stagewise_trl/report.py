@@ -352,10 +352,10 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
         paper = PAPER_EPISODES.get(p, ("—", "—"))
         lines.append(f"| {p} | {', '.join(algorithms)} | ddpg | {', '.join(map(str, eps))} | {paper[0]} | "
                      f"{', '.join(map(str, tests))} | {paper[1]} |")
-    # the stages of the table's r_cam runs (another event's runs beside them may have read other stages)
-    cfg = next((r["summary"].get("config") for r in (*_of_event(runs), *runs)
-                if r["summary"].get("config", {}).get("reward") == "r_cam"),
-               None) or next((r["summary"].get("config") for r in runs if r["summary"].get("config")), None)
+    # the table's runs (another event's runs beside them may have read other stages), its r_cam first
+    table_runs = _of_event(runs) or runs
+    cfg = next((r["summary"].get("config") for r in table_runs if r["summary"].get("config", {}).get("reward") == "r_cam"),
+               None) or next((r["summary"].get("config") for r in table_runs if r["summary"].get("config")), None)
     if cfg and "stage0" in cfg:
         lines += ["", f"Stages 0-2 (r_cam only, trained once per seed): stage 0 {cfg['stage0']['num_images']} "
                       f"renders, {cfg['stage0']['epochs']} epoch(s), {cfg['image_size']}×{cfg['image_size']} images; "
