@@ -11,7 +11,7 @@ Stages (paper §III; each a cached, resumable library function in ``stagewise_tr
   0  autoencoder of the object-free scene                   stages.autoencoder.run           stage0.*
   1  object fixation from pixels (eq. 6)                     stages.fixation.run_object_fixation   stage1.*
   2  hand fixation from pixels (eq. 7), D and f_η            stages.fixation.run_hand_fixation     stage2.*
-  q_fix  stage 1's policy fixating the ball                  stages.qfix.compute_q_fix        q_fix_starts
+  q_fix  stage 1's policy fixating the ball, then the detector servo  stages.qfix.compute_q_fix   q_fix_*
   3  touching with r_cam / r_cam_oracle / r_cart / r_sparsePen   stages.touch.run_touch       touch.*
 
 Only r_cam needs stages 0-2. They live in ``<out_dir>/seed<seed>/stages``, shared by every run of that

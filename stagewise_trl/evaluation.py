@@ -193,8 +193,12 @@ class FixationError:
         self.image_size = image_size
         self._env: EnvBase | None = None
 
-    def final_errors(self, policy, *, episodes: int, seed: int) -> dict[str, torch.Tensor]:
-        """Per camera, the final (and initial) pixel errors of ``episodes`` episodes (policy None: no move)."""
+    def final_errors(self, policy, *, episodes: int, seed: int, finish=None) -> dict[str, torch.Tensor]:
+        """Per camera, the final (and initial) pixel errors of ``episodes`` episodes (policy None: no move).
+
+        ``finish(env, roll)``: what comes after the policy's ``max_steps`` in the same episodes (e.g. the
+        detector servo of ``stages.qfix``), returning the state whose errors count as final (the env's
+        episodes must be long enough for it)."""
         if self._env is None:
             self._env = self.env_fn()
         env = self._env
@@ -212,9 +216,10 @@ class FixationError:
                 size = ((self.image_size, self.image_size) if self.image_size is not None
                         else roll["pixels_left"].shape[-3:-1])
                 out_of_view = torch.zeros(roll.shape[0], dtype=torch.bool)
+                final = roll[:, -1]["next"] if finish is None else finish(env, roll).reshape(roll.shape[0])
                 for c in CAMERAS:
                     start, _ = _error_px(roll[:, 0]["privileged"], self.target, c, size)
-                    end, seen = _error_px(roll[:, -1]["next", "privileged"], self.target, c, size)
+                    end, seen = _error_px(final["privileged"], self.target, c, size)
                     first[c].append(start)
                     last[c].append(end)
                     out_of_view |= ~seen

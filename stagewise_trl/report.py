@@ -267,6 +267,25 @@ def _event_lines(summary: dict) -> list[str]:
     return lines
 
 
+def _q_fix_line(runs) -> list[str]:
+    """Each seed's q_fix error (r_cam's runs at the fixed ball), and the policy's own where a servo polished it."""
+    by_seed: dict[int, dict] = {}
+    for r in runs:
+        config, fix = r["summary"].get("config", {}), r["summary"].get("stages", {}).get("q_fix", {})
+        if config.get("reward") == "r_cam" and "error_deg" in fix:
+            by_seed.setdefault(config["seed"], {"fix": fix, "servo": config.get("q_fix_servo", 0)})
+    if not by_seed:
+        return []
+    seeds = sorted(by_seed)
+    errors = ", ".join(f"{by_seed[k]['fix']['error_deg']:.2f}" for k in seeds)
+    line = f"q_fix (stage 1's gaze at the ball), seeds {', '.join(map(str, seeds))}: {errors}° off the analytic fixation"
+    servos = {by_seed[k]["servo"] for k in seeds}
+    if all("policy" in by_seed[k]["fix"] for k in seeds) and len(servos) == 1:
+        policy = ", ".join(f"{by_seed[k]['fix']['policy']['error_deg']:.2f}" for k in seeds)
+        line += f", after {servos.pop()} detector-servo iterations (`q_fix_servo`; the policy's own gaze: {policy}°)"
+    return ["", line + "."]
+
+
 def _paper_setting_lines(summary: dict) -> list[str]:
     """The second grid's rows (the paper's own setting) beside this grid's, per protocol and reward."""
     if PAPER_SETTING not in summary:
@@ -361,6 +380,7 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
                       f"renders, {cfg['stage0']['epochs']} epoch(s), {cfg['image_size']}×{cfg['image_size']} images; "
                       f"stages 1 and 2 {cfg['stage1']['total_frames']} and {cfg['stage2']['total_frames']} env steps "
                       "(the paper: 200 000 iterations on a GPU)."]
+        lines += _q_fix_line(table_runs)
     lines += ["", "## Wall times, and the paper's budget projected from them", "",
               "| protocol | reward, algorithm | stage 3 (mean over seeds) | per 1000 training episodes | at the paper's "
               "episodes (linear) | stages 0-2 (per seed, in the run that built them) | seeds |",

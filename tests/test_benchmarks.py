@@ -66,3 +66,6 @@ def test_the_benchmarks_that_read_a_trained_stage_run_on_one(tiny_stages):
                                              "--image_size", "32", "--num_scenes", "8", "--num_envs", "2")
     _assert_runs_and_prints_its_summary_line("qfix_pool_speed", "--artifact", tiny_stages["stage1"],
                                              "--positions", "2", "--starts", "2")
+    _assert_runs_and_prints_its_summary_line("qfix_accuracy", "--artifact", tiny_stages["stage1"], "--autoencoder",
+                                             tiny_stages["autoencoder"], "--iterations", "1", "--held-out", "2",
+                                             "--scenes", "2")

@@ -70,6 +70,8 @@ def test_budgets_set_every_stage(touch):
     tiny = compose("touch", ["budget=tiny", "touch.train_episodes=8"])  # the command line still wins
     assert tiny.image_size == tiny.stage0.image_size == tiny.stage1.image_size == 32
     assert tiny.touch.train_episodes == 8 and tiny.stage1.total_frames == 240
+    # the laptop budget polishes q_fix with the detector servo; the paper's q_fix is the policy's gaze alone
+    assert compose("touch", []).q_fix_servo == 3 and compose("touch", ["budget=paper"]).q_fix_servo == 0
 
 
 def test_post_init_validation_runs_at_start_up_for_nested_and_top_level_fields(touch):
@@ -79,6 +81,8 @@ def test_post_init_validation_runs_at_start_up_for_nested_and_top_level_fields(t
         compose("touch", ["stage0.calibration_quantile=0.2"])  # PretrainAutoencoderConfig.__post_init__
     with pytest.raises(ConfigError, match="q_fix_starts must be ≥ 1"):
         compose("touch", ["q_fix_starts=0"])  # TouchRecipeConfig.__post_init__
+    with pytest.raises(ConfigError, match=r"q_fix_servo must be ≥ 0 \(0: the policy's gaze alone\), got -1"):
+        compose("touch", ["q_fix_servo=-1"])
 
 
 def test_an_override_that_names_no_field_names_the_valid_ones(touch):

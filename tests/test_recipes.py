@@ -73,13 +73,17 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, caplo
     again = touch.main(cfg)  # the same command: every stage's artifact is reused, stage 3 resumes at its end
     assert all(again["stages"][k]["reused"] for k in ("0", "1", "2"))
 
-    # ball=random on the same stages: q_fix by stage 1 at every ball of the pool, tests on held-out balls
+    # ball=random on the same stages: q_fix by stage 1 at every ball of the pool, tests on held-out balls,
+    # each gaze polished by the detector servo (the laptop budget's; tiny's q_fix is the policy's alone)
     random_dir = tmp_path / "random_ball"
-    pool = ["ball=random", "touch.ball_pool_size=3", "touch.test_ball_positions=2", f"run_dir={random_dir}"]
+    pool = ["ball=random", "touch.ball_pool_size=3", "touch.test_ball_positions=2", f"run_dir={random_dir}",
+            "q_fix_servo=1"]
     summary = touch.main(compose("touch", [f"out_dir={tmp_path}", *TINY_CHAIN, *pool]))
     assert all(summary["stages"][k]["reused"] for k in ("0", "1", "2"))
     fix = summary["stages"]["q_fix"]
     assert [len(fix[part]["q_fix"]) for part in ("train", "test")] == [3, 2]
+    assert all(fix[part]["servo_iterations"] == 1 and len(fix[part]["policy"]["error_deg"]) == n
+               for part, n in (("train", 3), ("test", 2)))
     results = json.loads((random_dir / "results.json").read_text())
     train, test = (results["ball_positions"][part] for part in ("train", "test"))
     assert len(train) == 3 and len(test) == 2 and not {tuple(p) for p in train} & {tuple(p) for p in test}

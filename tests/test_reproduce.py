@@ -87,8 +87,9 @@ def _fake_run(out: Path, reward: str, protocol: str, seed: int, success: float, 
     stages = {"3": {}}
     if reward == "r_cam":
         stages.update({k: {"reused": not built, "wall_s": 100.0} for k in ("0", "1", "2")})
+        stages["q_fix"] = {"error_deg": 0.1 + seed / 100 + (1 if event else 0), "policy": {"error_deg": 3.0 + seed}}
     (run / "summary.json").write_text(json.dumps({
-        "config": {"reward": reward, "image_size": 64, "stage0": {"num_images": 2400, "epochs": stage0_epochs},
+        "config": {"reward": reward, "seed": seed, "q_fix_servo": 3, "image_size": 64, "stage0": {"num_images": 2400, "epochs": stage0_epochs},
                    "stage1": {"total_frames": 24000}, "stage2": {"total_frames": 24000}},
         "machine": {"cpu": "Test CPU", "cores": 2, "gpu": "none", "platform": "Linux", "python": "3.11",
                     "torch": "2.13.0"},
@@ -146,7 +147,9 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
                  "| `r_cam` | P2 | paper setting (ddpg) | 25–30 | 90.0 ± 0.0 % | 90, 90 | 90, 90 |",
                  "Test CPU, 2 cores", "| `r_cam` | 91.7 ± 2.9 % | 90, 95, 90 | 91.7 ± 2.9 % | 90, 95, 90 |", "wandb sync", "`r_sparsePen`", "91.7 ± 2.9 %",
                  "## Another terminal event: `touch_event=push`", "| `r_cam` | P1 | ddpg | 50.0 ± 0.0 % | 50, 50, 50 | 50, 50, 50 | 25.0 % | 20 |",
-                 "stage 0 2400 renders, 40 epoch(s)"):
+                 "stage 0 2400 renders, 40 epoch(s)",
+                 "q_fix (stage 1's gaze at the ball), seeds 0, 1, 2: 0.10, 0.11, 0.12° off the analytic fixation, after "
+                 "3 detector-servo iterations (`q_fix_servo`; the policy's own gaze: 3.00, 4.00, 5.00°)."):
         assert text in readme, text
     assert "× P1/P2 × 3 seeds" in readme
     p2_only = tmp_path / "p2_only"  # a grid of one protocol projects the paper's budget of that protocol only

@@ -62,6 +62,12 @@ def test_stage_1_runs_end_to_end_and_is_cached(tmp_path, autoencoder):
     # q_fix from the stage-1 artifact on the touch scene's ball
     q = compute_q_fix(out["artifact"], starts=3, steps=5)
     assert len(q["q_fix"]) == 3 and _finite(q) and q["starts"] == 3
+    # the detector servo continues the policy's episode: the policy's own gaze is the one above
+    with pytest.raises(ValueError, match=r"servo_iterations=1.*needs the stage-0 autoencoder: pass autoencoder="):
+        compute_q_fix(out["artifact"], starts=3, steps=5, servo_iterations=1)
+    servoed = compute_q_fix(out["artifact"], starts=3, steps=5, servo_iterations=1, autoencoder=autoencoder)
+    assert servoed["policy"]["q_fix"] == q["q_fix"] and servoed["policy"]["error_deg"] == q["error_deg"]
+    assert servoed["servo"]["iterations"] == 1 and len(servoed["servo"]["history"]) <= 1 and _finite(servoed)
     # ball=random's pool: one env fixates the positions in turn; its first episode is compute_q_fix's own
     other = (0.5, -0.2)
     pool = compute_q_fix_pool(out["artifact"], [(0.6, 0.1), other], starts=3, steps=5)

@@ -80,6 +80,11 @@ class TouchRecipeConfig:
     ball: str = param("fixed", "fixed: the ball at ball_xy (paper) | random: a new ball each episode, q_fix by "
                                "stage 1 at every position of the pool (ours; see touch.ball)")
     q_fix_starts: int = param(10, "q_fix: initial gazes the stage-1 policy fixates the ball from (our choice)")
+    q_fix_servo: int = param(0, "q_fix: detector-servo iterations after the stage-1 policy's fixation (stages.qfix: "
+                                "probe the head, fit the detected ball's image Jacobian, move to where it puts the "
+                                "ball at both centres; weakly supervised, ~0.3 s each). 0: the policy's gaze alone "
+                                "(paper); the laptop budget's 3 (ours) took q_fix from 3.7-10.5 deg to 0.04-0.14 deg "
+                                "off the analytic fixation on 3 seeds' stages", legacy=0)
     threads: int = param(1, "torch threads of stages 1-3 (1 is fastest on a shared 2-core CPU); stage 0, which "
                             "trains alone, has its own stage0.threads (the chain's: 0, one per core; in a multirun "
                             "running several jobs at once: threads)", affects_result=False)
@@ -115,6 +120,7 @@ class TouchRecipeConfig:
         choice("protocol", self.protocol, PROTOCOLS)
         choice("algorithm", self.algorithm, ALGORITHMS)
         require(self.q_fix_starts >= 1, f"q_fix_starts must be ≥ 1, got {self.q_fix_starts}")
+        require(self.q_fix_servo >= 0, f"q_fix_servo must be ≥ 0 (0: the policy's gaze alone), got {self.q_fix_servo}")
         require("???" not in (self.stages_dir, self.run_dir, self.chain_record),
                 "stages_dir, run_dir and chain_record are unset: build this config with "
                 "stagewise_trl.hydra_config.compose('touch', overrides) or from the command line")
@@ -146,7 +152,7 @@ _FIXATION = {**_SHARED, **_WANDB, "image_size": "${image_size}",
 WIRING = {
     "stages_dir": "${out_dir}/seed${seed}/stages",
     "run_dir": "${out_dir}/seed${seed}/${reward}_${protocol}_${algorithm}"
-               "${result_tag:touch,touch,stage0,stage1,stage2,image_size,ball_xy,ball,q_fix_starts}",
+               "${result_tag:touch,touch,stage0,stage1,stage2,image_size,ball_xy,ball,q_fix_starts,q_fix_servo}",
     "chain_record": "${run_dir}/chain.json",
     # a chain alone on the machine: stage 0 on every core (the same weights as on one), then stage 2 beside
     # stage 1; a job of a multirun running several at once keeps to its one core
@@ -179,7 +185,11 @@ BUDGETS = {
     # P1 (the paper's DDPG at its own rates): the rates decay to a hundredth as well: at constant rates 5 of
     # 15 runs (r_cam, r_cart, r_cam_oracle on seeds 0-2; r_cart, r_cam_oracle on 3-5) ended on a policy at
     # 0 % from the exact pose, with the decay 1 (benchmarks/RESULTS.md).
-    "laptop": {"stage0": {"num_images": 12_000, "epochs": 30, "lr": 2e-3, "lr_schedule": "cosine"},
+    # q_fix: the stage-1 policy's gaze at the ball polished by 3 detector-servo iterations: the policy stops
+    # 3.7-10.5 deg off the ball on 3 seeds' stages (a bias between its training scenes and the touch scene,
+    # where the detector itself is right to 0.1-0.2 px); the servo lands 0.04-0.14 deg off
+    "laptop": {"q_fix_servo": 3,
+               "stage0": {"num_images": 12_000, "epochs": 30, "lr": 2e-3, "lr_schedule": "cosine"},
                "stage1": {"total_frames": 24_000},
                "stage2": {"total_frames": 24_000},
                "algorithm": {"by": "protocol", "P1": "ddpg", "P2": "td3"},
@@ -269,7 +279,9 @@ def chain_record(summary: dict) -> dict:
         record["stages_wall_s"] = summary.get("stages_wall_s")
         fix = stages["q_fix"]
         record["stages"]["q_fix"] = ({"wall_s": fix["wall_s"], "error_deg": fix["error_deg"],
-                                      "error_deg_per_joint": fix["error_deg_per_joint"]} if "error_deg" in fix else
+                                      "error_deg_per_joint": fix["error_deg_per_joint"],
+                                      **({"policy_error_deg": fix["policy"]["error_deg"]} if "policy" in fix else {})}
+                                     if "error_deg" in fix else
                                      {"wall_s": fix["wall_s"], **{f"{part}_median_error_deg": f["median_error_deg"]
                                                                   for part, f in fix.items() if part != "wall_s"}})
     s3 = stages["3"]
@@ -453,14 +465,17 @@ def run_chain(cfg: TouchRecipeConfig) -> dict:
         f_eta = HandEyeMLP(activation=s2["hand_eye"].get("activation", "relu"))  # artifacts without it: ReLU
         f_eta.load_state_dict(s2["hand_eye"]["model"])
         positions = ball_positions(cfg.touch)
+        fixing = {"starts": cfg.q_fix_starts, "seed": cfg.seed, "servo_iterations": cfg.q_fix_servo,
+                  "autoencoder": s0["artifact"]}
         if positions is None:
-            fix = compute_q_fix(s1["artifact"], ball_xy=tuple(cfg.ball_xy), starts=cfg.q_fix_starts, seed=cfg.seed)
+            fix = compute_q_fix(s1["artifact"], ball_xy=tuple(cfg.ball_xy), **fixing)
             q_fix = torch.tensor(fix["q_fix"])
+            policy = f" (the policy's own gaze: {fix['policy']['error_deg']:.2f} deg)" if cfg.q_fix_servo else ""
             log.info(f"        q_fix = {[round(v, 2) for v in fix['q_fix_deg']]} deg, {fix['error_deg']:.2f} deg "
-                     "from the analytic fixation")
+                     f"from the analytic fixation{policy}")
         else:  # one q_fix per ball of the training pool and of the held-out test positions
-            fix = {part: compute_q_fix_pool(s1["artifact"], xy, starts=cfg.q_fix_starts, seed=cfg.seed,
-                                            progress=cfg.progress) for part, xy in positions.items()}
+            fix = {part: compute_q_fix_pool(s1["artifact"], xy, progress=cfg.progress, **fixing)
+                   for part, xy in positions.items()}
             q_fix = {part: torch.tensor(f["q_fix"]) for part, f in fix.items()}
             log.info(f"        q_fix at {len(positions['train'])} + {len(positions['test'])} ball positions, median "
                      f"{fix['train']['median_error_deg']:.2f} deg from the analytic fixations")
