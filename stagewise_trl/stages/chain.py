@@ -216,7 +216,8 @@ BUDGETS = {
              "touch": {"train_episodes": 4, "test_episodes": 4, "eval_episodes": 4, "buffer_size": 10_000,
                        "video_episodes": 0}},
 }
-BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 30 cosine epochs, stages 1-2 24 000 steps, touch "
+BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 30 cosine epochs, stages 1-2 24 000 steps, q_fix "
+               "polished by 3 detector-servo iterations, touch "
                "P1 600 episodes with DDPG, P2 6000 with TD3 at actor lr 1e-3 and tau 0.005, both rates decayed to a "
                "hundredth in both, "
                "0.125 updates of batch 128 per robot-step on 16 robots, compiled, the actor's parameters averaged) | "
