@@ -203,8 +203,8 @@ def servo_to_detection(env, state: TensorDictBase, iterations: int, *, position_
             break
         jacobian = torch.linalg.lstsq(q - mean_q[robot], offset - mean_d[robot]).solution.T  # (4, 3)
         zero = torch.linalg.lstsq(jacobian, -(mean_d - mean_q @ jacobian.T).T).solution.T.float()  # (robots, 3)
-        here = state["q_camera"].reshape(-1, 3)
-        target = torch.where((count > 0)[:, None], zero, here)
+        # one scene: every head goes to the one zero; else a robot without a sure detection stays
+        target = zero if same_scene else torch.where((count > 0)[:, None], zero, state["q_camera"].reshape(-1, 3))
         for _ in range(moves):
             gap = target - state["q_camera"].reshape(-1, 3)
             if float(gap.abs().max()) < 1e-6:
