@@ -31,14 +31,14 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
 from stagewise_trl.evaluation import FixationError, fixation_summary
-from stagewise_trl.stages.fixation import (
-    fixation_detector,
-    load_fixation_policy,
-    make_detector,
-    make_policy_env,
-    policy_config,
+from stagewise_trl.stages.fixation import load_fixation_policy, make_policy_env, policy_config
+from stagewise_trl.stages.qfix import (
+    compute_q_fix,
+    compute_q_fix_pool,
+    servo_detector,
+    servo_episode_length,
+    servo_to_detection,
 )
-from stagewise_trl.stages.qfix import SERVO_MOVES, compute_q_fix, compute_q_fix_pool, servo_to_detection
 from stagewise_trl.stages.touch import TouchConfig, ball_positions
 
 
@@ -46,8 +46,8 @@ def scene_errors(artifact: Path, autoencoder: Path, iterations: int, scenes: int
     """Final pixel errors on ``scenes`` object_fixation scenes: the policy alone, and the policy then the servo."""
     actor, payload = load_fixation_policy(artifact, "object")
     steps = payload["env"]["episode_length"]
-    cfg = policy_config(payload, episode_length=steps + iterations * (1 + SERVO_MOVES))
-    detector = fixation_detector(payload, "object", source=str(artifact)) or make_detector(cfg, autoencoder)
+    cfg = policy_config(payload, episode_length=servo_episode_length(steps, iterations))
+    detector = servo_detector(payload, cfg, autoencoder, str(artifact), iterations)
     scene_seed = seed + 50_000
     evaluation = FixationError(lambda: make_policy_env(cfg, seed=scene_seed, num_envs=min(scenes, 10),
                                                        keep_privileged=True, detector=detector),

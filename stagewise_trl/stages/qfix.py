@@ -40,7 +40,7 @@ from stagewise_trl.stages.fixation import (
 )
 from stagewise_trl.tasks.scene import CAMERAS
 
-__all__ = ["compute_q_fix", "compute_q_fix_pool", "servo_to_detection"]
+__all__ = ["compute_q_fix", "compute_q_fix_pool", "servo_to_detection", "servo_episode_length", "servo_detector"]
 
 # The servo's probe: each joint moves uniformly within ±SERVO_PROBE_RAD (≈ 1.2 px at 64 px, ≈ 58 px/rad
 # measured): several times the detector's error on the ball (0.1-0.2 px), small enough for the image
@@ -99,6 +99,23 @@ def compute_q_fix_pool(policy_path: str | Path, positions, *, starts: int = 10, 
     return pool
 
 
+def servo_episode_length(steps: int, iterations: int, probes: int = 1) -> int:
+    """Steps of an episode that holds the policy's ``steps`` and the servo's after them: it must not end (and
+    reset) in between."""
+    return steps + iterations * (probes + SERVO_MOVES)
+
+
+def servo_detector(payload: dict[str, Any], cfg: ObjectFixationConfig, autoencoder, source: str, iterations: int):
+    """The detector the servo reads: a detector-fed policy's own, else one on the stage-0 ``autoencoder``."""
+    detector = fixation_detector(payload, "object", source=source)
+    if detector is not None:
+        return detector
+    if autoencoder is None:
+        raise ValueError(f"q_fix's detector servo (servo_iterations={iterations}) of the pixel policy {source} needs "
+                         "the stage-0 autoencoder: pass autoencoder=<its artifact>")
+    return make_detector(cfg, autoencoder)
+
+
 def _error_stats(errors: list[float]) -> dict[str, Any]:
     errors = torch.tensor(errors)
     return {"error_deg": errors.tolist(), "median_error_deg": float(errors.median()),
@@ -114,16 +131,10 @@ class _Fixer:
                              f"{servo_iterations}")
         self.actor, payload = load_fixation_policy(policy_path, "object")
         self.starts, self.steps, self.servo_iterations = starts, steps, servo_iterations
-        self.detector = fixation_detector(payload, "object", source=str(policy_path))
-        # the servo's steps continue the policy's episode: it must not end (and reset) in between
         self.probes = math.ceil(4 / starts)  # an affine fit of 4 unknowns per image coordinate
-        servo_steps = servo_iterations * (self.probes + SERVO_MOVES)
-        self.cfg = policy_config(payload, episode_length=steps + servo_steps)
-        if servo_iterations and self.detector is None:
-            if autoencoder is None:
-                raise ValueError(f"q_fix's detector servo (servo_iterations={servo_iterations}) of the pixel policy "
-                                 f"{policy_path} needs the stage-0 autoencoder: pass autoencoder=<its artifact>")
-            self.detector = make_detector(self.cfg, autoencoder)
+        self.cfg = policy_config(payload, episode_length=servo_episode_length(steps, servo_iterations, self.probes))
+        self.detector = (servo_detector(payload, self.cfg, autoencoder, str(policy_path), servo_iterations) if servo_iterations else
+                         fixation_detector(payload, "object", source=str(policy_path)))
 
     def env(self, seed: int, **options: Any):
         return make_policy_env(self.cfg, seed=seed, num_envs=self.starts, task="ball_fixation", keep_privileged=True,
@@ -189,10 +200,10 @@ def servo_to_detection(env, state: TensorDictBase, iterations: int, *, position_
         if target is not None:  # around the last fit's zero only: the image position is linear in the joints near it
             sure &= (q - target[robot]).abs().amax(-1) <= SERVO_WINDOW_RAD
         q, offset, robot = q[sure].double(), offset[sure].double(), robot[sure]
-        count = torch.zeros(robots, dtype=q.dtype).index_add_(0, robot, torch.ones(len(q), dtype=q.dtype))
         if same_scene:
             mean_q, mean_d = q.mean(0, keepdim=True).expand(robots, -1), offset.mean(0, keepdim=True).expand(robots, -1)
         else:
+            count = torch.zeros(robots, dtype=q.dtype).index_add_(0, robot, torch.ones(len(q), dtype=q.dtype))
             mean_q = torch.zeros(robots, 3, dtype=q.dtype).index_add_(0, robot, q) / count.clamp(min=1)[:, None]
             mean_d = (torch.zeros(robots, offset.shape[-1], dtype=q.dtype).index_add_(0, robot, offset)
                       / count.clamp(min=1)[:, None])
