@@ -1,6 +1,7 @@
 """Stage 3's cost per training episode: the paper-faithful loop against a cheaper setting, side by side.
 
-    python benchmarks/touch_speed.py [--quick] [--episodes N] [--upf F] [--batch B] [--num-envs N] [--no-compile] [--loop-env vectorized|dm_control]
+    python benchmarks/touch_speed.py [--quick] [--episodes N] [--upf F] [--batch B] [--num-envs N] [--no-compile]
+        [--loop-env vectorized|dm_control] [--rounds R]
 
 Both settings train the same P2 episodes of ``stages.touch`` (r_cart: no stage 0-2 needed; the env,
 networks, trainer and evaluations of every reward) in this one process, one after the other:
@@ -14,7 +15,9 @@ networks, trainer and evaluations of every reward) in this one process, one afte
 
 Then our TD3 loop against Stable-Baselines3's TD3 (the ``bench`` extra; ``nan`` without it) on the same
 P2 touch env through the gymnasium adapter, both at one update of batch 32 per step on one robot; ours
-eagerly and compiled (the compile lever alone: ``compile_speedup``), SB3 against the compiled one. The env
+eagerly and compiled (the compile lever alone: ``compile_speedup``), SB3 against the compiled one. The
+compiled loop and SB3's alternate for ``--rounds`` rounds and each reports its fastest (the machine's speed
+drifts by 20-30 % over minutes; alternating exposes both to the same drift). The env
 is ``--loop-env``: ``vectorized`` (default: the MuJoCo-batch env stage 3 trains on, here with one robot) or
 ``dm_control`` (the suite env it is bit-equal to, slower per step: a cost both loops share, which pulls the
 ratio toward 1).
@@ -24,7 +27,7 @@ episode count on 3 seeds with the recipe (``benchmarks/RESULTS.md``), not by thi
 
 Last line: ``touch_speed: paper_s_per_1000=<s> ours_s_per_1000=<s> compile_s=<s> speedup_vs_paper_loop=<x>
 td3_eager_steps_per_s=<f> td3_steps_per_s=<f> compile_speedup=<x> sb3_td3_steps_per_s=<f> td3_ratio_vs_sb3=<x>
-loop_env=<env>``.
+td3_ratio_per_round=<x>,... loop_env=<env>`` (``td3_ratio_vs_sb3``: the fastest of each; per round: each pair's own).
 """
 
 from __future__ import annotations
@@ -115,6 +118,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=128, help="ours: minibatch size")
     parser.add_argument("--num-envs", type=int, default=16, help="ours: robots per env call")
     parser.add_argument("--loop-frames", type=int, default=6000, help="steps of the TD3 vs SB3 loops")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of our compiled loop and SB3's")
     parser.add_argument("--no-compile", action="store_true", help="ours: the eager update")
     parser.add_argument("--loop-env", choices=("vectorized", "dm_control"), default="vectorized",
                         help="the one-robot env of the TD3 vs SB3 loops")
@@ -135,13 +139,15 @@ def main() -> None:
     warmup = loop_frames // 10
     vectorized = args.loop_env == "vectorized"
     td3_eager = td3_loop_steps_per_s(loop_frames, warmup, "false", vectorized)
-    td3 = td3_eager if args.no_compile else td3_loop_steps_per_s(loop_frames, warmup, "true", vectorized)
-    sb3 = sb3_td3_steps_per_s(loop_frames, warmup, vectorized)
-    print(f"TD3 loop, one robot of the {args.loop_env} env, 1 update of batch 32 per step: ours eager {td3_eager:.1f} steps/s, compiled "
-          f"{td3:.1f}, Stable-Baselines3 {sb3:.1f}")
+    rounds = [(td3_eager if args.no_compile else td3_loop_steps_per_s(loop_frames, warmup, "true", vectorized),
+               sb3_td3_steps_per_s(loop_frames, warmup, vectorized)) for _ in range(1 if args.quick else args.rounds)]
+    td3, sb3 = (max(r) for r in zip(*rounds))
+    print(f"TD3 loop, one robot of the {args.loop_env} env, 1 update of batch 32 per step: ours eager {td3_eager:.1f} steps/s; "
+          f"rounds (ours compiled, Stable-Baselines3): {', '.join(f'{a:.1f} / {b:.1f}' for a, b in rounds)}")
     print(f"touch_speed: paper_s_per_1000={paper:.1f} ours_s_per_1000={ours:.1f} compile_s={compile_s:.1f} "
           f"speedup_vs_paper_loop={paper / ours:.3f} td3_eager_steps_per_s={td3_eager:.1f} td3_steps_per_s={td3:.1f} "
-          f"compile_speedup={td3 / td3_eager:.3f} sb3_td3_steps_per_s={sb3:.1f} td3_ratio_vs_sb3={td3 / sb3:.3f} loop_env={args.loop_env}")
+          f"compile_speedup={td3 / td3_eager:.3f} sb3_td3_steps_per_s={sb3:.1f} td3_ratio_vs_sb3={td3 / sb3:.3f} "
+          f"td3_ratio_per_round={','.join(f'{a / b:.2f}' for a, b in rounds)} loop_env={args.loop_env}")
 
 
 if __name__ == "__main__":

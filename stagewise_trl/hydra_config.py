@@ -84,14 +84,15 @@ _PRESET_DEFAULTS: dict[str, dict[str, Any]] = {}  # recipe -> {dotted key: the s
 def _preset(recipe: str, name: str, key: str, *, _root_: Any) -> Any:
     """The value of ``key`` under the option the config's field ``name`` holds (the schema default if unset).
 
-    A value ``{"by": "protocol", "P1": a, "P2": b}`` depends on another top-level key.
+    A value ``{"by": "protocol", "P1": a, "P2": b}`` depends on another top-level key (and ``a`` may
+    itself depend on a third).
     """
     option = _root_[name]
     options = _PRESETS[recipe][name]
     if option not in options:
         raise ConfigError(f"unknown {name} {option!r}; valid: {', '.join(map(repr, options))}")
     value = options[option].get(key, _PRESET_DEFAULTS[recipe].get(key))
-    if isinstance(value, Mapping) and "by" in value:
+    while isinstance(value, Mapping) and "by" in value:
         by = _root_[value["by"]]
         if by not in value:  # a value the preset does not know is one the field itself refuses: say so as it would
             valid = ", ".join(repr(k) for k in value if k != "by")
@@ -129,7 +130,7 @@ _PRESET_DEFAULT_OPTIONS: dict[str, dict[str, str]] = {}
 def _option_value(recipe: str, field: str, option: str, key: str, root: Any, default: Any = None) -> Any:
     """What preset ``field``'s ``option`` sets ``key`` to (``default`` if it sets nothing there)."""
     value = _PRESETS[recipe][field].get(option, {}).get(key, default)
-    if isinstance(value, Mapping) and "by" in value:
+    while isinstance(value, Mapping) and "by" in value:
         value = value.get(root[value["by"]], default)
     return _plain(value)
 

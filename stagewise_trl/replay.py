@@ -10,6 +10,7 @@ minibatch).
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -84,10 +85,13 @@ def load_replay_state(replay: TensorDictReplayBuffer, state: dict[str, Any]) -> 
 
 
 def sample_minibatches(replay: Any, n: int, batch_size: int, *, first_update: int, frame: int,
-                       checkpoint: str | Path) -> list[TensorDictBase]:
-    """``n`` minibatches from one ``sample()``; NaN/inf anywhere raises :class:`NonFiniteError` naming the
-    update it would have fed (``first_update`` + its index), the frame, the keys and the last checkpoint."""
+                       checkpoint: str | Path, keys: Sequence[Any] | None = None) -> list[TensorDictBase]:
+    """``n`` minibatches from one ``sample()``, cut to ``keys`` (the entries the update reads; None: all);
+    NaN/inf anywhere in them raises :class:`NonFiniteError` naming the update it would have fed
+    (``first_update`` + its index), the frame, the keys and the last checkpoint."""
     big = replay.sample(batch_size=n * batch_size)
+    if keys is not None:  # splitting costs per entry, and a touch transition holds ~45 the update never reads
+        big = big.select(*keys, strict=False)
     floats = [v for v in big.values(True, True) if torch.is_tensor(v) and v.is_floating_point()]
     if floats and not bool(torch.stack([torch.isfinite(v).all() for v in floats]).all()):
         keys = find_nonfinite(big)

@@ -337,7 +337,8 @@ class OffPolicyTrainer:
     # -- training -------------------------------------------------------------------------
     def _sample_batches(self, n: int) -> list[TensorDictBase]:
         return sample_minibatches(self.replay, n, self.config.batch_size, first_update=self.update.count,
-                                  frame=self.frames, checkpoint=self.checkpoint_path)
+                                  frame=self.frames, checkpoint=self.checkpoint_path,
+                                  keys=getattr(self.update, "in_keys", None))
 
     @staticmethod
     def _update_metrics(out: Mapping[str, torch.Tensor]) -> dict[str, float]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import subprocess
@@ -137,6 +138,14 @@ def test_the_laptop_budget_runs_p2_with_td3_at_its_learning_rates_and_p1_with_th
     assert (ddpg.touch.algorithm, ddpg.touch.ddpg.actor_lr, ddpg.touch.ddpg.tau) == ("ddpg", 1e-4, 0.001)
     paper = compose("touch", ["protocol=P2", "budget=paper"])  # the paper's budget is the paper's setting
     assert (paper.algorithm, paper.touch.train_episodes, paper.touch.ddpg.actor_lr) == ("ddpg", 40_000, 1e-4)
+    # a random ball (a target that moves between episodes) trains with P2's stage-3 setting in either protocol
+    for protocol in ("P1", "P2"):
+        moving = compose("touch", ["ball=random", f"protocol={protocol}"])
+        assert moving.touch.protocol == protocol
+        reference = dataclasses.asdict(p2.touch)
+        differ = {k for k, v in dataclasses.asdict(moving.touch).items() if v != reference[k]}
+        assert differ <= {"protocol", "ball", "out_dir"}, differ
+    assert compose("touch", ["ball=random", "budget=paper"]).algorithm == "ddpg"  # the paper's budget: the paper's
 
 
 def _folders(overrides):

@@ -215,6 +215,38 @@ def test_nan_in_sampled_batch_stops_with_clear_error_and_keeps_checkpoint(tmp_pa
     assert all(torch.isfinite(v).all() for v in saved["update"]["loss"].values() if v.is_floating_point())
 
 
+def test_sampled_minibatches_are_cut_to_what_the_update_reads(tmp_path):
+    from tensordict import TensorDict
+
+    from stagewise_trl.replay import sample_minibatches
+
+    rows = TensorDict({"obs": torch.randn(64, 3), "unread": torch.full((64, 2), float("nan")),
+                       "next": {"obs": torch.randn(64, 3), "reward": torch.randn(64, 1)}}, [64])
+    replay = make_replay_buffer(64)
+    replay.extend(rows)
+    kw = dict(first_update=0, frame=64, checkpoint=tmp_path / "ckpt.pt")
+    batches = sample_minibatches(replay, 3, 8, keys=["obs", ("next", "reward"), "absent"], **kw)
+    assert len(batches) == 3 and all(b.batch_size == torch.Size([8]) for b in batches)
+    assert set(batches[0].keys(True, True)) == {"obs", ("next", "reward")}  # an absent key is no error
+    with pytest.raises(NonFiniteError, match="'unread'"):  # without keys every entry is sampled and checked
+        sample_minibatches(replay, 3, 8, **kw)
+
+    # the trainer hands the update only the loss's entries (TorchRL's LossModule.in_keys)
+    trainer = make_toy_trainer(_config(tmp_path, total_frames=400, init_random_frames=200))
+    seen, sample = [], trainer._sample_batches
+
+    def recorded(n):
+        batches = sample(n)
+        seen.extend(set(b.keys(True, True)) for b in batches)
+        return batches
+
+    trainer._sample_batches = recorded
+    trainer.train()
+    stored = set(trainer.replay.sample(4).keys(True, True))
+    assert seen and all(keys == stored & set(trainer.update.in_keys) for keys in seen)
+    assert stored - seen[0] >= {"success", ("next", "success")}  # read by no loss: left out
+
+
 def test_nan_loss_stops_before_the_optimizer_step(tmp_path):
     actor, critic = make_toy_models()
     trainer = make_toy_trainer(_config(tmp_path), models=(actor, critic))

@@ -92,7 +92,9 @@ class Update(Protocol):
     ``pred_value`` entry is logged as ``train/q_mean``. ``hparams()`` enters the checkpoint's
     configuration, so a resume under other hyperparameters is refused. An update may also have
     ``set_progress(p)``, which the trainer calls with the run's progress in [0, 1] before each update
-    phase (``DDPGUpdate``'s learning-rate decay).
+    phase (``DDPGUpdate``'s learning-rate decay), and ``in_keys``, the batch entries it reads: the
+    trainer then cuts each replay sample to them before splitting it into minibatches (without it,
+    every entry is kept).
     """
 
     count: int
@@ -167,6 +169,11 @@ class DDPGUpdate:
         self._hparams = dict(hparams or {"actor_lr": actor_lr, "critic_lr": critic_lr, "tau": tau,
                                          "critic_weight_decay": critic_weight_decay, "policy_delay": policy_delay,
                                          **decay})
+
+    @property
+    def in_keys(self) -> list:
+        """The batch entries the loss reads (TorchRL's ``LossModule.in_keys``)."""
+        return list(self.loss.in_keys)
 
     @property
     def compiled(self) -> bool:

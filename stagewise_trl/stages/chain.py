@@ -24,6 +24,7 @@ import time
 import traceback
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -167,6 +168,14 @@ WIRING = {
 
 _POLICY_VIEW = {"pixels": "the camera images", "detector": "the detector's outputs"}
 
+def _p1_fixed_ball_or_p2(p1: Any, p2: Any) -> dict:
+    """A budget value: ``p1`` for P1 with the ball fixed (the paper's setting), ``p2`` for P2 and for a random
+    ball: a target that moves between episodes needs P2's steadier learner (paired runs on 3 seeds' stages:
+    the last policy from the held-out positions 95.6 % on average with P2's setting, 38.8 % with P1's DDPG
+    at 600 episodes; benchmarks/RESULTS.md)."""
+    return {"by": "ball", "fixed": {"by": "protocol", "P1": p1, "P2": p2}, "random": p2}
+
+
 # budget=...: the sizes of every stage (training episodes of stage 3 per protocol, paper Table II)
 BUDGETS = {
     # laptop: stage 0 on 12 000 renders, since stage 1 needs a good detector (2400 x 40 and 6000 x 20
@@ -192,18 +201,18 @@ BUDGETS = {
                "stage0": {"num_images": 12_000, "epochs": 30, "lr": 2e-3, "lr_schedule": "cosine"},
                "stage1": {"total_frames": 24_000},
                "stage2": {"total_frames": 24_000},
-               "algorithm": {"by": "protocol", "P1": "ddpg", "P2": "td3"},
-               "touch": {"train_episodes": {"by": "protocol", "P1": 600, "P2": 6000},
-                         "updates_per_frame": {"by": "protocol", "P1": 1.0, "P2": 0.125},
-                         "batch_size": {"by": "protocol", "P1": 32, "P2": 128},
-                         "num_envs": {"by": "protocol", "P1": 4, "P2": 16},
-                         "eval_every_episodes": {"by": "protocol", "P1": 50, "P2": 100},
-                         "eval_episodes": {"by": "protocol", "P1": 20, "P2": 40},
-                         "policy_average": {"by": "protocol", "P1": 0.0, "P2": 0.001},
+               "algorithm": _p1_fixed_ball_or_p2("ddpg", "td3"),
+               "touch": {"train_episodes": _p1_fixed_ball_or_p2(600, 6000),
+                         "updates_per_frame": _p1_fixed_ball_or_p2(1.0, 0.125),
+                         "batch_size": _p1_fixed_ball_or_p2(32, 128),
+                         "num_envs": _p1_fixed_ball_or_p2(4, 16),
+                         "eval_every_episodes": _p1_fixed_ball_or_p2(50, 100),
+                         "eval_episodes": _p1_fixed_ball_or_p2(20, 40),
+                         "policy_average": _p1_fixed_ball_or_p2(0.0, 0.001),
                          "ddpg": {"actor_lr": {"by": "algorithm", "ddpg": 1e-4, "td3": 1e-3},
                                   "tau": {"by": "algorithm", "ddpg": 0.001, "td3": 0.005},
                                   "lr_final_share": 0.01,
-                                  "compile": {"by": "protocol", "P1": "auto", "P2": "true"}}}},
+                                  "compile": _p1_fixed_ball_or_p2("auto", "true")}}},
     "paper": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 48_000},
               "stage2": {"total_frames": 48_000},
               "touch": {"train_episodes": {"by": "protocol", "P1": 4000, "P2": 40_000}}},
@@ -220,7 +229,8 @@ BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 30 cosine epoc
                "polished by 3 detector-servo iterations, touch "
                "P1 600 episodes with DDPG, P2 6000 with TD3 at actor lr 1e-3 and tau 0.005, both rates decayed to a "
                "hundredth in both, "
-               "0.125 updates of batch 128 per robot-step on 16 robots, compiled, the actor's parameters averaged) | "
+               "0.125 updates of batch 128 per robot-step on 16 robots, compiled, the actor's parameters averaged; "
+               "ball=random takes P2's stage-3 setting in P1 as well) | "
                "paper (stage 0 12 000 x 50, "
                "stages 1-2 48 000, touch P1 4000 / P2 40 000 episodes: paper Table II) | tiny (a smoke run of "
                "seconds: CI)")
