@@ -50,18 +50,31 @@ def test_stage_0_collects_the_same_renders_whatever_ran_before():
 
 
 def test_stage_0_trains_the_same_weights_on_one_thread_and_on_every_core():
-    # what lets the chain give stage 0 every core (stage0.threads=0) while threads stay out of the result key
+    # what lets the chain give stage 0 every core (stage0.threads=0) while threads stay out of the result key:
+    # the same weights to the bit where the CPU's convolution kernels reduce alike on any thread count, to float
+    # rounding where oneDNN splits a weight gradient's reduction by thread (seen on an AVX-512 CPU)
+    from stagewise_trl.models.autoencoder import ConvAutoencoder
+
     cfg = stage0.PretrainAutoencoderConfig(image_size=64, epochs=2, batch_size=64, num_images=200, progress=False)
     images = torch.randint(0, 256, (200, 64, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(5))
-    weights, before = [], torch.get_num_threads()
+    x = stage0.to_float_image(images[:64])
+    weights, grads, before = [], [], torch.get_num_threads()
     try:
         for threads in (1, max(2, usable_cores())):
             torch.set_num_threads(threads)
+            torch.manual_seed(0)
+            net = ConvAutoencoder(64, cfg.channels, cfg.latent_dim)
+            stage0._loss(cfg, net(x), x).backward()
+            grads.append({n: p.grad for n, p in net.named_parameters()})
             model, _ = stage0.train(cfg, images)
             weights.append(model.state_dict())
     finally:
         torch.set_num_threads(before)
-    assert all(torch.equal(v, weights[1][k]) for k, v in weights[0].items())
+    assert all(torch.allclose(g, grads[1][n], rtol=1e-4, atol=1e-8) for n, g in grads[0].items())
+    if all(torch.equal(g, grads[1][n]) for n, g in grads[0].items()):
+        assert all(torch.equal(v, weights[1][k]) for k, v in weights[0].items())
+    else:  # two epochs of Adam grow the rounding, and no more
+        assert all(torch.allclose(v.float(), weights[1][k].float(), rtol=1e-2, atol=1e-3) for k, v in weights[0].items())
     with pytest.raises(ConfigError, match=r"threads must be >= 0 \(0: one per core\), got -1"):
         stage0.PretrainAutoencoderConfig(threads=-1)
 

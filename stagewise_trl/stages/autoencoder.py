@@ -82,7 +82,8 @@ class PretrainAutoencoderConfig:
                                               "the README)")
     seed: int = param(1, "seed of the envs and of the training")
     threads: int = param(1, "torch threads; 0: one per core (our choice: 1, the fastest on a shared CPU; on idle "
-                            "cores 2 threads train 1.6-2x faster here, and the weights are the same to the bit)",
+                            "cores 2 threads train 1.6-2x faster here; the weights are the same to the bit, or to float "
+                            "rounding on CPUs whose convolution kernels split a reduction by thread)",
                          affects_result=False)
     out: str = param("artifacts/autoencoder_64.pt", "artifact path", affects_result=False)
     log_dir: str = param("runs", "CSVLogger folder", affects_result=False)

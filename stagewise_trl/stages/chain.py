@@ -155,7 +155,8 @@ WIRING = {
     "run_dir": "${out_dir}/seed${seed}/${reward}_${protocol}_${algorithm}"
                "${result_tag:touch,touch,stage0,stage1,stage2,image_size,ball_xy,ball,q_fix_starts,q_fix_servo}",
     "chain_record": "${run_dir}/chain.json",
-    # a chain alone on the machine: stage 0 on every core (the same weights as on one), then stage 2 beside
+    # a chain alone on the machine: stage 0 on every core (the same weights as on one, or to float rounding
+    # where the CPU's convolutions split a reduction by thread), then stage 2 beside
     # stage 1; a job of a multirun running several at once keeps to its one core
     "stage2_beside": "${alone_or_shared:true,false}",
     "stage0": {**_SHARED, "threads": "${alone_or_shared:0,${threads}}", **_WANDB, "image_size": "${image_size}", "log_dir": "${stages_dir}/logs",
