@@ -1,0 +1,14 @@
+- out_dir=/work/runs/ballr_avg
+- seed=0
+- ball=random
+- stages_dir=/work/runs/p2h/seed0/stages
+- algorithm=td3
+- touch.updates_per_frame=0.125
+- touch.batch_size=128
+- touch.num_envs=16
+- touch.train_episodes=6000
+- touch.policy_average=0.001
+- touch.ddpg.compile=true
+- touch.eval_every_episodes=100
+- touch.eval_episodes=40
+- progress=false

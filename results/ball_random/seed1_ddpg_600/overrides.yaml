@@ -1,0 +1,14 @@
+- out_dir=/work/runs/ballr_ddpg
+- seed=1
+- ball=random
+- stages_dir=/work/runs/p2h/seed1/stages
+- algorithm=ddpg
+- touch.updates_per_frame=1.0
+- touch.batch_size=32
+- touch.num_envs=4
+- touch.train_episodes=600
+- touch.policy_average=0.0
+- touch.ddpg.compile=auto
+- touch.eval_every_episodes=50
+- touch.eval_episodes=20
+- progress=false
