@@ -169,6 +169,7 @@ WIRING = {
 
 _POLICY_VIEW = {"pixels": "the camera images", "detector": "the detector's outputs"}
 
+
 def _p1_fixed_ball_or_p2(p1: Any, p2: Any) -> dict:
     """A budget value: ``p1`` for P1 with the ball fixed (the paper's setting), ``p2`` for P2 and for a random
     ball: a target that moves between episodes needs P2's steadier learner (paired runs on 3 seeds' stages:
