@@ -139,10 +139,10 @@ def test_the_laptop_budget_runs_p2_with_td3_at_its_learning_rates_and_p1_with_th
     paper = compose("touch", ["protocol=P2", "budget=paper"])  # the paper's budget is the paper's setting
     assert (paper.algorithm, paper.touch.train_episodes, paper.touch.ddpg.actor_lr) == ("ddpg", 40_000, 1e-4)
     # a random ball (a target that moves between episodes) trains with P2's stage-3 setting in either protocol
+    reference = dataclasses.asdict(p2.touch)
     for protocol in ("P1", "P2"):
         moving = compose("touch", ["ball=random", f"protocol={protocol}"])
         assert moving.touch.protocol == protocol
-        reference = dataclasses.asdict(p2.touch)
         differ = {k for k, v in dataclasses.asdict(moving.touch).items() if v != reference[k]}
         assert differ <= {"protocol", "ball", "out_dir"}, differ
     assert compose("touch", ["ball=random", "budget=paper"]).algorithm == "ddpg"  # the paper's budget: the paper's
