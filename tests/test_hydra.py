@@ -144,7 +144,9 @@ def test_the_laptop_budget_runs_p2_with_td3_at_its_learning_rates_and_p1_with_th
         moving = compose("touch", ["ball=random", f"protocol={protocol}"])
         assert moving.touch.protocol == protocol
         differ = {k for k, v in dataclasses.asdict(moving.touch).items() if v != reference[k]}
-        assert differ <= {"protocol", "ball", "out_dir"}, differ
+        assert differ <= {"protocol", "ball", "out_dir", "eval_ball_positions"}, differ
+        assert moving.touch.eval_ball_positions == 16  # the best policy picked on balls of its own
+    assert p1.touch.eval_ball_positions == p2.touch.eval_ball_positions == 0  # a fixed ball: nothing to hold out
     assert compose("touch", ["ball=random", "budget=paper"]).algorithm == "ddpg"  # the paper's budget: the paper's
 
 

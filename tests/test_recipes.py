@@ -73,21 +73,23 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, caplo
     again = touch.main(cfg)  # the same command: every stage's artifact is reused, stage 3 resumes at its end
     assert all(again["stages"][k]["reused"] for k in ("0", "1", "2"))
 
-    # ball=random on the same stages: q_fix by stage 1 at every ball of the pool, tests on held-out balls,
-    # each gaze polished by the detector servo (the laptop budget's; tiny's q_fix is the policy's alone)
+    # ball=random on the same stages: q_fix by stage 1 at every ball of the pool, of the held-out tests and of
+    # the periodic evaluations, each gaze polished by the detector servo (the laptop budget's; tiny's q_fix is
+    # the policy's alone)
     random_dir = tmp_path / "random_ball"
-    pool = ["ball=random", "touch.ball_pool_size=3", "touch.test_ball_positions=2", f"run_dir={random_dir}",
-            "q_fix_servo=1"]
+    pool = ["ball=random", "touch.ball_pool_size=3", "touch.test_ball_positions=2", "touch.eval_ball_positions=1",
+            f"run_dir={random_dir}", "q_fix_servo=1"]
     summary = touch.main(compose("touch", [f"out_dir={tmp_path}", *TINY_CHAIN, *pool]))
     assert all(summary["stages"][k]["reused"] for k in ("0", "1", "2"))
     fix = summary["stages"]["q_fix"]
-    assert [len(fix[part]["q_fix"]) for part in ("train", "test")] == [3, 2]
+    assert [len(fix[part]["q_fix"]) for part in ("train", "test", "eval")] == [3, 2, 1]
     assert all(fix[part]["servo_iterations"] == 1 and len(fix[part]["policy"]["error_deg"]) == n
-               for part, n in (("train", 3), ("test", 2)))
+               for part, n in (("train", 3), ("test", 2), ("eval", 1)))
     results = json.loads((random_dir / "results.json").read_text())
     train, test = (results["ball_positions"][part] for part in ("train", "test"))
     assert len(train) == 3 and len(test) == 2 and not {tuple(p) for p in train} & {tuple(p) for p in test}
     assert results["q_fix"]["test"] == fix["test"]["q_fix"]  # the held-out balls' gazes are stage 1's
+    assert results["q_fix"]["eval"] == fix["eval"]["q_fix"] and len(results["ball_positions"]["eval"]) == 1
     assert set(results["test"]["last"]) == {"exact", "perturbed"}
     pool_record = json.loads((random_dir / "chain.json").read_text())["stages"]["q_fix"]
     assert pool_record["test_median_error_deg"] == fix["test"]["median_error_deg"] and pool_record["wall_s"] > 0
@@ -225,8 +227,34 @@ def test_random_ball_baseline_holds_the_head_at_the_analytic_gaze_of_each_ball(t
         assert ((xy >= [BALL_REGION[0][0], BALL_REGION[1][0]]) & (xy <= [BALL_REGION[0][1], BALL_REGION[1][1]])).all()
         analytic = [scene.fixation_angles(np.array([x, y, scene.TABLE_HEIGHT + scene.BALL_RADIUS])) for x, y in xy]
         assert np.allclose(results["q_fix"][part], analytic, atol=1e-6)
+    assert "eval" not in results["ball_positions"]  # tiny's periodic evaluations: on the training pool
     with pytest.raises(ValueError, match=r"ball=random with r_cam needs q_fix = \{'train'"):
         run_touch(dataclasses.replace(cfg.touch, reward="r_cam"), q_fix=torch.zeros(3), f_eta=HandEyeMLP())
+
+
+def test_random_ball_periodic_evaluations_start_from_positions_neither_trained_nor_tested_on():
+    import numpy as np
+
+    from stagewise_trl.stages.touch import BallPlan, _TouchRun, ball_positions, make_reward
+
+    cfg = compose("touch", ["reward=r_cart", "ball=random", "touch.ball_pool_size=4", "touch.test_ball_positions=2",
+                            "touch.eval_ball_positions=3", *TINY_CHAIN]).touch
+    positions = ball_positions(cfg)
+    without = ball_positions(dataclasses.replace(cfg, eval_ball_positions=0))
+    assert set(without) == {"train", "test"}  # the pool and the tests are those drawn without evaluation positions
+    assert all(np.array_equal(positions[k], without[k]) for k in without) and len(positions["eval"]) == 3
+    seen = {tuple(xy) for k in ("train", "test") for xy in positions[k].tolist()}
+    assert not seen & {tuple(xy) for xy in positions["eval"].tolist()}
+    run = _TouchRun(cfg, BallPlan.of(cfg, None), make_reward("r_cart"))
+    try:
+        env = run.trainer.evaluation.env_fn()
+        starts = torch.cat([env.reset()["privileged", "object_pos"][:, :2] for _ in range(4)]).double().numpy()
+        env.close()
+    finally:
+        run.trainer.close()
+    # every evaluation episode's ball lies on one of the evaluation positions
+    gap = np.abs(starts[:, None, :] - positions["eval"][None]).max(-1).min(1)
+    assert (gap < 1e-6).all(), gap
 
 
 @pytest.mark.parametrize("overrides, message", [

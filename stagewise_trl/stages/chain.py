@@ -211,6 +211,8 @@ BUDGETS = {
                          "eval_every_episodes": _p1_fixed_ball_or_p2(50, 100),
                          "eval_episodes": _p1_fixed_ball_or_p2(20, 40),
                          "policy_average": _p1_fixed_ball_or_p2(0.0, 0.001),
+                         # ball=random: the best policy picked on 16 positions neither trained nor tested on
+                         "eval_ball_positions": {"by": "ball", "fixed": 0, "random": 16},
                          "ddpg": {"actor_lr": {"by": "algorithm", "ddpg": 1e-4, "td3": 1e-3},
                                   "tau": {"by": "algorithm", "ddpg": 0.001, "td3": 0.005},
                                   "lr_final_share": 0.01,
@@ -232,7 +234,8 @@ BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 30 cosine epoc
                "P1 600 episodes with DDPG, P2 6000 with TD3 at actor lr 1e-3 and tau 0.005, both rates decayed to a "
                "hundredth in both, "
                "0.125 updates of batch 128 per robot-step on 16 robots, compiled, the actor's parameters averaged; "
-               "ball=random takes P2's stage-3 setting in P1 as well) | "
+               "ball=random takes P2's stage-3 setting in P1 as well, its periodic evaluations on 16 positions of "
+               "their own) | "
                "paper (stage 0 12 000 x 50, "
                "stages 1-2 48 000, touch P1 4000 / P2 40 000 episodes: paper Table II) | tiny (a smoke run of "
                "seconds: CI)")
@@ -486,11 +489,12 @@ def run_chain(cfg: TouchRecipeConfig) -> dict:
             policy = f" (the policy's own gaze: {fix['policy']['error_deg']:.2f} deg)" if cfg.q_fix_servo else ""
             log.info(f"        q_fix = {[round(v, 2) for v in fix['q_fix_deg']]} deg, {fix['error_deg']:.2f} deg "
                      f"from the analytic fixation{policy}")
-        else:  # one q_fix per ball of the training pool and of the held-out test positions
+        else:  # one q_fix per ball of the training pool, the held-out tests and the periodic evaluations
             fix = {part: compute_q_fix_pool(s1["artifact"], xy, progress=cfg.progress, **fixing)
                    for part, xy in positions.items()}
             q_fix = {part: torch.tensor(f["q_fix"]) for part, f in fix.items()}
-            log.info(f"        q_fix at {len(positions['train'])} + {len(positions['test'])} ball positions, median "
+            counts = " + ".join(f"{len(xy)} {part}" for part, xy in positions.items())
+            log.info(f"        q_fix at {counts} ball positions, median "
                      f"{fix['train']['median_error_deg']:.2f} deg from the analytic fixations")
         summary["stages"]["q_fix"] = {**fix, "wall_s": time.perf_counter() - t}
         log.info(f"        f_eta median error {hand_eye['error']['median_deg']:.2f} deg")

@@ -113,6 +113,9 @@ class TouchConfig:
                                                 "paper's form)", legacy=False)
     ball_pool_size: int = param(64, "ball=random: training positions, each with its own q_fix (our choice)")
     test_ball_positions: int = param(16, "ball=random: held-out test positions (our choice)")
+    eval_ball_positions: int = param(0, "ball=random: positions of the periodic evaluations, apart from the training "
+                                        "pool and the tests, so the best policy is picked on balls it never trains "
+                                        "on (ours; the laptop budget's 16) | 0: the training pool", legacy=0)
     backtrack: bool = param(True, "the paper's training-time contact trick (ContactBacktrack)")
     backtrack_buffer: int = param(5, "its circular buffer of contact-free poses (our choice; paper: 'short')")
     batch_size: int = param(32, "minibatch N_b (paper)")
@@ -155,6 +158,9 @@ class TouchConfig:
                      "eval_episodes", "window", "threads", "ball_pool_size", "test_ball_positions"):
             v = getattr(self, name)
             require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f"{name} must be an int >= 1, got {v!r}")
+        v = self.eval_ball_positions
+        require(isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+                f"eval_ball_positions must be an int >= 0 (0: the periodic evaluations on the training pool), got {v!r}")
         require(self.test_episodes >= 0 and self.init_random_episodes >= 0 and self.video_episodes >= 0,
                 "test, init and video episodes must be >= 0")
         require(self.sigma_trans >= 0 and self.sigma_rot >= 0, "exploration sigmas must be >= 0")
@@ -228,14 +234,21 @@ def _analytic_q_fix(ball_xy) -> torch.Tensor:
 
 
 def ball_positions(cfg: TouchConfig) -> dict[str, np.ndarray] | None:
-    """ball=random: the training pool and the held-out test positions (x, y), drawn from the seed; else None."""
+    """ball=random: the training pool, the held-out test positions and, with ``eval_ball_positions``, the periodic
+    evaluations' positions (x, y), drawn from the seed; else None."""
     if cfg.ball != "random":
         return None
-    rng = np.random.default_rng([cfg.seed, 3])  # a stream of its own: the same positions for every reward
-    n = cfg.ball_pool_size + cfg.test_ball_positions
-    (x0, x1), (y0, y1) = BALL_REGION
-    xy = np.stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n)], axis=1)
-    return {"train": xy[:cfg.ball_pool_size], "test": xy[cfg.ball_pool_size:]}
+
+    def draw(stream: int, n: int) -> np.ndarray:  # a stream of its own: the same positions for every reward
+        rng = np.random.default_rng([cfg.seed, stream])
+        (x0, x1), (y0, y1) = BALL_REGION
+        return np.stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n)], axis=1)
+
+    xy = draw(3, cfg.ball_pool_size + cfg.test_ball_positions)
+    positions = {"train": xy[:cfg.ball_pool_size], "test": xy[cfg.ball_pool_size:]}
+    if cfg.eval_ball_positions:  # a stream apart: the pool and the tests stay those drawn without it
+        positions["eval"] = draw(4, cfg.eval_ball_positions)
+    return positions
 
 
 def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEyeMLP | None = None,
@@ -276,28 +289,30 @@ class BallPlan:
     """Where the ball lies and the head looks: env options of training and of the tests, and their record.
 
     ball=fixed: the head at q_fix (r_cam) or at the analytic ball fixation, the same in training and
-    tests. ball=random: a pool of positions each with its gaze for training, another for the tests.
+    tests. ball=random: a pool of positions each with its gaze for training, another for the tests, and
+    ``periodic`` the periodic evaluations' (a third pool, or the training one).
     ``record`` (q_fix, and the positions for ball=random) enters results.json and the resume key.
     """
 
     train: dict[str, Any]
     test: dict[str, Any]
     record: dict[str, Any]
+    periodic: dict[str, Any]
 
     @classmethod
     def of(cls, cfg: TouchConfig, q_fix: torch.Tensor | dict[str, torch.Tensor] | None) -> BallPlan:
-        """``q_fix``: stage 1's gaze at the ball, (3,) for ball=fixed, {"train": (N, 3), "test": (M, 3)}
-        for ball=random (``ball_positions``); only r_cam reads it (the others use the analytic gaze)."""
+        """``q_fix``: stage 1's gaze at the ball, (3,) for ball=fixed, {"train": (N, 3), "test": (M, 3)[, "eval":
+        (K, 3)]} for ball=random (``ball_positions``); only r_cam reads it (the others use the analytic gaze)."""
         positions = ball_positions(cfg)
         if positions is None:
             gaze = q_fix if cfg.reward == "r_cam" else _analytic_q_fix(cfg.ball_xy)
             opts = dict(ball_xy=tuple(cfg.ball_xy), camera_pose=tuple(float(v) for v in gaze))
-            return cls(opts, opts, {"q_fix": [float(v) for v in gaze]})
+            return cls(opts, opts, {"q_fix": [float(v) for v in gaze]}, opts)
         if cfg.reward == "r_cam":
             if not isinstance(q_fix, dict) or any(len(q_fix.get(k, ())) != len(positions[k]) for k in positions):
-                raise ValueError("ball=random with r_cam needs q_fix = {'train': (N, 3), 'test': (M, 3)}: stage 1's "
-                                 f"gaze at each of ball_positions(cfg)'s {len(positions['train'])} + "
-                                 f"{len(positions['test'])} positions")
+                sizes = ", ".join(f"{k!r}: {len(v)}" for k, v in positions.items())
+                raise ValueError("ball=random with r_cam needs q_fix = {'train': (N, 3), 'test': (M, 3), ...}: stage "
+                                 f"1's gaze at each of ball_positions(cfg)'s positions ({sizes})")
             gazes = {k: np.asarray(torch.as_tensor(q_fix[k]), dtype=np.float64) for k in positions}
         else:
             gazes = {k: np.stack([_analytic_q_fix(xy).numpy() for xy in v]) for k, v in positions.items()}
@@ -305,7 +320,7 @@ class BallPlan:
                          camera_pool=tuple(map(tuple, gazes[k].astype(float).tolist()))) for k in positions}
         record = {"q_fix": {k: gazes[k].tolist() for k in positions},
                   "ball_positions": {k: positions[k].tolist() for k in positions}}
-        return cls(pools["train"], pools["test"], record)
+        return cls(pools["train"], pools["test"], record, pools.get("eval", pools["train"]))
 
 
 def wandb_summary(results: Mapping[str, Any]) -> dict[str, float | None]:
@@ -369,6 +384,7 @@ class _TouchRun:
         self.success_key = EVENT_FLAGS[cfg.touch_event]  # the terminal event is what success counts
         base = cfg.task_options()
         self.train_options, self.test_options = dict(base, **plan.train), dict(base, **plan.test)
+        self.periodic_options = dict(base, **plan.periodic)
         self.spec = make_env("touch", **self.train_options).action_spec
         torch.manual_seed(cfg.seed)
         self.actor, critic = make_touch_actor(self.spec), make_touch_critic(self.spec)
@@ -395,9 +411,10 @@ class _TouchRun:
         return TransformedEnv(env, Compose(*[t.clone() for t in self.reward], blind, *extra))
 
     def eval_env(self, perturbation: float = 0.0, num_envs: int = 10, seed: int | None = None, held_out: bool = False):
+        """A factory of evaluation envs: the tests' positions (``held_out``), else the periodic evaluations'."""
         cfg = self.cfg
         seed = cfg.seed + 999 if seed is None else seed
-        opts = dict(self.test_options if held_out else self.train_options)
+        opts = dict(self.test_options if held_out else self.periodic_options)
         if cfg.protocol == "P1":
             opts["p1_perturbation_deg"] = perturbation
         return lambda: TransformedEnv(make_env("touch", num_envs=num_envs, seed=seed, vectorized=cfg.vectorized,
