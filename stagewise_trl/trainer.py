@@ -335,10 +335,14 @@ class OffPolicyTrainer:
         warnings.warn(msg, RuntimeWarning, stacklevel=3)
 
     # -- training -------------------------------------------------------------------------
+    @property
+    def _update_keys(self) -> list | None:
+        """The entries the update reads (``Update.in_keys``), or None (it reads whatever a batch holds)."""
+        return getattr(self.update, "in_keys", None)
+
     def _sample_batches(self, n: int) -> list[TensorDictBase]:
         return sample_minibatches(self.replay, n, self.config.batch_size, first_update=self.update.count,
-                                  frame=self.frames, checkpoint=self.checkpoint_path,
-                                  keys=getattr(self.update, "in_keys", None))
+                                  frame=self.frames, checkpoint=self.checkpoint_path, keys=self._update_keys)
 
     @staticmethod
     def _update_metrics(out: Mapping[str, torch.Tensor]) -> dict[str, float]:
@@ -406,7 +410,7 @@ class OffPolicyTrainer:
                          exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
 
     def _receive(self, data: TensorDictBase) -> dict[str, float]:
-        """Count a collected batch, run the ``on_batch`` hooks on it (their metrics), store it."""
+        """Count a collected batch, run the ``on_batch`` hooks on it (their metrics), store what the update reads."""
         self.frames += data.numel()
         metrics: dict[str, float] = {}
         for cb in self.on_batch:
@@ -414,7 +418,11 @@ class OffPolicyTrainer:
             if isinstance(extra, Mapping):
                 metrics.update({k if "/" in k else f"train/{k}": float(v) for k, v in extra.items()})
         self.episodes += int(data["next", "done"].sum())
-        self.replay.extend(data)
+        # a write costs per entry, and a touch transition holds ~3x the entries its update reads; a replay
+        # transform may compute what the update reads from any entry, so with one everything is stored (and a
+        # buffer resumed from a checkpoint that stored everything keeps entries no update reads)
+        keys = self._update_keys if len(self.replay._transform) == 0 else None
+        self.replay.extend(data if keys is None else data.select(*keys, strict=False))
         return metrics
 
     def _update_phase(self, data: TensorDictBase, collector: Collector) -> dict[str, float]:

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms import Compose, Transform
 from toy_env import PointReachEnv, make_toy_models, make_toy_trainer
 
 from stagewise_trl.artifacts import ArtifactError, load_artifact
@@ -232,6 +232,7 @@ def test_sampled_minibatches_are_cut_to_what_the_update_reads(tmp_path):
         sample_minibatches(replay, 3, 8, **kw)
 
     # the trainer hands the update only the loss's entries (TorchRL's LossModule.in_keys)
+    torch.manual_seed(0)
     trainer = make_toy_trainer(_config(tmp_path, total_frames=400, init_random_frames=200))
     seen, sample = [], trainer._sample_batches
 
@@ -242,9 +243,27 @@ def test_sampled_minibatches_are_cut_to_what_the_update_reads(tmp_path):
 
     trainer._sample_batches = recorded
     trainer.train()
-    stored = set(trainer.replay.sample(4).keys(True, True))
-    assert seen and all(keys == stored & set(trainer.update.in_keys) for keys in seen)
-    assert stored - seen[0] >= {"success", ("next", "success")}  # read by no loss: left out
+    stored = set(trainer.replay.sample(4).keys(True, True)) - {"index"}
+    read = stored & set(trainer.update.in_keys)
+    assert stored == read == seen[0] and all(keys == read for keys in seen)  # only what the update reads is stored
+
+    # a replay transform may read any entry: then every entry is stored, and the update still gets its own
+    torch.manual_seed(0)
+    with_transform = make_toy_trainer(_config(tmp_path / "t", total_frames=400, init_random_frames=200),
+                                      replay_buffer=make_replay_buffer(1000, transform=Compose()))
+    with_transform.replay.append_transform(lambda td: td)
+    with_transform.train()
+    assert {"success", ("next", "success")} <= set(with_transform.replay.sample(4).keys(True, True))
+    cut, whole = trainer.actor.state_dict(), with_transform.actor.state_dict()
+    assert all(torch.equal(cut[k], whole[k]) for k in cut)  # the same training, to the bit
+
+    # a buffer resumed from a checkpoint that stored every entry: the new rows' read entries are whole
+    resumed = make_toy_trainer(_config(tmp_path / "r", total_frames=400, init_random_frames=200))
+    resumed.replay.extend(PointReachEnv().rollout(50, break_when_any_done=False))
+    resumed.train()
+    assert len(resumed.replay) == 450 and resumed.update.count > 0
+    new_rows = resumed.replay[50:450]
+    assert all(bool(torch.isfinite(new_rows.get(k)).all()) for k in read if new_rows.get(k).is_floating_point())
 
 
 def test_nan_loss_stops_before_the_optimizer_step(tmp_path):
