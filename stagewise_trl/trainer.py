@@ -421,7 +421,7 @@ class OffPolicyTrainer:
         # a write costs per entry, and a touch transition holds ~3x the entries its update reads; a replay
         # transform may compute what the update reads from any entry, so with one everything is stored (and a
         # buffer resumed from a checkpoint that stored everything keeps entries no update reads)
-        keys = self._update_keys if len(self.replay._transform) == 0 else None
+        keys = self._update_keys if len(self.replay.transform) == 0 else None
         self.replay.extend(data if keys is None else data.select(*keys, strict=False))
         return metrics
 
