@@ -90,7 +90,7 @@ def sample_minibatches(replay: Any, n: int, batch_size: int, *, first_update: in
     NaN/inf anywhere in them raises :class:`NonFiniteError` naming the update it would have fed
     (``first_update`` + its index), the frame, the keys and the last checkpoint."""
     big = replay.sample(batch_size=n * batch_size)
-    if keys is not None:  # splitting costs per entry, and a touch transition holds ~45 the update never reads
+    if keys is not None:  # splitting costs per entry; a buffer may hold entries the update never reads
         big = big.select(*keys, strict=False)
     floats = [v for v in big.values(True, True) if torch.is_tensor(v) and v.is_floating_point()]
     if floats and not bool(torch.stack([torch.isfinite(v).all() for v in floats]).all()):

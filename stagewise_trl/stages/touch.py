@@ -154,13 +154,13 @@ class TouchConfig:
         choice("ball", self.ball, BALLS)
         choice("touch_event", self.touch_event, TOUCH_EVENTS)
         choice("wandb_mode", self.wandb_mode, WANDB_MODES)
-        for name in ("train_episodes", "num_envs", "episode_length", "backtrack_buffer", "eval_every_episodes",
-                     "eval_episodes", "window", "threads", "ball_pool_size", "test_ball_positions"):
+        counts = {name: 1 for name in ("train_episodes", "num_envs", "episode_length", "backtrack_buffer",
+                                        "eval_every_episodes", "eval_episodes", "window", "threads",
+                                        "ball_pool_size", "test_ball_positions")}
+        for name, low in {**counts, "eval_ball_positions": 0}.items():  # 0 evaluation positions: the pool's
             v = getattr(self, name)
-            require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f"{name} must be an int >= 1, got {v!r}")
-        v = self.eval_ball_positions
-        require(isinstance(v, int) and not isinstance(v, bool) and v >= 0,
-                f"eval_ball_positions must be an int >= 0 (0: the periodic evaluations on the training pool), got {v!r}")
+            require(isinstance(v, int) and not isinstance(v, bool) and v >= low,
+                    f"{name} must be an int >= {low}, got {v!r}")
         require(self.test_episodes >= 0 and self.init_random_episodes >= 0 and self.video_episodes >= 0,
                 "test, init and video episodes must be >= 0")
         require(self.sigma_trans >= 0 and self.sigma_rot >= 0, "exploration sigmas must be >= 0")
