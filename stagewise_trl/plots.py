@@ -80,8 +80,10 @@ def plot_touch_curve(results: dict, path: str | Path) -> Path | None:
     return out
 
 
-def plot_grid_curves(summary_runs: dict[str, dict[str, list[dict]]], results_dir: str | Path) -> list[str]:
-    """curves_<protocol>.png: per reward the mean and min-max over seeds of the training touching frequency."""
+def plot_grid_curves(summary_runs: dict[str, dict[str, list[dict]]], results_dir: str | Path, *, prefix: str = "",
+                     title: str = "") -> list[str]:
+    """<prefix>curves_<protocol>.png: per reward the mean and min-max over seeds of the training touching
+    frequency; ``title`` opens each figure's title (a second grid's name)."""
     plt = _pyplot()
     if plt is None:
         log.info("no curve PNGs: matplotlib is not installed (bash scripts/setup.sh plots)")
@@ -111,9 +113,9 @@ def plot_grid_curves(summary_runs: dict[str, dict[str, list[dict]]], results_dir
         ax.set_xlabel("training episodes")
         ax.set_ylabel("touching frequency (sliding window)")
         ax.set_ylim(-0.02, 1.02)
-        ax.set_title(f"{protocol}: touching frequency during training (paper Fig. {4 if protocol == 'P1' else 5})")
+        ax.set_title(f"{title}{protocol}: touching frequency during training (paper Fig. {4 if protocol == 'P1' else 5})")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper left")
-        written.append(str(_save(fig, Path(results_dir) / f"curves_{protocol}.png")))
+        written.append(str(_save(fig, Path(results_dir) / f"{prefix}curves_{protocol}.png")))
         plt.close(fig)
     return written

@@ -295,7 +295,8 @@ def _paper_setting_lines(summary: dict) -> list[str]:
              "The same rewards trained with the paper's own setting (`summary.json[\"paper_setting\"]`), beside "
              "this grid's rows above.", "",
              "| reward | protocol | setting | training episodes | best policy (mean ± sd) | per seed (%) | "
-             "last policy per seed (%) | stage 3 per 1000 episodes | paper |", "|---|---|---|---|---|---|---|---|---|"]
+             "last policy per seed (%) | palm facing | strict touch | stage 3 per 1000 episodes | paper |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for grid, label in ((summary[PAPER_SETTING], "paper setting"), (summary, "ours")):
         for protocol in ("P1", "P2"):
             for key, e in grid.get(protocol, {}).items():
@@ -305,7 +306,9 @@ def _paper_setting_lines(summary: dict) -> list[str]:
                 last = success_cell(e, "test_success_last")[1]
                 per_1000 = _per_1000_episodes(e)
                 lines.append(f"| {_label(key, rewards)} | {protocol} | {label} ({e['algorithm']}) | {_episodes_cell(e)} | "
-                             f"{mean} | {seeds} | {last} | {_minutes([per_1000])} | {PAPER.get(protocol, {}).get(key, '—')} |")
+                             f"{mean} | {seeds} | {last} | {_pct(_mean(e['palm_facing_share']))} | "
+                             f"{_pct(_mean(e['strict_touch_share']))} | {_minutes([per_1000])} | "
+                             f"{PAPER.get(protocol, {}).get(key, '—')} |")
     return lines
 
 
@@ -432,6 +435,27 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
+def _curves_and_videos(runs: Sequence[dict], results_dir: Path, *, prefix: str = "",
+                       title: str = "") -> tuple[list[str], list[str]]:
+    """Per protocol the curves' PNG (``<prefix>curves_<protocol>.png``) and per reward the first seed's test
+    video (``videos/<prefix><protocol>_<key>_seed<k>.mp4``) of one grid's runs of the paper's event."""
+    by: dict[str, dict[str, list[dict]]] = {}
+    for (protocol, key), members in _grouped(runs).items():
+        by.setdefault(protocol, {})[key] = members
+    curves = plot_grid_curves(by, results_dir, prefix=prefix, title=title)
+    videos = []
+    for protocol, by_key in sorted(by.items()):
+        for key, members in by_key.items():
+            first = min(members, key=lambda r: r["results"]["seed"])
+            video = Path(first["dir"]) / "test_video.mp4"
+            if video.is_file():
+                dst = results_dir / "videos" / f"{prefix}{protocol}_{key}_seed{first['results']['seed']}.mp4"
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(video, dst)
+                videos.append(str(dst))
+    return curves, videos
+
+
 def aggregate(out_dir: str | Path, results_dir: str | Path, *, name: str = "grid", command: str = "",
               multiruns: Sequence[str] = (), paper_setting_dir: str | Path | None = None) -> dict:
     """Read every stage-3 run under ``out_dir``; write summary.json, README.md, curves and videos to ``results_dir``.
@@ -451,20 +475,10 @@ def aggregate(out_dir: str | Path, results_dir: str | Path, *, name: str = "grid
             raise FileNotFoundError(f"paper_setting_dir {paper_setting_dir}: no finished touch run (results.json) "
                                     "under it; give the out_dir of a budget=paper grid, or none")
         summary[PAPER_SETTING] = _summarise_event(paper_runs)
-    by: dict[str, dict[str, list[dict]]] = {}  # the curves and videos: the paper's event
-    for (protocol, key), members in _grouped(_of_event(runs)).items():
-        by.setdefault(protocol, {})[key] = members
-    curves = plot_grid_curves(by, results_dir)
-    videos = []
-    for protocol, by_key in sorted(by.items()):
-        for key, members in by_key.items():
-            first = min(members, key=lambda r: r["results"]["seed"])
-            video = Path(first["dir"]) / "test_video.mp4"
-            if video.is_file():
-                dst = results_dir / "videos" / f"{protocol}_{key}_seed{first['results']['seed']}.mp4"
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(video, dst)
-                videos.append(str(dst))
+    curves, videos = _curves_and_videos(_of_event(runs), results_dir)
+    if paper_setting_dir:
+        more = _curves_and_videos(paper_runs, results_dir, prefix=f"{PAPER_SETTING}_", title="the paper's setting, ")
+        curves, videos = curves + more[0], videos + more[1]
     atomic_write_text(results_dir / "summary.json", json.dumps(_nan_to_none(summary), indent=1, allow_nan=False))
     write_readme(results_dir / "README.md", summary, runs, name=name, command=command or "(aggregation only)",
                  multiruns=multiruns, out_dir=str(out_dir), curves=curves, videos=videos)

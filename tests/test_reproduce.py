@@ -117,6 +117,7 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
     _fake_run(paper, "r_cart", "P2", 0, 0.96, built=False)
     _fake_run(paper, "r_cam", "P2", 0, 0.9, built=False, episodes=30)
     _fake_run(paper, "r_cam", "P2", 1, 0.9, built=False, episodes=25)  # seeds of different lengths: a range
+    (paper / "seed0" / "r_cart_P2_ddpg" / "test_video.mp4").write_bytes(b"mp4")
     out = tmp_path / "results"
     cfg = compose("reproduce", ["name=g", f"out_dir={grid}", f"results_dir={out}", "run=false",
                                 f"paper_setting_dir={paper}"])
@@ -142,7 +143,8 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
     readme = (out / "README.md").read_text()
     for text in ("94.9 %", "95.4 %", "100 %", "≈ 0", "python recipes/reproduce.py name=g", "| P2 | ddpg, td3 | ddpg | 20 | 40000 |",
                  "| `r_cart` (td3) | not run |  | — | 50.0 ± 0.0 % | 50 | — |",
-                 "| `r_cart` | P2 | paper setting (ddpg) | 20 | 96.0 ± 0.0 % | 96 | 96 | 50.0 min | 95.4 % |",
+                 "| `r_cart` | P2 | paper setting (ddpg) | 20 | 96.0 ± 0.0 % | 96 | 96 | 80.0 % | — | 50.0 min | 95.4 % |",
+                 "- [paper_setting_P2_cart_seed0.mp4](videos/paper_setting_P2_cart_seed0.mp4)",
                  "| `r_cart` | P2 | ours (ddpg) | 20 | 100.0 ± 0.0 % | 100, 100, 100 | 100, 100, 100 |",
                  "| `r_cam` | P2 | paper setting (ddpg) | 25–30 | 90.0 ± 0.0 % | 90, 90 | 90, 90 |",
                  "Test CPU, 2 cores", "| `r_cam` | 91.7 ± 2.9 % | 90, 95, 90 | 91.7 ± 2.9 % | 90, 95, 90 |", "wandb sync", "`r_sparsePen`", "91.7 ± 2.9 %",
@@ -159,6 +161,8 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
     if importlib.util.find_spec("matplotlib") is not None:
         assert (out / "curves_P1.png").stat().st_size > 1000 and (out / "curves_P2.png").is_file()
         assert "![curves_P1](curves_P1.png)" in readme
+        assert (out / "paper_setting_curves_P2.png").is_file() and not (out / "paper_setting_curves_P1.png").exists()
+    assert (out / "videos" / "paper_setting_P2_cart_seed0.mp4").read_bytes() == b"mp4"
 
 
 def test_a_tiny_grid_shares_one_stage_cache_and_is_aggregated(tmp_path):
