@@ -17,10 +17,10 @@ from torchrl.envs.utils import check_env_specs
 
 from stagewise_trl.config import ConfigError
 from stagewise_trl.models import HandEyeMLP
-from stagewise_trl.stages.touch import TouchConfig, make_reward
+from stagewise_trl.stages.touch import TouchConfig, make_reward, push_goal_q
 from stagewise_trl.tasks import make_env, scene
 from stagewise_trl.tasks.touch import EVENT_FLAGS
-from stagewise_trl.transforms import CameraSpaceShaping, FollowingCameraSpaceShaping
+from stagewise_trl.transforms import C_CAM, CameraSpaceShaping, FollowingCameraSpaceShaping
 
 
 def _palm_xy() -> tuple[float, float]:
@@ -147,3 +147,39 @@ def test_shaping_off_in_contact_is_for_a_shaped_push_only():
     with pytest.raises(ConfigError, match=r"shaping_off_in_contact.*reward='r_sparsePen'"):
         TouchConfig(touch_event="push", reward="r_sparsePen", shaping_off_in_contact=True)
     assert TouchConfig(touch_event="push", reward="r_cart", shaping_off_in_contact=True).shaping_off_in_contact
+
+
+def test_the_goal_term_grows_as_the_ball_travels_to_the_push_goal():
+    # a scripted push along +y: the gaze at the ball moves to the gaze at the goal 5 cm further
+    batch, _ = _scripted_push((0.0, 0.004, 0.0), (0.0, 1.0), keep_all=True)
+    cfg = TouchConfig(ball_xy=_palm_xy(), touch_event="push", push_direction=(0.0, 1.0), target_follows_ball=True,
+                      push_goal_term=True)
+    goal = push_goal_q(cfg)
+    start = torch.as_tensor(scene.fixation_angles(np.array([*_palm_xy(), scene.TABLE_HEIGHT + scene.BALL_RADIUS])),
+                            dtype=torch.float32)
+    options = dict(q_virt_key=("privileged", "hand_fixation_q_camera"), touch_key="ball_pushed")
+    hand_only = FollowingCameraSpaceShaping(start, start, **options)
+    with_goal = FollowingCameraSpaceShaping(start, start, q_goal=goal, **options)
+    gaze = batch["next", "privileged", "object_fixation_q_camera"]
+    distance = torch.linalg.vector_norm(goal - gaze, dim=-1, keepdim=True)
+    assert distance[-1].item() < 0.2 * distance[0].item()  # the pushed ball ends near the goal ...
+    assert distance[0].item() > 0.05                        # ... which is seen a few degrees from its start
+    rewards = [t(batch.clone())["next", "reward"] for t in (hand_only, with_goal)]  # relabelled as a replay batch
+    torch.testing.assert_close(rewards[1] - rewards[0], C_CAM * distance)
+    env = TransformedEnv(make_env("touch", touch_event="push", ball_xy=_palm_xy()), Compose(with_goal))
+    check_env_specs(env)
+    td = env.rollout(3)
+    expected = with_goal.reward(td["next"].exclude("reward"))
+    torch.testing.assert_close(td["next", "reward"], expected)  # the env's reward is the relabelled one
+
+
+def test_the_goal_term_is_for_r_cams_following_target_at_pushing():
+    with pytest.raises(ConfigError, match=r"push_goal_term.*touch_event='palm'.*valid: touch_event='push'"):
+        TouchConfig(push_goal_term=True)
+    with pytest.raises(ConfigError, match=r"push_goal_term.*target_follows_ball=False"):
+        TouchConfig(touch_event="push", push_goal_term=True)
+    with pytest.raises(ValueError, match="c_goal"):
+        FollowingCameraSpaceShaping(torch.zeros(3), torch.zeros(3), q_goal=torch.zeros(3), c_goal=0.5)
+    transforms = make_reward("r_cam", q_fix=torch.zeros(3), f_eta=HandEyeMLP(), q_start=torch.zeros(3),
+                             q_goal=torch.ones(3))
+    assert torch.equal(transforms[-1].q_goal, torch.ones(3))

@@ -58,7 +58,7 @@ from stagewise_trl.transforms import (
     SparsePenalty,
 )
 
-__all__ = ["REWARDS", "ALGORITHMS", "BALLS", "BALL_REGION", "TouchConfig", "ball_positions", "make_reward", "run_touch",
+__all__ = ["REWARDS", "ALGORITHMS", "BALLS", "BALL_REGION", "TouchConfig", "ball_positions", "make_reward", "push_goal_q", "run_touch",
            "needs_stages"]
 
 REWARDS = ("r_cam", "r_cam_oracle", "r_cart", "r_sparsePen")
@@ -107,6 +107,10 @@ class TouchConfig:
                                              "(FollowingCameraSpaceShaping, ours, for touch_event=push; the motion "
                                              "read from the analytic gaze) | false: it stays at q_fix (the paper)",
                                       legacy=False)
+    push_goal_term: bool = param(False, "touch_event=push with target_follows_ball: r_cam adds c_cam times the "
+                                        "distance from the gaze at the ball to the gaze at the push's goal (ours: "
+                                        "the push's progress seen in camera space) | false: the hand term alone",
+                                 legacy=False)
     shaping_off_in_contact: bool = param(False, "touch_event=push: no shaping term at the steps the palm touches the "
                                                 "ball (ours: the shaping brings the palm to the ball and the push "
                                                 "event takes over) | false: the shaping at every step (the "
@@ -168,6 +172,10 @@ class TouchConfig:
         require(not self.target_follows_ball or (self.reward == "r_cam" and self.ball == "fixed"),
                 f"target_follows_ball moves r_cam's target with ball=fixed; got reward={self.reward!r}, "
                 f"ball={self.ball!r} (r_cam_oracle's and r_cart's targets follow the ball already)")
+        require(not self.push_goal_term or (self.touch_event == "push" and self.target_follows_ball),
+                f"push_goal_term is a term of r_cam's following target at pushing; got touch_event="
+                f"{self.touch_event!r}, target_follows_ball={self.target_follows_ball} (valid: touch_event='push' "
+                f"with target_follows_ball=true, which needs reward='r_cam')")
         require(not self.shaping_off_in_contact or (self.touch_event == "push" and self.reward != "r_sparsePen"),
                 f"shaping_off_in_contact lifts a shaping term while the palm is on the ball, for touch_event=push; "
                 f"got touch_event={self.touch_event!r}, reward={self.reward!r} (valid: touch_event='push' with "
@@ -233,6 +241,17 @@ def _analytic_q_fix(ball_xy) -> torch.Tensor:
     return torch.as_tensor(scene.fixation_angles(ball), dtype=torch.float32)
 
 
+def push_goal_q(cfg: TouchConfig) -> torch.Tensor:
+    """The analytic gaze at the ball where a push leaves it: push_distance along push_direction from its start.
+
+    Where r_cam's q_fix is learned, the goal is the task's statement, given in camera space as the gaze
+    the head would hold on a goal mark; its analytic value stands in for that fixation.
+    """
+    direction = np.asarray(cfg.push_direction, dtype=np.float64)
+    goal = np.asarray(cfg.ball_xy, dtype=np.float64) + cfg.push_distance * direction / np.linalg.norm(direction)
+    return _analytic_q_fix(goal)
+
+
 def ball_positions(cfg: TouchConfig) -> dict[str, np.ndarray] | None:
     """ball=random: the training pool, the held-out test positions and, with ``eval_ball_positions``, the periodic
     evaluations' positions (x, y), drawn from the seed; else None."""
@@ -253,14 +272,15 @@ def ball_positions(cfg: TouchConfig) -> dict[str, np.ndarray] | None:
 
 def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEyeMLP | None = None,
                 q_fix_key: str | None = None, touch_key: str = "palm_touch",
-                q_start: torch.Tensor | None = None, contact_key: str | None = None) -> list:
+                q_start: torch.Tensor | None = None, contact_key: str | None = None,
+                q_goal: torch.Tensor | None = None) -> list:
     """The reward transforms of ``reward`` (see the module docstring).
 
     r_cam reads q_fix from ``q_fix_key`` when given (ball=random: the head is held at each episode's
     q_fix, so ``"q_camera"``), else holds the tensor ``q_fix``. ``touch_key``: the flag that earns
     r_sparse (``palm_touch_strict`` with the strict touch event). ``q_start``: the analytic gaze at the
-    ball's start, which makes r_cam's target follow the ball (:class:`FollowingCameraSpaceShaping`).
-    ``contact_key``: the flag at whose steps a shaping term is 0 (``"palm_touch"`` with
+    ball's start, which makes r_cam's target follow the ball (:class:`FollowingCameraSpaceShaping`), and
+    ``q_goal`` the gaze at the push's goal, which adds its goal term. ``contact_key``: the flag at whose steps a shaping term is 0 (``"palm_touch"`` with
     ``shaping_off_in_contact``); r_sparsePen has none.
     """
     choice("reward", reward, REWARDS)
@@ -269,7 +289,7 @@ def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEy
             raise ValueError("r_cam needs q_fix (stage 1 on the ball) and f_eta (stage 2): run stages 0-2 first")
         keys = dict(touch_key=touch_key, contact_key=contact_key)
         if q_start is not None:
-            shaping = FollowingCameraSpaceShaping(q_fix, q_start, **keys)
+            shaping = FollowingCameraSpaceShaping(q_fix, q_start, q_goal=q_goal, **keys)
         elif q_fix_key is not None:
             shaping = CameraSpaceShaping(q_fix_key=q_fix_key, **keys)
         else:
@@ -349,7 +369,8 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict[str, torch.Tensor]
                          q_fix_key="q_camera" if cfg.ball == "random" else None,
                          touch_key=EVENT_FLAGS[cfg.touch_event],
                          q_start=_analytic_q_fix(cfg.ball_xy) if cfg.target_follows_ball else None,
-                         contact_key="palm_touch" if cfg.shaping_off_in_contact else None)  # fails early
+                         contact_key="palm_touch" if cfg.shaping_off_in_contact else None,
+                         q_goal=push_goal_q(cfg) if cfg.push_goal_term else None)  # fails early
     run = _TouchRun(cfg, plan, reward)
     try:
         return run.train_test_report(random_rate)

@@ -5,7 +5,8 @@
   method's weakly supervised reward: q_virt = f_eta(q_robot) comes from :class:`HandEyeLookup`,
   q_fix from the stage-1 object fixation. It reads no privileged key.
 * :class:`FollowingCameraSpaceShaping` — r_cam whose target moves as the gaze at the object moves
-  (ours, for pushing: the paper's target stays where the object lay).
+  (ours, for pushing: the paper's target stays where the object lay), with an optional second term
+  that draws the gaze at the object to the gaze at the push's goal.
 * :class:`CartesianShaping` — r_cart = c_cart * ||X_palm - X_target||_2 + r_sparse (§IV-B), the
   baseline that needs 3-D positions: the one reward that reads ``privileged``.
 
@@ -256,7 +257,8 @@ class CameraSpaceShaping(_DistanceShaping):
 
 
 class FollowingCameraSpaceShaping(_DistanceShaping):
-    """r_cam with a target that follows the object (ours): c_cam * ||q_fix + (q_obj - q_obj0) - q_virt||_2 + r_sparse.
+    """r_cam with a target that follows the object (ours): c_cam * ||q_fix + (q_obj - q_obj0) - q_virt||_2 + r_sparse,
+    and with ``q_goal`` the goal term c_goal * ||q_goal - q_obj||_2 added.
 
     The paper's r_cam draws the hand to q_fix, the gaze at the object where it lay. That suits a
     touch; a push moves the object, and then the fixed target pulls the hand back to the push's
@@ -267,11 +269,20 @@ class FollowingCameraSpaceShaping(_DistanceShaping):
     the renders at every step; the touch env's ``("privileged", "object_fixation_q_camera")``
     (the analytic gaze at the ball) stands in for it, so this reward reads one privileged key.
 
+    The goal term (ours, for pushing) is the push's progress seen in camera space: the distance from
+    the gaze at the object now to ``q_goal``, the gaze at where the push should leave it. The hand
+    term alone says where to put the palm, never which way the object should go; this one grows
+    less negative as the object travels towards the goal, whoever moves it. It is not gated by
+    ``contact_key``: the push happens while the palm is on the object.
+
     Args:
         q_fix: (3,) stage 1's gaze at the object at the start (rad), a buffer.
         q_start: (3,) the gaze at the object at the start as ``object_gaze_key`` reports it (with the
             analytic key: the analytic fixation of the ball's start), a buffer.
         object_gaze_key: the gaze at the object now (default ``("privileged", "object_fixation_q_camera")``).
+        q_goal: (3,) the gaze at the push's goal (rad), a buffer; None (default): no goal term.
+        c_goal: the goal term's slope, < 0 (our choice: c_cam's -1/30, so a radian of gaze counts the
+            same for the hand and the object).
         c_cam, q_virt_key, touch_key, out_key, contact_key: as :class:`CameraSpaceShaping`.
         in_keys / out_keys: TorchRL's spelling: ``[q_virt_key, object_gaze_key, touch_key]`` / ``[out_key]``.
 
@@ -296,7 +307,8 @@ class FollowingCameraSpaceShaping(_DistanceShaping):
     def __init__(self, q_fix: torch.Tensor | Sequence[float], q_start: torch.Tensor | Sequence[float], *,
                  object_gaze_key: NestedKey = ("privileged", "object_fixation_q_camera"), c_cam: float = C_CAM,
                  q_virt_key: NestedKey = "q_virt", touch_key: NestedKey = "palm_touch", out_key: NestedKey = "reward",
-                 contact_key: NestedKey | None = None, in_keys: Sequence[NestedKey] | None = None,
+                 contact_key: NestedKey | None = None, q_goal: torch.Tensor | Sequence[float] | None = None,
+                 c_goal: float = C_CAM, in_keys: Sequence[NestedKey] | None = None,
                  out_keys: Sequence[NestedKey] | None = None):
         q_virt_key, object_gaze_key, touch_key = torchrl_keys(
             "FollowingCameraSpaceShaping", "in_keys", in_keys,
@@ -308,6 +320,8 @@ class FollowingCameraSpaceShaping(_DistanceShaping):
                          contact_key=contact_key)
         self.register_buffer("q_fix", _camera_angles("q_fix", q_fix))
         self.register_buffer("q_start", _camera_angles("q_start", q_start))
+        self.register_buffer("q_goal", None if q_goal is None else _camera_angles("q_goal", q_goal))
+        self.c_goal = _check_slope(c_goal, "c_goal", C_CAM)
 
     q_virt_key = property(lambda self: self.point_key)
     object_gaze_key = property(lambda self: self.target_key)
@@ -316,6 +330,15 @@ class FollowingCameraSpaceShaping(_DistanceShaping):
     def target(self, tensordict: TensorDictBase) -> torch.Tensor:
         gaze = super().target(tensordict).to(torch.float32)
         return self.q_fix.to(gaze.device) + (gaze - self.q_start.to(gaze.device))
+
+    def goal_distance(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """(*batch, 1) distance from the gaze at the object to ``q_goal`` (rad)."""
+        gaze = super().target(tensordict).to(torch.float32)
+        return torch.linalg.vector_norm(self.q_goal.to(gaze.device) - gaze, dim=-1, keepdim=True)
+
+    def reward(self, tensordict: TensorDictBase) -> torch.Tensor:
+        value = super().reward(tensordict)
+        return value if self.q_goal is None else value + self.c_goal * self.goal_distance(tensordict)
 
 
 class CartesianShaping(_DistanceShaping):
