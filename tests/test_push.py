@@ -180,6 +180,8 @@ def test_the_goal_term_is_for_r_cams_following_target_at_pushing():
         TouchConfig(touch_event="push", push_goal_term=True)
     with pytest.raises(ValueError, match="c_goal"):
         FollowingCameraSpaceShaping(torch.zeros(3), torch.zeros(3), q_goal=torch.zeros(3), c_goal=0.5)
+    with pytest.raises(ConfigError, match="push_goal_slope must be < 0"):
+        TouchConfig(touch_event="push", target_follows_ball=True, push_goal_term=True, push_goal_slope=0.0)
     transforms = make_reward("r_cam", q_fix=torch.zeros(3), f_eta=HandEyeMLP(), q_start=torch.zeros(3),
-                             q_goal=torch.ones(3))
-    assert torch.equal(transforms[-1].q_goal, torch.ones(3))
+                             q_goal=torch.ones(3), c_goal=-0.5)
+    assert torch.equal(transforms[-1].q_goal, torch.ones(3)) and transforms[-1].c_goal == -0.5

@@ -50,6 +50,7 @@ from stagewise_trl.tasks import PROTOCOLS, make_env, scene
 from stagewise_trl.tasks.touch import EVENT_FLAGS, PUSH_DIRECTION, PUSH_DISTANCE, TOUCH_EVENTS
 from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, load_policy, make_replay_buffer
 from stagewise_trl.transforms import (
+    C_CAM,
     CameraSpaceShaping,
     CartesianShaping,
     ContactBacktrack,
@@ -111,6 +112,8 @@ class TouchConfig:
                                         "distance from the gaze at the ball to the gaze at the push's goal (ours: "
                                         "the push's progress seen in camera space) | false: the hand term alone",
                                  legacy=False)
+    push_goal_slope: float = param(C_CAM, "push_goal_term's slope, < 0 (our choice: c_cam's -1/30, so a radian of "
+                                          "gaze counts the same for the hand and the ball)", legacy=C_CAM)
     shaping_off_in_contact: bool = param(False, "touch_event=push: no shaping term at the steps the palm touches the "
                                                 "ball (ours: the shaping brings the palm to the ball and the push "
                                                 "event takes over) | false: the shaping at every step (the "
@@ -176,6 +179,8 @@ class TouchConfig:
                 f"push_goal_term is a term of r_cam's following target at pushing; got touch_event="
                 f"{self.touch_event!r}, target_follows_ball={self.target_follows_ball} (valid: touch_event='push' "
                 f"with target_follows_ball=true, which needs reward='r_cam')")
+        require(self.push_goal_slope < 0, f"push_goal_slope must be < 0 (a distance to the goal costs), got "
+                                          f"{self.push_goal_slope!r}")
         require(not self.shaping_off_in_contact or (self.touch_event == "push" and self.reward != "r_sparsePen"),
                 f"shaping_off_in_contact lifts a shaping term while the palm is on the ball, for touch_event=push; "
                 f"got touch_event={self.touch_event!r}, reward={self.reward!r} (valid: touch_event='push' with "
@@ -273,14 +278,14 @@ def ball_positions(cfg: TouchConfig) -> dict[str, np.ndarray] | None:
 def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEyeMLP | None = None,
                 q_fix_key: str | None = None, touch_key: str = "palm_touch",
                 q_start: torch.Tensor | None = None, contact_key: str | None = None,
-                q_goal: torch.Tensor | None = None) -> list:
+                q_goal: torch.Tensor | None = None, c_goal: float = C_CAM) -> list:
     """The reward transforms of ``reward`` (see the module docstring).
 
     r_cam reads q_fix from ``q_fix_key`` when given (ball=random: the head is held at each episode's
     q_fix, so ``"q_camera"``), else holds the tensor ``q_fix``. ``touch_key``: the flag that earns
     r_sparse (``palm_touch_strict`` with the strict touch event). ``q_start``: the analytic gaze at the
     ball's start, which makes r_cam's target follow the ball (:class:`FollowingCameraSpaceShaping`), and
-    ``q_goal`` the gaze at the push's goal, which adds its goal term. ``contact_key``: the flag at whose steps a shaping term is 0 (``"palm_touch"`` with
+    ``q_goal`` the gaze at the push's goal, which adds its goal term of slope ``c_goal``. ``contact_key``: the flag at whose steps a shaping term is 0 (``"palm_touch"`` with
     ``shaping_off_in_contact``); r_sparsePen has none.
     """
     choice("reward", reward, REWARDS)
@@ -289,7 +294,7 @@ def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEy
             raise ValueError("r_cam needs q_fix (stage 1 on the ball) and f_eta (stage 2): run stages 0-2 first")
         keys = dict(touch_key=touch_key, contact_key=contact_key)
         if q_start is not None:
-            shaping = FollowingCameraSpaceShaping(q_fix, q_start, q_goal=q_goal, **keys)
+            shaping = FollowingCameraSpaceShaping(q_fix, q_start, q_goal=q_goal, c_goal=c_goal, **keys)
         elif q_fix_key is not None:
             shaping = CameraSpaceShaping(q_fix_key=q_fix_key, **keys)
         else:
@@ -370,7 +375,8 @@ def run_touch(cfg: TouchConfig, *, q_fix: torch.Tensor | dict[str, torch.Tensor]
                          touch_key=EVENT_FLAGS[cfg.touch_event],
                          q_start=_analytic_q_fix(cfg.ball_xy) if cfg.target_follows_ball else None,
                          contact_key="palm_touch" if cfg.shaping_off_in_contact else None,
-                         q_goal=push_goal_q(cfg) if cfg.push_goal_term else None)  # fails early
+                         q_goal=push_goal_q(cfg) if cfg.push_goal_term else None,
+                         c_goal=cfg.push_goal_slope)  # fails early
     run = _TouchRun(cfg, plan, reward)
     try:
         return run.train_test_report(random_rate)
