@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 
 from stagewise_trl.models import HandEyeMLP
 
-__all__ = ["HandEyeLearner", "hand_eye_error_deg"]
+__all__ = ["HandEyeLearner", "hand_eye_error_deg", "hand_eye_from_artifact"]
 
 
 class HandEyeLearner:
@@ -119,6 +119,13 @@ class HandEyeLearner:
 
 
 @torch.no_grad()
+def hand_eye_from_artifact(hand_eye: dict[str, Any]) -> HandEyeMLP:
+    """f_η from a stage-2 artifact's ``payload["hand_eye"]`` (artifacts from before the activation field: ReLU)."""
+    model = HandEyeMLP(activation=hand_eye.get("activation", "relu"))
+    model.load_state_dict(hand_eye["model"])
+    return model
+
+
 def hand_eye_error_deg(model: Callable[[torch.Tensor], torch.Tensor], poses: int = 500, seed: int = 123,
                        image_size: int = 16) -> dict[str, Any]:
     """f_η against the analytic hand-fixation angles on ``poses`` held-out stage-2 arm poses (degrees)."""

@@ -69,3 +69,16 @@ def test_the_benchmarks_that_read_a_trained_stage_run_on_one(tiny_stages):
     _assert_runs_and_prints_its_summary_line("qfix_accuracy", "--artifact", tiny_stages["stage1"], "--autoencoder",
                                              tiny_stages["autoencoder"], "--iterations", "1", "--held-out", "2",
                                              "--scenes", "2")
+
+
+@pytest.mark.slow
+def test_the_hand_eye_refit_runs_on_a_stage_2_artifact(tmp_path):
+    from stagewise_trl.stages.fixation import HandFixationConfig, run_hand_fixation
+
+    stage2 = run_hand_fixation(HandFixationConfig(
+        out_dir=str(tmp_path / "s2"), sample_threshold=-2.0, hand_eye_batch=4, hand_eye_final_steps=5,
+        hand_eye_test_poses=4, image_size=32, policy_image_size=16, num_envs=2, episode_length=8, total_frames=64,
+        frames_per_batch=16, init_random_frames=32, eval_every_frames=32, eval_episodes=2, test_scenes=2,
+        checkpoint_every_frames=32, buffer_size=500, batch_size=8, channels=4, keypoints=2, wandb_mode="disabled",
+        progress=False))
+    _assert_runs_and_prints_its_summary_line("hand_eye_refit", "--artifact", stage2["artifact"], "--quick")

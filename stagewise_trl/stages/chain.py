@@ -30,8 +30,8 @@ import torch
 
 from stagewise_trl.artifacts import atomic_write_bytes, atomic_write_text
 from stagewise_trl.config import choice, node, param, require, to_dict
+from stagewise_trl.hand_eye import hand_eye_from_artifact
 from stagewise_trl.hydra_config import register
-from stagewise_trl.models import HandEyeMLP
 from stagewise_trl.report import git_commit, machine_info
 from stagewise_trl.stages import autoencoder as stage0
 from stagewise_trl.stages.autoencoder import PretrainAutoencoderConfig
@@ -478,8 +478,7 @@ def run_chain(cfg: TouchRecipeConfig) -> dict:
         _log_fixation_test(s2["test"])
         log.info("[q_fix] stage-1 policy fixating the ball on the touch scene")
         t = time.perf_counter()
-        f_eta = HandEyeMLP(activation=s2["hand_eye"].get("activation", "relu"))  # artifacts without it: ReLU
-        f_eta.load_state_dict(s2["hand_eye"]["model"])
+        f_eta = hand_eye_from_artifact(s2["hand_eye"])
         positions = ball_positions(cfg.touch)
         fixing = {"starts": cfg.q_fix_starts, "seed": cfg.seed, "servo_iterations": cfg.q_fix_servo,
                   "autoencoder": s0["artifact"]}
