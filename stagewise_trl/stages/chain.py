@@ -193,6 +193,8 @@ BUDGETS = {
     # an average of the actor's parameters (each update weighs 1e-3): with the decay to a hundredth no
     # evaluation of the last fifth fell below 0.85 on 6 of 7 runs (r_cart and r_cam on the default stages,
     # 3 seeds each), against 1 of 6 with the decay to a tenth alone. algorithm=ddpg keeps DDPG's own rates.
+    # 3000 or 10 000 episodes, or an average at 2.5e-4, were better for one reward and not the other (r_cam's
+    # last policy 96.1-97.1 % at either, r_cart's 88.5-92.3 % at every length): 6000 and 1e-3 kept.
     # P1 (the paper's DDPG at its own rates): the rates decay to a hundredth as well: at constant rates 5 of
     # 15 runs (r_cam, r_cart, r_cam_oracle on seeds 0-2; r_cart, r_cam_oracle on 3-5) ended on a policy at
     # 0 % from the exact pose, with the decay 1 (benchmarks/RESULTS.md).
