@@ -73,8 +73,7 @@ def main() -> None:
         return out
 
     def error(model) -> float:  # the stage's own test poses (fixation.py: seed + 60 000)
-        with torch.no_grad():
-            return hand_eye_error_deg(model, poses=poses, seed=seed + 60_000)["median_deg"]
+        return hand_eye_error_deg(model, poses=poses, seed=seed + 60_000)["median_deg"]
 
     stage = hand_eye_from_artifact(hand_eye)
     continued = fit(learner(copy.deepcopy(stage), rate=lr / 10), steps).model

@@ -118,7 +118,6 @@ class HandEyeLearner:
         self.updates, self.last_loss = int(state["updates"]), float(state["last_loss"])
 
 
-@torch.no_grad()
 def hand_eye_from_artifact(hand_eye: dict[str, Any]) -> HandEyeMLP:
     """f_η from a stage-2 artifact's ``payload["hand_eye"]`` (artifacts from before the activation field: ReLU)."""
     model = HandEyeMLP(activation=hand_eye.get("activation", "relu"))
@@ -126,6 +125,7 @@ def hand_eye_from_artifact(hand_eye: dict[str, Any]) -> HandEyeMLP:
     return model
 
 
+@torch.no_grad()
 def hand_eye_error_deg(model: Callable[[torch.Tensor], torch.Tensor], poses: int = 500, seed: int = 123,
                        image_size: int = 16) -> dict[str, Any]:
     """f_η against the analytic hand-fixation angles on ``poses`` held-out stage-2 arm poses (degrees)."""

@@ -47,7 +47,7 @@ from stagewise_trl.models import HandEyeMLP, make_touch_actor, make_touch_critic
 from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update, make_td3_update
 from stagewise_trl.stages.fixation import privileged_leaves
 from stagewise_trl.tasks import PROTOCOLS, make_env, scene
-from stagewise_trl.tasks.touch import EVENT_FLAGS, PUSH_DIRECTION, PUSH_DISTANCE, TOUCH_EVENTS
+from stagewise_trl.tasks.touch import EVENT_FLAGS, PUSH_DIRECTION, PUSH_DISTANCE, TOUCH_EVENTS, check_push
 from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, load_policy, make_replay_buffer
 from stagewise_trl.transforms import (
     C_CAM,
@@ -252,9 +252,8 @@ def push_goal_q(cfg: TouchConfig) -> torch.Tensor:
     Where r_cam's q_fix is learned, the goal is the task's statement, given in camera space as the gaze
     the head would hold on a goal mark; its analytic value stands in for that fixation.
     """
-    direction = np.asarray(cfg.push_direction, dtype=np.float64)
-    goal = np.asarray(cfg.ball_xy, dtype=np.float64) + cfg.push_distance * direction / np.linalg.norm(direction)
-    return _analytic_q_fix(goal)
+    distance, unit = check_push(cfg.push_distance, cfg.push_direction, cfg.ball_xy)
+    return _analytic_q_fix(np.asarray(cfg.ball_xy, dtype=np.float64) + distance * np.asarray(unit))
 
 
 def ball_positions(cfg: TouchConfig) -> dict[str, np.ndarray] | None:
@@ -285,8 +284,9 @@ def make_reward(reward: str, *, q_fix: torch.Tensor | None = None, f_eta: HandEy
     q_fix, so ``"q_camera"``), else holds the tensor ``q_fix``. ``touch_key``: the flag that earns
     r_sparse (``palm_touch_strict`` with the strict touch event). ``q_start``: the analytic gaze at the
     ball's start, which makes r_cam's target follow the ball (:class:`FollowingCameraSpaceShaping`), and
-    ``q_goal`` the gaze at the push's goal, which adds its goal term of slope ``c_goal``. ``contact_key``: the flag at whose steps a shaping term is 0 (``"palm_touch"`` with
-    ``shaping_off_in_contact``); r_sparsePen has none.
+    ``q_goal`` the gaze at the push's goal, which adds its goal term of slope ``c_goal``. ``contact_key``:
+    the flag at whose steps a shaping term is 0 (``"palm_touch"`` with ``shaping_off_in_contact``);
+    r_sparsePen has none.
     """
     choice("reward", reward, REWARDS)
     if reward == "r_cam":
