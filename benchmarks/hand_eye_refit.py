@@ -26,7 +26,6 @@ import stagewise_trl  # noqa: F401
 # isort: split
 import argparse
 import copy
-import math
 from pathlib import Path
 
 import torch
@@ -34,16 +33,6 @@ import torch
 from stagewise_trl.artifacts import load_artifact
 from stagewise_trl.hand_eye import HandEyeLearner, hand_eye_error_deg, hand_eye_from_artifact
 from stagewise_trl.stages.fixation import ARTIFACT_KIND, HandFixationConfig
-
-
-def fit(learner: HandEyeLearner, steps: int, final_share: float = 1.0) -> HandEyeLearner:
-    """``steps`` of the learner's own update on its D, the rate on a cosine schedule to ``final_share``."""
-    base = learner.optimizer.param_groups[0]["lr"]
-    for step in range(steps):
-        learner.optimizer.param_groups[0]["lr"] = base * (final_share + (1 - final_share) *
-                                                           0.5 * (1 + math.cos(math.pi * step / steps)))
-        learner.fit(1)
-    return learner
 
 
 def main() -> None:
@@ -76,9 +65,12 @@ def main() -> None:
         return hand_eye_error_deg(model, poses=poses, seed=seed + 60_000)["median_deg"]
 
     stage = hand_eye_from_artifact(hand_eye)
-    continued = fit(learner(copy.deepcopy(stage), rate=lr / 10), steps).model
+    continuing = learner(copy.deepcopy(stage), rate=lr / 10)
+    continuing.fit(steps)
     torch.manual_seed(seed)
-    fresh = fit(learner(), steps, final_share=0.01).model
+    refitting = learner()
+    refitting.fit(steps, final_lr_share=0.01)
+    continued, fresh = continuing.model, refitting.model
     with torch.no_grad():
         rms = torch.rad2deg((fresh(data["q_robot"].float()) - data["q_camera"].float()).pow(2).mean().sqrt())
     stage_deg, continued_deg, fresh_deg = error(stage), error(continued), error(fresh)

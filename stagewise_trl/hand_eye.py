@@ -11,6 +11,7 @@ hand-fixation angles, for evaluation only.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -27,7 +28,7 @@ class HandEyeLearner:
 
     Args:
         threshold: a pair joins D when the fixation reward at that step is above it (our choice:
-            1.8 of the eq.-7 reward's maximum 2, i.e. both cameras within ~2 px at 64x64).
+            1.7 of the eq.-7 reward's maximum 2: the two cameras' offsets sum to < 6.7 px at 64x64).
         batch_size: N_bf, the f_η minibatch (paper: 32).
         lr: f_η's Adam learning rate (our choice: 1e-3).
         capacity: the largest D kept, oldest pairs dropped first (our choice: 200 000).
@@ -37,7 +38,7 @@ class HandEyeLearner:
         reward_key / q_robot_key / q_camera_key: where the transitions hold them (under ``next``).
     """
 
-    def __init__(self, threshold: float = 1.8, *, batch_size: int = 32, lr: float = 1e-3, capacity: int = 200_000,
+    def __init__(self, threshold: float = 1.7, *, batch_size: int = 32, lr: float = 1e-3, capacity: int = 200_000,
                  seed: int = 0, model: HandEyeMLP | None = None, activation: str = "tanh", reward_key: str = "reward",
                  q_robot_key: str = "q_robot", q_camera_key: str = "q_camera") -> None:
         if not -2.0 <= threshold < 2.0:
@@ -77,12 +78,12 @@ class HandEyeLearner:
             self.q_robot = torch.cat([self.q_robot, new_robot[i:i + 1]])[-self.capacity:]
             self.q_camera = torch.cat([self.q_camera, new_camera[i:i + 1]])[-self.capacity:]
             if len(self) >= self.batch_size:
-                self._step()
+                self._step(self.batch_size)
         return {"hand_eye/dataset_size": len(self), "hand_eye/rejected": self.rejected,
                 "hand_eye/loss": self.last_loss}
 
-    def _step(self) -> None:
-        idx = torch.randint(len(self), (self.batch_size,), generator=self.generator)
+    def _step(self, batch_size: int) -> None:
+        idx = torch.randint(len(self), (batch_size,), generator=self.generator)
         loss = (self.model(self.q_robot[idx]) - self.q_camera[idx]).pow(2).mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -90,13 +91,25 @@ class HandEyeLearner:
         self.updates += 1
         self.last_loss = float(loss.detach())
 
-    def fit(self, steps: int) -> float:
-        """More f_η steps on D as it is (our choice, after stage 2: D no longer grows)."""
+    def fit(self, steps: int, *, batch_size: int | None = None, final_lr_share: float = 1.0) -> float:
+        """More f_η steps on D as it is (our choice, after stage 2: D no longer grows).
+
+        ``batch_size``: their minibatch (default N_bf, the online one). The rate falls on a cosine from
+        ``lr`` to ``lr * final_lr_share`` over the steps (1: constant): the online fit's last iterate
+        carries the noise of its constant rate, which the falling rate anneals out.
+        """
+        if not 0.0 < final_lr_share <= 1.0:
+            raise ValueError(f"final_lr_share {final_lr_share} must lie in (0, 1]: the share of lr the fit ends at")
         if len(self) < self.batch_size:
             raise ValueError(f"D holds {len(self)} pairs, fewer than the batch size {self.batch_size}: "
                              "stage 2 found too few fixations above the threshold")
-        for _ in range(steps):
-            self._step()
+        batch_size = batch_size or self.batch_size
+        group = self.optimizer.param_groups[0]
+        for step in range(steps):
+            cosine = 0.5 * (1.0 + math.cos(math.pi * step / steps))
+            group["lr"] = self.lr * (final_lr_share + (1.0 - final_lr_share) * cosine)
+            self._step(batch_size)
+        group["lr"] = self.lr
         return self.last_loss
 
     def summary(self) -> dict[str, float]:

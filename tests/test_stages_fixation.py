@@ -204,6 +204,33 @@ def test_hand_eye_learner_keeps_only_pairs_above_the_threshold_and_fits_online()
         learner(TensorDict({"next": {"reward": torch.zeros(2, 1)}}, [2]))
 
 
+def test_final_fit_anneals_its_rate_and_ends_nearer_the_map_than_a_constant_rate():
+    gen = torch.Generator().manual_seed(1)
+    w = torch.randn(7, 3, generator=gen) * 0.3
+    q_robot = torch.rand(2000, 7, generator=gen) * 2 - 1
+    noisy = q_robot @ w + 0.05 * torch.randn(2000, 3, generator=gen)  # D's targets scatter around the map
+    test = torch.rand(500, 7, generator=gen) * 2 - 1
+
+    def fitted(**fit_kwargs):
+        learner = HandEyeLearner(1.0, batch_size=8, lr=1e-2, seed=0)
+        learner.q_robot, learner.q_camera = q_robot, noisy
+        rates = []
+        step = learner._step
+        learner._step = lambda batch: rates.append((learner.optimizer.param_groups[0]["lr"], batch)) or step(batch)
+        learner.fit(1500, **fit_kwargs)
+        assert learner.optimizer.param_groups[0]["lr"] == 1e-2  # the optimizer is left at the learner's rate
+        return (learner.model(test) - test @ w).pow(2).mean().sqrt(), rates
+
+    constant, rates = fitted()
+    assert {r for r, _ in rates} == {1e-2} and {b for _, b in rates} == {8}
+    annealed, rates = fitted(batch_size=32, final_lr_share=0.01)
+    assert rates[0] == (1e-2, 32) and rates[-1][0] == pytest.approx(1e-4, rel=0.01)
+    assert all(a[0] >= b[0] for a, b in zip(rates, rates[1:]))
+    assert annealed < 0.8 * constant, (annealed, constant)
+    with pytest.raises(ValueError, match=r"final_lr_share 0 must lie in \(0, 1\]"):
+        HandEyeLearner(1.0, batch_size=8).fit(1, final_lr_share=0)
+
+
 def test_fixation_error_runs_as_many_episodes_as_asked_not_one_rollout_per_episode():
     # a batched env gives one episode per sub-env per rollout: 5 episodes on 2 robots are 3 rollouts
     # (the loop once counted rollouts as episodes and ran 10x the final evaluation's episodes)

@@ -192,11 +192,17 @@ class HandFixationConfig(ObjectFixationConfig):
 
     out_dir: str = param("runs/fixate_hand", "folder of the stage's artifact, checkpoint and logs",
                          affects_result=False)
-    sample_threshold: float = param(1.8, "a (q_robot, q_camera) pair joins D when the fixation reward is above "
-                                         "this, in [-2, 2) (our choice: both cameras within ≈2 px at 64x64)")
+    sample_threshold: float = param(1.7, "a (q_robot, q_camera) pair joins D when the fixation reward is above "
+                                         "this, in [-2, 2) (our choice: the two cameras' offsets sum to < 6.7 px "
+                                         "at 64x64; 1.6-1.9 measured, benchmarks/RESULTS.md)")
     hand_eye_batch: int = param(32, "f_η minibatch N_bf (paper)")
     hand_eye_lr: float = param(1e-3, "f_η Adam learning rate (our choice)")
-    hand_eye_final_steps: int = param(5_000, "extra f_η steps on the final D (our choice; D no longer grows)")
+    hand_eye_final_steps: int = param(60_000, "f_η steps on the final D after stage 2 (our choice; D no longer "
+                                              "grows)")
+    hand_eye_final_batch: int = param(128, "their minibatch (our choice: 4× N_bf)", legacy=32)
+    hand_eye_final_lr_share: float = param(0.01, "their rate falls on a cosine from hand_eye_lr to this share of it "
+                                                 "(our choice, annealing the online fit's noise; 1: constant)",
+                                           legacy=1.0)
     hand_eye_test_poses: int = param(500, "held-out arm poses scoring f_η against the analytic angles (issue)")
     ball_share: float = param(0.0, "unused: the hand scenes show no object (must be 0)", legacy=0.0)
     hand_eye_activation: str = param("tanh", "f_η's hidden activation: tanh | relu (our choice; the paper names "
@@ -214,7 +220,11 @@ class HandFixationConfig(ObjectFixationConfig):
         require(-2.0 <= self.sample_threshold < 2.0,
                 f"sample_threshold {self.sample_threshold} must lie in [-2, 2), the eq.-7 reward's range")
         require(self.hand_eye_batch >= 1 and self.hand_eye_lr > 0 and self.hand_eye_final_steps >= 0
-                and self.hand_eye_test_poses >= 1, "hand-eye batch, lr, steps and test poses must be positive")
+                and self.hand_eye_final_batch >= 1 and self.hand_eye_test_poses >= 1,
+                "hand-eye batches, lr, steps and test poses must be positive")
+        require(0.0 < self.hand_eye_final_lr_share <= 1.0,
+                f"hand_eye_final_lr_share {self.hand_eye_final_lr_share} must lie in (0, 1]: the share of "
+                "hand_eye_lr the final fit ends at")
         choice("hand_eye_activation", self.hand_eye_activation, tuple(HAND_EYE_ACTIVATIONS))
 
 
@@ -403,7 +413,9 @@ def run_hand_fixation(cfg: HandFixationConfig) -> dict[str, Any]:
         actor, summary = _train(cfg, detector, on_batch=[learner], run_config=config)
         online = hand_eye_error_deg(learner.model, poses=cfg.hand_eye_test_poses, seed=cfg.seed + 60_000)
         if len(learner) >= cfg.hand_eye_batch:
-            final_loss = learner.fit(cfg.hand_eye_final_steps) if cfg.hand_eye_final_steps else learner.last_loss
+            final_loss = (learner.fit(cfg.hand_eye_final_steps, batch_size=cfg.hand_eye_final_batch,
+                                      final_lr_share=cfg.hand_eye_final_lr_share)
+                          if cfg.hand_eye_final_steps else learner.last_loss)
         else:  # a too-short stage 2: f_η stays (nearly) untrained, which the reported error shows
             log.warning("stage 2: D holds %d pairs (< batch %d): f_eta was not fitted; train stage 2 longer",
                         len(learner), cfg.hand_eye_batch)
