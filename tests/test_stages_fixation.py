@@ -229,6 +229,8 @@ def test_final_fit_anneals_its_rate_and_ends_nearer_the_map_than_a_constant_rate
     assert annealed < 0.8 * constant, (annealed, constant)
     with pytest.raises(ValueError, match=r"final_lr_share 0 must lie in \(0, 1\]"):
         HandEyeLearner(1.0, batch_size=8).fit(1, final_lr_share=0)
+    with pytest.raises(ConfigError, match=r"hand_eye_final_lr_share 1.5 must lie in \(0, 1\]"):
+        HandFixationConfig(hand_eye_final_lr_share=1.5)
 
 
 def test_fixation_error_runs_as_many_episodes_as_asked_not_one_rollout_per_episode():
