@@ -413,9 +413,8 @@ def run_hand_fixation(cfg: HandFixationConfig) -> dict[str, Any]:
         actor, summary = _train(cfg, detector, on_batch=[learner], run_config=config)
         online = hand_eye_error_deg(learner.model, poses=cfg.hand_eye_test_poses, seed=cfg.seed + 60_000)
         if len(learner) >= cfg.hand_eye_batch:
-            final_loss = (learner.fit(cfg.hand_eye_final_steps, batch_size=cfg.hand_eye_final_batch,
-                                      final_lr_share=cfg.hand_eye_final_lr_share)
-                          if cfg.hand_eye_final_steps else learner.last_loss)
+            final_loss = learner.fit(cfg.hand_eye_final_steps, batch_size=cfg.hand_eye_final_batch,
+                                     final_lr_share=cfg.hand_eye_final_lr_share)  # 0 steps: the online loss
         else:  # a too-short stage 2: f_η stays (nearly) untrained, which the reported error shows
             log.warning("stage 2: D holds %d pairs (< batch %d): f_eta was not fitted; train stage 2 longer",
                         len(learner), cfg.hand_eye_batch)
