@@ -6,7 +6,7 @@
         hydra.launcher.timeout_min=2880                          # the same grid on Slurm
     python recipes/reproduce.py run=false                        # only aggregate the runs already made
 
-A driver over two Hydra multiruns of ``recipes/touch.py`` (printed, so they can be run by hand) and an
+A driver over Hydra multiruns of ``recipes/touch.py`` (printed, so they can be run by hand) and an
 aggregation:
 
 1. ``reward=<rewards> protocol=<protocols> seed=<seeds>`` (r_cam, r_cart and the r_cam_oracle ablation
@@ -15,8 +15,11 @@ aggregation:
    stage cache is locked: a run that needs a stage another run is building waits, then reuses it);
    r_cart, r_sparsePen and r_cam_oracle need none of them. Each stage-3 run has its own folder
    ``<out_dir>/seed<k>/<reward>_<protocol>_<algorithm>``. The launcher is Hydra's: ``hydra/launcher=...``
-   and ``hydra.launcher.*`` given here are passed on to both multiruns (default: ``local``, joblib
+   and ``hydra.launcher.*`` given here are passed on to every multirun (default: ``local``, joblib
    processes sized to this machine). Every job's configuration is validated before the first starts.
+   Then, for each of ``events`` (default ``push``, ours: a second task with the same rewards),
+   ``touch.touch_event=<event> protocol=P1`` over ``seeds`` with every reward and r_sparsePen (the budget
+   picks that event's stage-3 setting; its runs get folders of their own).
 2. The aggregation reads every run's stage-3 ``results.json`` under ``out_dir`` and writes
    ``<results_dir>/summary.json`` ({protocol: {reward: {test_success: [per seed], ...}}}),
    ``<results_dir>/README.md`` (the table beside the paper's numbers, budgets, wall times, machine, the
@@ -45,10 +48,11 @@ from typing import Any
 
 from stagewise_trl.config import choice, param, require
 from stagewise_trl.hydra_config import compose, recipe
-from stagewise_trl.report import aggregate, success_cell
+from stagewise_trl.report import PAPER_EVENT, aggregate, success_cell
 from stagewise_trl.stages.chain import register_touch_recipe
 from stagewise_trl.stages.touch import ALGORITHMS, REWARDS
 from stagewise_trl.tasks import PROTOCOLS
+from stagewise_trl.tasks.touch import TOUCH_EVENTS
 
 TOUCH = Path(__file__).resolve().parent / "touch.py"  # launched as a subprocess, never imported
 
@@ -65,6 +69,9 @@ class ReproduceConfig:
     sparse_seeds: tuple[int, ...] = param((0,), "seeds of r_sparsePen (paper: once per protocol; [] for none)")
     protocols: tuple[str, ...] = param(("P1", "P2"), "touch protocols (paper: P1 and P2)")
     seeds: tuple[int, ...] = param((0, 1, 2), "seeds (paper: 3 experiments per setting)")
+    events: tuple[str, ...] = param(("push",), "other terminal events (touch.touch_event), each run in P1 over every "
+                                               "seed with every reward and r_sparsePen (ours: push, a second task; "
+                                               "[] for none)")
     budget: str = param("laptop", "touch.py's budget for every run: laptop | paper | tiny")
     algorithm: str = param("", "stage-3 algorithm of every run: " + " | ".join(ALGORITHMS) + " (paper: ddpg); "
                                "empty: the budget's (laptop: ddpg in P1, td3 in P2; paper: ddpg)")
@@ -80,12 +87,14 @@ class ReproduceConfig:
             choice("reward", r, REWARDS)
         for p in self.protocols:
             choice("protocol", p, PROTOCOLS)
+        for e in self.events:
+            choice("event", e, [e for e in TOUCH_EVENTS if e != PAPER_EVENT])
         if self.algorithm:
             choice("algorithm", self.algorithm, ALGORITHMS)
         require(bool(self.protocols), "protocols must not be empty")
         require(bool(self.rewards or self.sparse_seeds), "nothing to run: rewards and sparse_seeds are both empty")
         require(not self.rewards or bool(self.seeds), "seeds must not be empty")
-        for name in ("rewards", "protocols", "seeds", "sparse_seeds"):
+        for name in ("rewards", "protocols", "seeds", "sparse_seeds", "events"):
             values = list(getattr(self, name))
             require(len(set(values)) == len(values), f"{name} holds a value twice: {values}")
         require(all(isinstance(s, int) and s >= 0 for s in (*self.seeds, *self.sparse_seeds)),
@@ -115,7 +124,15 @@ def sweeps(cfg: ReproduceConfig) -> list[list[str]]:
         out.append([*common, f"reward={','.join(cfg.rewards)}", protocols, f"seed={','.join(map(str, cfg.seeds))}"])
     if cfg.sparse_seeds and "r_sparsePen" not in cfg.rewards:
         out.append([*common, "reward=r_sparsePen", protocols, f"seed={','.join(map(str, cfg.sparse_seeds))}"])
+    for event in cfg.events:
+        out.append([*common, f"touch.touch_event={event}", f"reward={','.join(_event_rewards(cfg))}", "protocol=P1",
+                    f"seed={','.join(map(str, cfg.seeds))}"])
     return out
+
+
+def _event_rewards(cfg: ReproduceConfig) -> list[str]:
+    """Another event's rewards: the grid's, and the sparse event alone on every seed (its lower bound)."""
+    return [*cfg.rewards, *(["r_sparsePen"] if "r_sparsePen" not in cfg.rewards else [])]
 
 
 def jobs(cfg: ReproduceConfig) -> list[list[str]]:
@@ -124,7 +141,9 @@ def jobs(cfg: ReproduceConfig) -> list[list[str]]:
     grid = [(r, p, s) for r in cfg.rewards for p in cfg.protocols for s in cfg.seeds]
     if "r_sparsePen" not in cfg.rewards:
         grid += [("r_sparsePen", p, s) for p in cfg.protocols for s in cfg.sparse_seeds]
-    return [[*common, f"reward={r}", f"protocol={p}", f"seed={s}"] for r, p, s in grid]
+    out = [[*common, f"reward={r}", f"protocol={p}", f"seed={s}"] for r, p, s in grid]
+    return out + [[*common, f"touch.touch_event={e}", f"reward={r}", "protocol=P1", f"seed={s}"]
+                  for e in cfg.events for r in _event_rewards(cfg) for s in cfg.seeds]
 
 
 def validate_jobs(cfg: ReproduceConfig) -> list[Any]:

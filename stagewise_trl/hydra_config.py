@@ -81,11 +81,16 @@ _PRESETS: dict[str, dict[str, dict[str, dict[str, Any]]]] = {}
 _PRESET_DEFAULTS: dict[str, dict[str, Any]] = {}  # recipe -> {dotted key: the schema's default}
 
 
+def _by(root: Any, key: str) -> Any:
+    """The config value a preset's ``{"by": key, ...}`` picks on: a top-level key, or a dotted one."""
+    return OmegaConf.select(root, key, throw_on_missing=True) if "." in key else root[key]
+
+
 def _preset(recipe: str, name: str, key: str, *, _root_: Any) -> Any:
     """The value of ``key`` under the option the config's field ``name`` holds (the schema default if unset).
 
-    A value ``{"by": "protocol", "P1": a, "P2": b}`` depends on another top-level key (and ``a`` may
-    itself depend on a third).
+    A value ``{"by": "protocol", "P1": a, "P2": b}`` depends on another key, top-level or dotted (and ``a``
+    may itself depend on a third).
     """
     option = _root_[name]
     options = _PRESETS[recipe][name]
@@ -93,7 +98,7 @@ def _preset(recipe: str, name: str, key: str, *, _root_: Any) -> Any:
         raise ConfigError(f"unknown {name} {option!r}; valid: {', '.join(map(repr, options))}")
     value = options[option].get(key, _PRESET_DEFAULTS[recipe].get(key))
     while isinstance(value, Mapping) and "by" in value:
-        by = _root_[value["by"]]
+        by = _by(_root_, value["by"])
         if by not in value:  # a value the preset does not know is one the field itself refuses: say so as it would
             valid = ", ".join(repr(k) for k in value if k != "by")
             raise ConfigError(f"unknown {value['by']} {by!r}; valid: {valid} ({name}={option} sets {key} by it)")
@@ -131,7 +136,7 @@ def _option_value(recipe: str, field: str, option: str, key: str, root: Any, def
     """What preset ``field``'s ``option`` sets ``key`` to (``default`` if it sets nothing there)."""
     value = _PRESETS[recipe][field].get(option, {}).get(key, default)
     while isinstance(value, Mapping) and "by" in value:
-        value = value.get(root[value["by"]], default)
+        value = value.get(_by(root, value["by"]), default)
     return _plain(value)
 
 

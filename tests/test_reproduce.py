@@ -33,15 +33,21 @@ def test_the_grid_is_every_reward_protocol_and_seed_with_sparse_once(reproduce):
         ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", "reward=r_cam,r_cart,r_cam_oracle",
          "protocol=P1,P2", "seed=0,1,2"],
         ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", "reward=r_sparsePen",
-         "protocol=P1,P2", "seed=0"]]
+         "protocol=P1,P2", "seed=0"],
+        ["out_dir=runs/g1", "budget=laptop", "wandb_group=g1", "touch.touch_event=push",  # the second task
+         "reward=r_cam,r_cart,r_cam_oracle,r_sparsePen", "protocol=P1", "seed=0,1,2"]]
     jobs = reproduce.jobs(cfg)
-    assert len(jobs) == 3 * 2 * 3 + 2 and len({tuple(j) for j in jobs}) == len(jobs)
-    runs = reproduce.validate_jobs(cfg)  # every job's touch.py config, validated before any run
+    assert len(jobs) == 3 * 2 * 3 + 2 + 4 * 3 and len({tuple(j) for j in jobs}) == len(jobs)
+    every = reproduce.validate_jobs(cfg)  # every job's touch.py config, validated before any run
+    assert len({r.run_dir for r in every}) == len(every)  # the push runs in folders of their own
+    pushes = [r for r in every if r.touch.touch_event == "push"]
+    assert len(pushes) == 12 and {(r.protocol, r.algorithm, r.touch.train_episodes) for r in pushes} == {("P1", "td3", 3000)}
+    runs = [r for r in every if r.touch.touch_event == "palm"]
     dirs = sorted(r.run_dir for r in runs)
     assert "runs/g1/seed0/r_sparsePen_P2_td3" in dirs and "runs/g1/seed1/r_sparsePen_P1_ddpg" not in dirs
     # no algorithm given: each protocol's is the budget's (laptop: DDPG in P1, TD3 in P2); one given: every run's
     assert {(r.protocol, r.algorithm) for r in runs} == {("P1", "ddpg"), ("P2", "td3")}
-    assert {r.algorithm for r in reproduce.validate_jobs(compose("reproduce", ["algorithm=ddpg"]))} == {"ddpg"}
+    assert {r.algorithm for r in reproduce.validate_jobs(compose("reproduce", ["algorithm=ddpg", "events=[]"]))} == {"ddpg"}
     assert {r.stages_dir for r in runs if r.seed == 2} == {"runs/g1/seed2/stages"}  # one cache per seed
     assert all(r.wandb_group == "g1" and r.touch.wandb_group == "g1" for r in runs)
     cmds = reproduce.multirun_commands(cfg, ["hydra/launcher=submitit_slurm", "hydra.launcher.partition=cpu"])
@@ -55,6 +61,7 @@ def test_the_grid_is_every_reward_protocol_and_seed_with_sparse_once(reproduce):
     (["seeds=[0,0]"], "seeds holds a value twice"),
     (["rewards=[]", "sparse_seeds=[]"], "nothing to run"),
     (["name=a/b"], "must be a non-empty word"),
+    (["events=[palm]"], "unknown event 'palm'; valid: 'strict', 'push'"),
 ])
 def test_a_bad_grid_fails_at_start_up(reproduce, overrides, message):
     with pytest.raises(ConfigError, match=message):
@@ -173,7 +180,7 @@ def test_a_tiny_grid_shares_one_stage_cache_and_is_aggregated(tmp_path):
     t0 = time.perf_counter()
     run = subprocess.run([sys.executable, "recipes/reproduce.py", "budget=tiny", "name=ci", f"out_dir={grid}",
                           f"results_dir={results}", "rewards=[r_cam]", "protocols=[P1,P2]", "seeds=[0]",
-                          "sparse_seeds=[]", "hydra.launcher.n_jobs=2"],
+                          "sparse_seeds=[]", "events=[]", "hydra.launcher.n_jobs=2"],
                          capture_output=True, text=True, timeout=900, env=env, cwd=ROOT)
     wall = time.perf_counter() - t0
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-5000:]

@@ -51,6 +51,7 @@ from stagewise_trl.stages.touch import (
     run_touch,
 )
 from stagewise_trl.tasks import PROTOCOLS
+from stagewise_trl.tasks.touch import TOUCH_EVENTS
 
 log = logging.getLogger("stagewise_trl.chain")
 
@@ -170,12 +171,15 @@ WIRING = {
 _POLICY_VIEW = {"pixels": "the camera images", "detector": "the detector's outputs"}
 
 
-def _p1_fixed_ball_or_p2(p1: Any, p2: Any) -> dict:
+def _p1_fixed_ball_or_p2(p1: Any, p2: Any, push: Any = None) -> dict:
     """A budget value: ``p1`` for P1 with the ball fixed (the paper's setting), ``p2`` for P2 and for a random
     ball: a target that moves between episodes needs P2's steadier learner (paired runs on 3 seeds' stages:
     the last policy from the held-out positions 95.6 % on average with P2's setting, 38.8 % with P1's DDPG
-    at 600 episodes; benchmarks/RESULTS.md)."""
-    return {"by": "ball", "fixed": {"by": "protocol", "P1": p1, "P2": p2}, "random": p2}
+    at 600 episodes; benchmarks/RESULTS.md). A push in P1 (``touch.touch_event=push``) takes ``push``
+    (P2's value where none is given): TD3 as in P2, its own schedule below."""
+    push = p2 if push is None else push
+    p1_fixed = {"by": "touch.touch_event", **{event: push if event == "push" else p1 for event in TOUCH_EVENTS}}
+    return {"by": "ball", "fixed": {"by": "protocol", "P1": p1_fixed, "P2": p2}, "random": p2}
 
 
 # budget=...: the sizes of every stage (training episodes of stage 3 per protocol, paper Table II)
@@ -198,6 +202,11 @@ BUDGETS = {
     # P1 (the paper's DDPG at its own rates): the rates decay to a hundredth as well: at constant rates 5 of
     # 15 runs (r_cam, r_cart, r_cam_oracle on seeds 0-2; r_cart, r_cam_oracle on 3-5) ended on a policy at
     # 0 % from the exact pose, with the decay 1 (benchmarks/RESULTS.md).
+    # push (touch.touch_event=push in P1, ours): TD3 at 0.25 updates of batch 128 per robot-step on 16 robots for
+    # 3000 episodes, both rates decayed to a tenth, no average, P1's evaluations: the setting of results/' push
+    # rows. P2's (0.125 updates, the average, the decay to a hundredth) was no steadier on 3 seeds at 3000
+    # episodes: r_cart 79.7 against 49.3 %, r_cam 34.0 against 37.1 %, the sparse event alone 0 against 68.1 %
+    # (perturbed pose, best policy; every push learner swings between 0 and 1: benchmarks/RESULTS.md)
     # q_fix: the stage-1 policy's gaze at the ball polished by 3 detector-servo iterations: the policy stops
     # 3.7-10.5 deg off the ball on 3 seeds' stages (a bias between its training scenes and the touch scene,
     # where the detector itself is right to 0.1-0.2 px); the servo lands 0.04-0.14 deg off
@@ -206,18 +215,18 @@ BUDGETS = {
                "stage1": {"total_frames": 24_000},
                "stage2": {"total_frames": 24_000},
                "algorithm": _p1_fixed_ball_or_p2("ddpg", "td3"),
-               "touch": {"train_episodes": _p1_fixed_ball_or_p2(600, 6000),
-                         "updates_per_frame": _p1_fixed_ball_or_p2(1.0, 0.125),
+               "touch": {"train_episodes": _p1_fixed_ball_or_p2(600, 6000, push=3000),
+                         "updates_per_frame": _p1_fixed_ball_or_p2(1.0, 0.125, push=0.25),
                          "batch_size": _p1_fixed_ball_or_p2(32, 128),
                          "num_envs": _p1_fixed_ball_or_p2(4, 16),
-                         "eval_every_episodes": _p1_fixed_ball_or_p2(50, 100),
-                         "eval_episodes": _p1_fixed_ball_or_p2(20, 40),
-                         "policy_average": _p1_fixed_ball_or_p2(0.0, 0.001),
+                         "eval_every_episodes": _p1_fixed_ball_or_p2(50, 100, push=50),
+                         "eval_episodes": _p1_fixed_ball_or_p2(20, 40, push=20),
+                         "policy_average": _p1_fixed_ball_or_p2(0.0, 0.001, push=0.0),
                          # ball=random: the best policy picked on 16 positions neither trained nor tested on
                          "eval_ball_positions": {"by": "ball", "fixed": 0, "random": 16},
                          "ddpg": {"actor_lr": {"by": "algorithm", "ddpg": 1e-4, "td3": 1e-3},
                                   "tau": {"by": "algorithm", "ddpg": 0.001, "td3": 0.005},
-                                  "lr_final_share": 0.01,
+                                  "lr_final_share": _p1_fixed_ball_or_p2(0.01, 0.01, push=0.1),
                                   "compile": _p1_fixed_ball_or_p2("auto", "true")}}},
     "paper": {"stage0": {"num_images": 12_000, "epochs": 50}, "stage1": {"total_frames": 48_000},
               "stage2": {"total_frames": 48_000},
@@ -237,7 +246,8 @@ BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 30 cosine epoc
                "hundredth in both, "
                "0.125 updates of batch 128 per robot-step on 16 robots, compiled, the actor's parameters averaged; "
                "ball=random takes P2's stage-3 setting in P1 as well, its periodic evaluations on 16 positions of "
-               "their own) | "
+               "their own; touch_event=push in P1 TD3 for 3000 episodes at 0.25 updates of batch 128, the rates "
+               "decayed to a tenth) | "
                "paper (stage 0 12 000 x 50, "
                "stages 1-2 48 000, touch P1 4000 / P2 40 000 episodes: paper Table II) | tiny (a smoke run of "
                "seconds: CI)")
