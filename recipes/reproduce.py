@@ -88,7 +88,7 @@ class ReproduceConfig:
         for p in self.protocols:
             choice("protocol", p, PROTOCOLS)
         for e in self.events:
-            choice("event", e, [e for e in TOUCH_EVENTS if e != PAPER_EVENT])
+            choice("event", e, [v for v in TOUCH_EVENTS if v != PAPER_EVENT])
         if self.algorithm:
             choice("algorithm", self.algorithm, ALGORITHMS)
         require(bool(self.protocols), "protocols must not be empty")
