@@ -1,33 +1,38 @@
-"""Stage 3's cost per training episode: the paper-faithful loop against a cheaper setting, side by side.
+"""Stage 3's cost per training episode: the paper-faithful loop against the default, side by side.
 
-    python benchmarks/touch_speed.py [--quick] [--episodes N] [--upf F] [--batch B] [--num-envs N] [--no-compile]
-        [--loop-env vectorized|dm_control] [--rounds R]
+    python benchmarks/touch_speed.py [--quick] [--episodes N] [--rounds R] [--upf F] [--batch B] [--num-envs N]
+        [--no-compile] [--loop-env vectorized|dm_control] [--loop-frames N]
 
-Both settings train the same P2 episodes of ``stages.touch`` (r_cart: no stage 0-2 needed; the env,
-networks, trainer and evaluations of every reward) in this one process, one after the other:
+Both settings train the same P2 episodes of ``stages.touch`` for r_cart (no stage 0-2 needed; the env,
+networks, trainer and evaluations of every reward) in this one process, alternating for ``--rounds`` rounds
+(the machine's speed drifts by 20-30 % over minutes; alternating exposes both to the same drift), each
+reporting its fastest round:
 
-* ``paper``: DDPG, one update of batch 32 per robot-step (the paper's N_b), eager;
-* ``ours``: TD3 with ``--upf`` updates per robot-step of batch ``--batch``, ``--num-envs`` robots per env
-  call, actor lr 1e-3 and τ 0.005, the whole update compiled (``ddpg.compile=true``; ``--no-compile``:
-  eager): at the defaults, the update of ``protocol=P2``'s laptop budget (whose learning-rate decay and
-  40-episode evaluations change no step's cost; both settings here share one evaluation schedule). A compiled run's one-off compilation (``compile_s``, ≈ 5-25 s: two graphs, actor turn or not)
-  is reported apart and left out of its per-1000-episode figure, which is what a long run pays.
+* ``ours``: stage 3 of ``python recipes/touch.py protocol=P2`` (the laptop budget, composed here as the
+  recipe composes it: TD3, its updates per robot-step, batch, robots per env call, rates, the averaged
+  actor, the compiled update and its periodic evaluations), shortened to ``--episodes``; ``--upf``,
+  ``--batch``, ``--num-envs`` and ``--no-compile`` change one part of it. A compiled run's one-off
+  compilation (``compile_s``) is reported apart and left out of its per-1000-episode figure, which is what
+  a long run pays;
+* ``paper``: the same with the paper's learner: DDPG at its own rates (actor 1e-4, tau 0.001, constant),
+  one update of batch 32 per robot-step (the paper's N_b), 4 robots per env call, no average, eager. The
+  paper evaluates only after training; this loop pays the default's periodic evaluations as well, so the
+  ratio is the one a user of the recipe sees.
 
 Then our TD3 loop against Stable-Baselines3's TD3 (the ``bench`` extra; ``nan`` without it) on the same
 P2 touch env through the gymnasium adapter, both at one update of batch 32 per step on one robot; ours
 eagerly and compiled (the compile lever alone: ``compile_speedup``), SB3 against the compiled one. The
-compiled loop and SB3's alternate for ``--rounds`` rounds and each reports its fastest (the machine's speed
-drifts by 20-30 % over minutes; alternating exposes both to the same drift). The env
-is ``--loop-env``: ``vectorized`` (default: the MuJoCo-batch env stage 3 trains on, here with one robot) or
-``dm_control`` (the suite env it is bit-equal to, slower per step: a cost both loops share, which pulls the
-ratio toward 1).
+compiled loop and SB3's alternate for ``--rounds`` rounds as well, fastest of each. The env is ``--loop-env``:
+``vectorized`` (default: the MuJoCo-batch env stage 3 trains on, here with one robot) or ``dm_control``
+(the suite env it is bit-equal to, slower per step: a cost both loops share, which pulls the ratio toward 1).
 
 Whether ``ours`` learns no worse per episode is a training question, answered by test success at a fixed
 episode count on 3 seeds with the recipe (``benchmarks/RESULTS.md``), not by this timing.
 
 Last line: ``touch_speed: paper_s_per_1000=<s> ours_s_per_1000=<s> compile_s=<s> speedup_vs_paper_loop=<x>
-td3_eager_steps_per_s=<f> td3_steps_per_s=<f> compile_speedup=<x> sb3_td3_steps_per_s=<f> td3_ratio_vs_sb3=<x>
-td3_ratio_per_round=<x>,... loop_env=<env>`` (``td3_ratio_vs_sb3``: the fastest of each; per round: each pair's own).
+speedup_per_round=<x>,... td3_eager_steps_per_s=<f> td3_steps_per_s=<f> compile_speedup=<x>
+sb3_td3_steps_per_s=<f> td3_ratio_vs_sb3=<x> td3_ratio_per_round=<x>,... loop_env=<env> ours=<setting>``
+(the ratios: the fastest of each; per round: each pair's own).
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ import stagewise_trl  # noqa: F401
 
 # isort: split
 import argparse
+import dataclasses
 import tempfile
 import time
 
@@ -44,21 +50,37 @@ import numpy as np
 import torch
 
 from stagewise_trl.exploration import make_exploration, touch_sigma
+from stagewise_trl.hydra_config import compose
 from stagewise_trl.models import make_touch_actor, make_touch_critic
 from stagewise_trl.objectives.update import DDPGConfig, make_td3_update
 from stagewise_trl.stages import touch as stage3
+from stagewise_trl.stages.chain import register_touch_recipe
 from stagewise_trl.stages.touch import TouchConfig
 from stagewise_trl.tasks import make_env
 from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, make_replay_buffer
 
 
-def seconds_per_1000_episodes(episodes: int, **touch) -> tuple[float, dict, float]:
-    """Train ``episodes`` P2 episodes of r_cart with the ``touch`` settings; (wall per 1000 episodes without
-    the one-off compilation, summary, compilation seconds)."""
+def default_p2_touch(episodes: int, out_dir: str) -> TouchConfig:
+    """Stage 3 of ``python recipes/touch.py protocol=P2 reward=r_cart`` as the recipe composes it (the laptop
+    budget), for ``episodes`` training episodes, one test episode and no video, logging off."""
+    register_touch_recipe()
+    touch = compose("touch", ["protocol=P2", "reward=r_cart", "seed=5", f"out_dir={out_dir}"]).touch
+    return dataclasses.replace(touch, out_dir=out_dir, train_episodes=episodes, test_episodes=1, video_episodes=0,
+                               wandb_mode="disabled", progress=False)
+
+
+def paper_learner(touch: TouchConfig) -> TouchConfig:
+    """``touch`` with the paper's learner: DDPG at its own rates (DDPGConfig's defaults), one update of batch 32
+    per robot-step on 4 robots, no average, eager."""
+    return dataclasses.replace(touch, algorithm="ddpg", updates_per_frame=1.0, batch_size=32, num_envs=4,
+                               policy_average=0.0, ddpg=DDPGConfig(compile="false"))
+
+
+def seconds_per_1000_episodes(cfg: TouchConfig) -> tuple[float, dict, float]:
+    """Train stage 3 with ``cfg``; (wall per 1000 episodes without the one-off compilation, summary,
+    compilation seconds)."""
     with tempfile.TemporaryDirectory() as out:
-        cfg = TouchConfig(out_dir=out, reward="r_cart", protocol="P2", seed=5, train_episodes=episodes,
-                          eval_every_episodes=max(10, episodes // 8), test_episodes=1, video_episodes=0,
-                          wandb_mode="disabled", progress=False, **touch)
+        cfg = dataclasses.replace(cfg, out_dir=out)
         run = stage3._TouchRun(cfg, stage3.BallPlan.of(cfg, None), stage3.make_reward(cfg.reward))
         t0 = time.perf_counter()
         summary = run.trainer.train()
@@ -112,42 +134,54 @@ def sb3_td3_steps_per_s(frames: int, warmup: int, vectorized: bool) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="a smoke run: 40 episodes, 2000 loop steps")
-    parser.add_argument("--episodes", type=int, default=200, help="training episodes per setting")
-    parser.add_argument("--upf", type=float, default=0.125, help="ours: updates per robot-step")
-    parser.add_argument("--batch", type=int, default=128, help="ours: minibatch size")
-    parser.add_argument("--num-envs", type=int, default=16, help="ours: robots per env call")
-    parser.add_argument("--loop-frames", type=int, default=6000, help="steps of the TD3 vs SB3 loops")
-    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of our compiled loop and SB3's")
+    parser.add_argument("--quick", action="store_true", help="a smoke run: 40 episodes, 2000 loop steps, 1 round")
+    parser.add_argument("--episodes", type=int, default=200, help="training episodes per setting and round")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of each comparison")
+    parser.add_argument("--upf", type=float, default=None, help="ours: updates per robot-step (default: the budget's)")
+    parser.add_argument("--batch", type=int, default=None, help="ours: minibatch size (default: the budget's)")
+    parser.add_argument("--num-envs", type=int, default=None, help="ours: robots per env call (default: the budget's)")
     parser.add_argument("--no-compile", action="store_true", help="ours: the eager update")
+    parser.add_argument("--loop-frames", type=int, default=6000, help="steps of the TD3 vs SB3 loops")
     parser.add_argument("--loop-env", choices=("vectorized", "dm_control"), default="vectorized",
                         help="the one-robot env of the TD3 vs SB3 loops")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    episodes, loop_frames = (40, 2000) if args.quick else (args.episodes, args.loop_frames)
-    compile = "false" if args.no_compile else "true"
-    paper, s_paper, _ = seconds_per_1000_episodes(episodes, algorithm="ddpg", updates_per_frame=1.0, batch_size=32,
-                                               ddpg=DDPGConfig(compile="false"))
-    print(f"paper loop (DDPG, 1 update of batch 32 per robot-step, eager): {paper:.1f} s per 1000 episodes "
-          f"({s_paper['updates']} updates, {s_paper['frames']} frames)")
-    ours, s_ours, compile_s = seconds_per_1000_episodes(
-        episodes, algorithm="td3", updates_per_frame=args.upf, batch_size=args.batch, num_envs=args.num_envs,
-        ddpg=DDPGConfig(actor_lr=1e-3, tau=0.005, compile=compile))
-    print(f"ours (TD3, {args.upf:g} updates of batch {args.batch} per robot-step, {args.num_envs} robots per call, "
-          f"compile={compile}): {ours:.1f} s per 1000 episodes ({s_ours['updates']} updates, {s_ours['frames']} "
-          f"frames; compilation {compile_s:.1f} s apart)")
+    episodes, loop_frames, rounds = (40, 2000, 1) if args.quick else (args.episodes, args.loop_frames, args.rounds)
+    with tempfile.TemporaryDirectory() as out:
+        ours_cfg = default_p2_touch(episodes, out)
+    changed = {name: value for name, value in (("updates_per_frame", args.upf), ("batch_size", args.batch),
+                                               ("num_envs", args.num_envs)) if value is not None}
+    ours_cfg = dataclasses.replace(ours_cfg, **changed)
+    if args.no_compile:
+        ours_cfg = dataclasses.replace(ours_cfg, ddpg=dataclasses.replace(ours_cfg.ddpg, compile="false"))
+    setting = (f"{ours_cfg.algorithm},upf{ours_cfg.updates_per_frame:g},batch{ours_cfg.batch_size},"
+               f"robots{ours_cfg.num_envs},compile_{ours_cfg.ddpg.compile}")
+    paper_rounds, ours_rounds, compile_s = [], [], 0.0
+    for _ in range(rounds):
+        paper_s, s_paper, _ = seconds_per_1000_episodes(paper_learner(ours_cfg))
+        ours_s, s_ours, compiled = seconds_per_1000_episodes(ours_cfg)
+        compile_s = max(compile_s, compiled)  # paid once per process: later rounds reuse the graphs
+        paper_rounds.append(paper_s)
+        ours_rounds.append(ours_s)
+        print(f"paper loop (DDPG, 1 update of batch 32 per robot-step, eager): {paper_s:.1f} s per 1000 episodes "
+              f"({s_paper['updates']} updates, {s_paper['frames']} frames); ours ({setting}, evaluations "
+              f"{ours_cfg.eval_episodes} every {ours_cfg.eval_every_episodes} episodes): {ours_s:.1f} s "
+              f"({s_ours['updates']} updates, {s_ours['frames']} frames)", flush=True)
+    paper, ours = min(paper_rounds), min(ours_rounds)
     warmup = loop_frames // 10
     vectorized = args.loop_env == "vectorized"
     td3_eager = td3_loop_steps_per_s(loop_frames, warmup, "false", vectorized)
-    rounds = [(td3_eager if args.no_compile else td3_loop_steps_per_s(loop_frames, warmup, "true", vectorized),
-               sb3_td3_steps_per_s(loop_frames, warmup, vectorized)) for _ in range(1 if args.quick else args.rounds)]
-    td3, sb3 = (max(r) for r in zip(*rounds))
+    loops = [(td3_eager if args.no_compile else td3_loop_steps_per_s(loop_frames, warmup, "true", vectorized),
+              sb3_td3_steps_per_s(loop_frames, warmup, vectorized)) for _ in range(rounds)]
+    td3, sb3 = (max(r) for r in zip(*loops))
     print(f"TD3 loop, one robot of the {args.loop_env} env, 1 update of batch 32 per step: ours eager {td3_eager:.1f} steps/s; "
-          f"rounds (ours compiled, Stable-Baselines3): {', '.join(f'{a:.1f} / {b:.1f}' for a, b in rounds)}")
+          f"rounds (ours compiled, Stable-Baselines3): {', '.join(f'{a:.1f} / {b:.1f}' for a, b in loops)}")
     print(f"touch_speed: paper_s_per_1000={paper:.1f} ours_s_per_1000={ours:.1f} compile_s={compile_s:.1f} "
-          f"speedup_vs_paper_loop={paper / ours:.3f} td3_eager_steps_per_s={td3_eager:.1f} td3_steps_per_s={td3:.1f} "
+          f"speedup_vs_paper_loop={paper / ours:.3f} "
+          f"speedup_per_round={','.join(f'{a / b:.2f}' for a, b in zip(paper_rounds, ours_rounds))} "
+          f"td3_eager_steps_per_s={td3_eager:.1f} td3_steps_per_s={td3:.1f} "
           f"compile_speedup={td3 / td3_eager:.3f} sb3_td3_steps_per_s={sb3:.1f} td3_ratio_vs_sb3={td3 / sb3:.3f} "
-          f"td3_ratio_per_round={','.join(f'{a / b:.2f}' for a, b in rounds)} loop_env={args.loop_env}")
+          f"td3_ratio_per_round={','.join(f'{a / b:.2f}' for a, b in loops)} loop_env={args.loop_env} ours={setting}")
 
 
 if __name__ == "__main__":

@@ -190,8 +190,9 @@ BUDGETS = {
     # 3 seeds against 1.1-1.4, and stage 1 varies as much between runs of one setting as between the
     # two (benchmarks/RESULTS.md); the whole chain then fits 20 min on 2 cores
     # P2 (ours): TD3 at actor lr 1e-3, τ 0.005, both rates decayed to a hundredth, 0.125 updates of batch 128
-    # per robot-step on 16 robots, compiled, for 6000 episodes: 3.0-3.4x cheaper per episode than the paper's
-    # loop and no worse than 0.25 updates on 3 seeds of r_cart and r_cam (benchmarks/RESULTS.md); the
+    # per robot-step on 16 robots, compiled, for 6000 episodes: 2.2-3.4x cheaper per episode than the paper's
+    # loop (benchmarks/touch_speed.py, over hosts) and no worse than 0.25 updates on 3 seeds of r_cart and r_cam;
+    # 0.0625 was 1.2x cheaper still but learned worse for r_cart and the oracle (benchmarks/RESULTS.md); the
     # 20-episode evaluations could not tell a 95 % policy
     # from an 85 % one, so 40 every 100 episodes (the same cost). The evaluated, kept and tested policy is
     # an average of the actor's parameters (each update weighs 1e-3): with the decay to a hundredth no
