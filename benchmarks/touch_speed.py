@@ -60,12 +60,13 @@ from stagewise_trl.tasks import make_env
 from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, make_replay_buffer
 
 
-def default_p2_touch(episodes: int, out_dir: str) -> TouchConfig:
+def default_p2_touch(episodes: int) -> TouchConfig:
     """Stage 3 of ``python recipes/touch.py protocol=P2 reward=r_cart`` as the recipe composes it (the laptop
-    budget), for ``episodes`` training episodes, one test episode and no video, logging off."""
+    budget), for ``episodes`` training episodes, one test episode and no video, logging off (its ``out_dir``
+    is set per run by :func:`seconds_per_1000_episodes`)."""
     register_touch_recipe()
-    touch = compose("touch", ["protocol=P2", "reward=r_cart", "seed=5", f"out_dir={out_dir}"]).touch
-    return dataclasses.replace(touch, out_dir=out_dir, train_episodes=episodes, test_episodes=1, video_episodes=0,
+    touch = compose("touch", ["protocol=P2", "reward=r_cart", "seed=5"]).touch
+    return dataclasses.replace(touch, train_episodes=episodes, test_episodes=1, video_episodes=0,
                                wandb_mode="disabled", progress=False)
 
 
@@ -77,7 +78,7 @@ def paper_learner(touch: TouchConfig) -> TouchConfig:
 
 
 def seconds_per_1000_episodes(cfg: TouchConfig) -> tuple[float, dict, float]:
-    """Train stage 3 with ``cfg``; (wall per 1000 episodes without the one-off compilation, summary,
+    """Train stage 3 with ``cfg`` in a fresh folder; (wall per 1000 episodes without the one-off compilation, summary,
     compilation seconds)."""
     with tempfile.TemporaryDirectory() as out:
         cfg = dataclasses.replace(cfg, out_dir=out)
@@ -147,8 +148,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     episodes, loop_frames, rounds = (40, 2000, 1) if args.quick else (args.episodes, args.loop_frames, args.rounds)
-    with tempfile.TemporaryDirectory() as out:
-        ours_cfg = default_p2_touch(episodes, out)
+    ours_cfg = default_p2_touch(episodes)
     changed = {name: value for name, value in (("updates_per_frame", args.upf), ("batch_size", args.batch),
                                                ("num_envs", args.num_envs)) if value is not None}
     ours_cfg = dataclasses.replace(ours_cfg, **changed)
