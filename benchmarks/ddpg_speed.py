@@ -21,7 +21,7 @@
     pixel update against its plain-PyTorch twin, against itself with the detector regression's
     own encoder pass (the order before ``AuxiliaryUpdate`` shared one feature scope), and with its
     convolutions in bf16 (``conv_precision="bf16"``; fp32 otherwise). The encoder has stage 1's
-    sizes (``ObjectFixationConfig``: 8 channels, 8 keypoints; until this session, 16 channels).
+    sizes (``ObjectFixationConfig``: 8 channels, 8 keypoints; earlier, 16 channels).
 
 Usage: ``python benchmarks/ddpg_speed.py [--quick]``. The last line is
 ``ddpg_speed: update_ratio_vs_plain=<f> loop_steps_per_s=<f> loop_ratio_vs_sb3=<f or nan> ...`` (then the
