@@ -82,3 +82,30 @@ def test_the_hand_eye_refit_runs_on_a_stage_2_artifact(tmp_path):
         checkpoint_every_frames=32, buffer_size=500, batch_size=8, channels=4, keypoints=2, wandb_mode="disabled",
         progress=False))
     _assert_runs_and_prints_its_summary_line("hand_eye_refit", "--artifact", stage2["artifact"], "--quick")
+
+
+def test_touch_speed_times_the_recipes_own_p2_stage_3_against_the_papers_learner():
+    """The benchmark's "ours" is `python recipes/touch.py protocol=P2`'s stage 3 (only its length, test and
+    logging shortened), so a change to the budget changes what it times; "paper" differs only in the learner."""
+    import dataclasses
+    import importlib.util
+
+    from stagewise_trl.hydra_config import compose
+    from stagewise_trl.objectives.update import DDPGConfig
+    from stagewise_trl.stages.chain import register_touch_recipe
+
+    spec = importlib.util.spec_from_file_location("touch_speed", ROOT / "benchmarks" / "touch_speed.py")
+    touch_speed = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(touch_speed)
+    ours = touch_speed.default_p2_touch(50)
+    register_touch_recipe()
+    recipe = compose("touch", ["protocol=P2", "reward=r_cart", "seed=5"]).touch
+    shortened = {"train_episodes": 50, "test_episodes": 1, "video_episodes": 0, "wandb_mode": "disabled",
+                 "progress": False}
+    assert ours == dataclasses.replace(recipe, **shortened)
+    assert (ours.algorithm, ours.updates_per_frame, ours.eval_every_episodes, ours.eval_episodes) == ("td3", 0.125, 100, 40)
+    paper = touch_speed.paper_learner(ours)
+    learner = {"algorithm": "ddpg", "updates_per_frame": 1.0, "batch_size": 32, "num_envs": 4, "policy_average": 0.0,
+               "ddpg": DDPGConfig(compile="false")}
+    assert paper == dataclasses.replace(ours, **learner)
+    assert (paper.ddpg.actor_lr, paper.ddpg.tau, paper.ddpg.lr_final_share) == (1e-4, 0.001, 1.0)  # the paper's
