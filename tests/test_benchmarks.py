@@ -88,15 +88,14 @@ def test_touch_speed_times_the_recipes_own_p2_stage_3_against_the_papers_learner
     """The benchmark's "ours" is `python recipes/touch.py protocol=P2`'s stage 3 (only its length, test and
     logging shortened), so a change to the budget changes what it times; "paper" differs only in the learner."""
     import dataclasses
-    import importlib.util
+
+    from recipe_loader import load_benchmark
 
     from stagewise_trl.hydra_config import compose
     from stagewise_trl.objectives.update import DDPGConfig
     from stagewise_trl.stages.chain import register_touch_recipe
 
-    spec = importlib.util.spec_from_file_location("touch_speed", ROOT / "benchmarks" / "touch_speed.py")
-    touch_speed = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(touch_speed)
+    touch_speed = load_benchmark("touch_speed")
     ours = touch_speed.default_p2_touch(50)
     register_touch_recipe()
     recipe = compose("touch", ["protocol=P2", "reward=r_cart", "seed=5"]).touch
