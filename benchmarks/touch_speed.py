@@ -24,14 +24,19 @@ P2 touch env through the gymnasium adapter, both at one update of batch 32 per s
 eagerly and compiled (the compile lever alone: ``compile_speedup``), SB3 against the compiled one. The
 compiled loop and SB3's alternate for ``--rounds`` rounds as well, fastest of each. The env is ``--loop-env``:
 ``vectorized`` (default: the MuJoCo-batch env stage 3 trains on, here with one robot) or ``dm_control``
-(the suite env it is bit-equal to, slower per step: a cost both loops share, which pulls the ratio toward 1).
+(the suite env it is bit-equal to, slower per step: a cost both loops share, which pulls the ratio toward 1);
+``--loop-frames 0`` leaves this comparison out.
+
+The default 200 episodes time the loops before either learns (every episode runs to its 100-step cap); a
+run's later episodes end at the touch, sooner for the learner that has learned: ``--episodes 6000`` times
+the budget's whole P2 run (``*_frames_per_episode`` shows how long each loop's episodes were).
 
 Whether ``ours`` learns no worse per episode is a training question, answered by test success at a fixed
 episode count on 3 seeds with the recipe (``benchmarks/RESULTS.md``), not by this timing.
 
 Last line: ``touch_speed: paper_s_per_1000=<s> ours_s_per_1000=<s> compile_s=<s> speedup_vs_paper_loop=<x>
-speedup_per_round=<x>,... td3_eager_steps_per_s=<f> td3_steps_per_s=<f> compile_speedup=<x>
-sb3_td3_steps_per_s=<f> td3_ratio_vs_sb3=<x> td3_ratio_per_round=<x>,... loop_env=<env> ours=<setting>``
+speedup_per_round=<x>,... paper_frames_per_episode=<f> ours_frames_per_episode=<f> td3_eager_steps_per_s=<f>
+td3_steps_per_s=<f> compile_speedup=<x> sb3_td3_steps_per_s=<f> td3_ratio_vs_sb3=<x> td3_ratio_per_round=<x>,... loop_env=<env> ours=<setting>``
 (the ratios: the fastest of each; per round: each pair's own).
 """
 
@@ -135,19 +140,21 @@ def sb3_td3_steps_per_s(frames: int, warmup: int, vectorized: bool) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="a smoke run: 40 episodes, 2000 loop steps, 1 round")
+    parser.add_argument("--quick", action="store_true", help="a smoke run: 40 episodes, at most 2000 loop steps, 1 round")
     parser.add_argument("--episodes", type=int, default=200, help="training episodes per setting and round")
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of each comparison")
     parser.add_argument("--upf", type=float, default=None, help="ours: updates per robot-step (default: the budget's)")
     parser.add_argument("--batch", type=int, default=None, help="ours: minibatch size (default: the budget's)")
     parser.add_argument("--num-envs", type=int, default=None, help="ours: robots per env call (default: the budget's)")
     parser.add_argument("--no-compile", action="store_true", help="ours: the eager update")
-    parser.add_argument("--loop-frames", type=int, default=6000, help="steps of the TD3 vs SB3 loops")
+    parser.add_argument("--loop-frames", type=int, default=6000,
+                        help="steps of the TD3 vs SB3 loops (0: leave that comparison out, its figures nan)")
     parser.add_argument("--loop-env", choices=("vectorized", "dm_control"), default="vectorized",
                         help="the one-robot env of the TD3 vs SB3 loops")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    episodes, loop_frames, rounds = (40, 2000, 1) if args.quick else (args.episodes, args.loop_frames, args.rounds)
+    episodes, loop_frames, rounds = ((40, min(args.loop_frames, 2000), 1) if args.quick
+                                     else (args.episodes, args.loop_frames, args.rounds))
     ours_cfg = default_p2_touch(episodes)
     changed = {name: value for name, value in (("updates_per_frame", args.upf), ("batch_size", args.batch),
                                                ("num_envs", args.num_envs)) if value is not None}
@@ -168,17 +175,25 @@ def main() -> None:
               f"{ours_cfg.eval_episodes} every {ours_cfg.eval_every_episodes} episodes): {ours_s:.1f} s "
               f"({s_ours['updates']} updates, {s_ours['frames']} frames)", flush=True)
     paper, ours = min(paper_rounds), min(ours_rounds)
-    warmup = loop_frames // 10
-    vectorized = args.loop_env == "vectorized"
-    td3_eager = td3_loop_steps_per_s(loop_frames, warmup, "false", vectorized)
-    loops = [(td3_eager if args.no_compile else td3_loop_steps_per_s(loop_frames, warmup, "true", vectorized),
-              sb3_td3_steps_per_s(loop_frames, warmup, vectorized)) for _ in range(rounds)]
-    td3, sb3 = (max(r) for r in zip(*loops))
-    print(f"TD3 loop, one robot of the {args.loop_env} env, 1 update of batch 32 per step: ours eager {td3_eager:.1f} steps/s; "
-          f"rounds (ours compiled, Stable-Baselines3): {', '.join(f'{a:.1f} / {b:.1f}' for a, b in loops)}")
+    if loop_frames > 0:
+        warmup = loop_frames // 10
+        vectorized = args.loop_env == "vectorized"
+        td3_eager = td3_loop_steps_per_s(loop_frames, warmup, "false", vectorized)
+        loops = [(td3_eager if args.no_compile else td3_loop_steps_per_s(loop_frames, warmup, "true", vectorized),
+                  sb3_td3_steps_per_s(loop_frames, warmup, vectorized)) for _ in range(rounds)]
+        td3, sb3 = (max(r) for r in zip(*loops))
+        print(f"TD3 loop, one robot of the {args.loop_env} env, 1 update of batch 32 per step: ours eager "
+              f"{td3_eager:.1f} steps/s; rounds (ours compiled, Stable-Baselines3): "
+              f"{', '.join(f'{a:.1f} / {b:.1f}' for a, b in loops)}")
+    else:
+        td3_eager = td3 = sb3 = float("nan")
+        loops = [(td3, sb3)]
+    frames_per_episode = {name: s["frames"] / s["episodes"] for name, s in (("paper", s_paper), ("ours", s_ours))}
     print(f"touch_speed: paper_s_per_1000={paper:.1f} ours_s_per_1000={ours:.1f} compile_s={compile_s:.1f} "
           f"speedup_vs_paper_loop={paper / ours:.3f} "
           f"speedup_per_round={','.join(f'{a / b:.2f}' for a, b in zip(paper_rounds, ours_rounds))} "
+          f"paper_frames_per_episode={frames_per_episode['paper']:.1f} "
+          f"ours_frames_per_episode={frames_per_episode['ours']:.1f} "
           f"td3_eager_steps_per_s={td3_eager:.1f} td3_steps_per_s={td3:.1f} "
           f"compile_speedup={td3 / td3_eager:.3f} sb3_td3_steps_per_s={sb3:.1f} td3_ratio_vs_sb3={td3 / sb3:.3f} "
           f"td3_ratio_per_round={','.join(f'{a / b:.2f}' for a, b in loops)} loop_env={args.loop_env} ours={setting}")
