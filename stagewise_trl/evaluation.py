@@ -20,6 +20,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 
 from stagewise_trl.checks import check_choice
+from stagewise_trl.exploration import is_plain_actor
 from stagewise_trl.tasks.scene import CAMERAS
 from stagewise_trl.transforms import DifferenceDetector
 
@@ -81,12 +82,36 @@ def nested_key(text: str | tuple) -> Any:
     return parts[0] if len(parts) == 1 else parts
 
 
-def first_episodes(rollout: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
-    """A batched rollout ``[num_envs, T]`` and a mask of the steps up to each env's first done."""
-    roll = rollout.reshape(-1, rollout.shape[-1])
-    done = roll["next", "done"].reshape(roll.shape)
-    before_end = (done.cumsum(-1) - done.long()) == 0  # steps up to and including the first done
-    return roll, before_end
+def first_episode_steps(env: EnvBase, policy: Callable, max_steps: int):
+    """One rollout of a batched env, step by step, as ``env.rollout(max_steps, policy, break_when_any_done=False)``
+    takes it (the same reset and auto-resets, so the same draws and the same episodes), without stacking the steps.
+
+    Yields each step's ``next`` entries and the mask of the envs still in their first episode at that step (the
+    step that ends it included). Every step is taken even after every first episode has ended: the later
+    episodes' resets draw from the envs' random streams, which the next rollout's episodes continue from.
+    A plain actor (:func:`~stagewise_trl.exploration.is_plain_actor`) is called on tensors.
+    """
+    if is_plain_actor(policy):
+        module, in_keys, out_key = policy.module, list(policy.in_keys), policy.out_keys[0]
+
+        def act(td: TensorDictBase) -> None:
+            td.set(out_key, module(*[td.get(k) for k in in_keys]))
+    else:
+        def act(td: TensorDictBase) -> None:
+            td.update(policy(td))  # as rollout does: a policy may return a new tensordict
+    n = env.batch_size.numel()
+    td = env.reset()
+    in_first = torch.ones(n, dtype=torch.bool)
+    for step in range(max_steps):
+        with torch.no_grad():  # entered and left within the step: a suspended generator leaves grad mode alone
+            act(td)
+            if step == max_steps - 1:
+                nxt = env.step(td).get("next")  # rollout's last step: no reset after it
+            else:
+                out, td = env.step_and_maybe_reset(td)
+                nxt = out.get("next")
+        yield nxt, in_first
+        in_first = in_first & ~nxt.get("done").reshape(n)
 
 
 class EpisodeSuccess:
@@ -136,11 +161,13 @@ class EpisodeSuccess:
                     successes.append(bool(roll["next", self.success_key].any()))
                     lengths.append(roll.shape[-1])
                 else:
-                    roll = env.rollout(self.max_steps, policy, break_when_any_done=False)
-                    roll, before_end = first_episodes(roll)
-                    hit = roll["next", self.success_key].reshape(before_end.shape) & before_end
-                    successes += hit.any(-1).tolist()
-                    lengths += before_end.sum(-1).tolist()
+                    hit = torch.zeros(env.batch_size.numel(), dtype=torch.bool)
+                    length = torch.zeros(env.batch_size.numel(), dtype=torch.long)
+                    for nxt, in_first in first_episode_steps(env, policy, self.max_steps):
+                        hit = in_first & nxt.get(self.success_key).reshape(in_first.shape) | hit
+                        length = length + in_first
+                    successes += hit.tolist()
+                    lengths += length.tolist()
         successes, lengths = successes[:episodes], lengths[:episodes]
         return {"success_rate": float(np.mean(successes)) if successes else 0.0,
                 "episode_length": float(np.mean(lengths)) if lengths else 0.0}
@@ -348,17 +375,21 @@ def touch_test(policy, env_fn: Callable[[], EnvBase], *, episodes: int, seed: in
         bar = tqdm(total=episodes, desc=progress, unit="episode", dynamic_ncols=True, leave=False)
     succ, facing, strict, other, lengths = [], [], [], [], []
     while len(succ) < episodes:
-        roll, before_end = first_episodes(env.rollout(max_steps, policy, break_when_any_done=False))
-        nxt = roll["next"]
-        touch = nxt[success_key].reshape(before_end.shape) & before_end
-        face = nxt["privileged", "palm_facing_object"].reshape(before_end.shape)
-        true_palm = nxt["palm_touch_strict"].reshape(before_end.shape)
-        contact = nxt["privileged", "other_contact_object"].reshape(before_end.shape) & before_end
-        succ += touch.any(-1).tolist()
-        facing += [bool(f[t].any()) if t.any() else None for f, t in zip(face, touch)]
-        strict += [bool(f[t].any()) if t.any() else None for f, t in zip(true_palm, touch)]
-        other += contact.any(-1).tolist()
-        lengths += before_end.sum(-1).tolist()
+        # per robot, over its first episode
+        touch, face, true_palm, contact = (torch.zeros(env.batch_size.numel(), dtype=torch.bool) for _ in range(4))
+        length = torch.zeros(env.batch_size.numel(), dtype=torch.long)
+        for nxt, in_first in first_episode_steps(env, policy, max_steps):
+            now = in_first & nxt.get(success_key).reshape(in_first.shape)
+            touch = now | touch
+            face = now & nxt.get(("privileged", "palm_facing_object")).reshape(now.shape) | face
+            true_palm = now & nxt.get("palm_touch_strict").reshape(now.shape) | true_palm
+            contact = in_first & nxt.get(("privileged", "other_contact_object")).reshape(now.shape) | contact
+            length = length + in_first
+        succ += touch.tolist()
+        facing += [bool(f) if t else None for f, t in zip(face.tolist(), touch.tolist())]
+        strict += [bool(f) if t else None for f, t in zip(true_palm.tolist(), touch.tolist())]
+        other += contact.tolist()
+        lengths += length.tolist()
         if bar is not None:
             bar.update(min(len(succ), episodes) - bar.n)
     if bar is not None:

@@ -19,7 +19,17 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from stagewise_trl.config import require
 from stagewise_trl.specs import action_bounds
 
-__all__ = ["PerDimGaussianNoise", "NoisyActor", "make_exploration", "touch_sigma"]
+__all__ = ["PerDimGaussianNoise", "NoisyActor", "is_plain_actor", "make_exploration", "touch_sigma"]
+
+
+def is_plain_actor(actor: Any) -> bool:
+    """Whether ``actor`` is a ``TensorDictModule`` whose one output is its ``nn.Module`` applied to its in_keys (no
+    sequence, no projection onto a spec): then calling the module on tensors gives the same action, without the
+    module's per-call TensorDict bookkeeping (a measurable share of a step for the paper's small networks)."""
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    return (isinstance(actor, TensorDictModule) and not isinstance(actor, TensorDictSequential)
+            and len(actor.out_keys) == 1 and not getattr(actor, "safe", False))
 
 
 def touch_sigma(action_dim: int = 7, sigma_trans: float = 0.01, sigma_rot: float = 0.04,
@@ -86,11 +96,10 @@ def make_exploration(action_spec: Any, sigma: float | Sequence[float] | torch.Te
 
 
 class NoisyActor(TensorDictModuleBase):
-    """``TensorDictSequential(actor, noise)`` in one call, for a plain ``TensorDictModule`` actor.
+    """``TensorDictSequential(actor, noise)`` in one call, for a plain actor (:func:`is_plain_actor`).
 
     Same outputs (tests check it); it calls the actor's ``nn.Module`` on tensors and skips the
-    sequential's key bookkeeping, which is a measurable share of a collector step for the
-    paper's small networks.
+    sequential's key bookkeeping.
     """
 
     def __init__(self, actor: Any, noise: PerDimGaussianNoise) -> None:
@@ -103,11 +112,7 @@ class NoisyActor(TensorDictModuleBase):
 
     @staticmethod
     def supports(actor: Any, noise: Any) -> bool:
-        from tensordict.nn import TensorDictModule, TensorDictSequential
-
-        return (isinstance(noise, PerDimGaussianNoise) and isinstance(actor, TensorDictModule)
-                and not isinstance(actor, TensorDictSequential) and len(actor.out_keys) == 1
-                and actor.out_keys[0] == noise.action_key)
+        return isinstance(noise, PerDimGaussianNoise) and is_plain_actor(actor) and actor.out_keys[0] == noise.action_key
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self.actor.module(*[tensordict.get(k) for k in self.in_keys])

@@ -18,6 +18,7 @@ ROOT = Path(__file__).parents[1]
 # the benchmarks that need no artifact
 QUICK_RUNS = {
     "env_speed": ["--quick"],
+    "eval_speed": ["--quick"],
     "fixation_speed": ["--quick", "--robots", ""],
     "seeds_vmap": ["--quick"],
     "touch_profile": ["--quick"],

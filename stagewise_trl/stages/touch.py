@@ -438,14 +438,18 @@ class _TouchRun:
         return TransformedEnv(env, Compose(*[t.clone() for t in self.reward], blind, *extra))
 
     def eval_env(self, perturbation: float = 0.0, num_envs: int = 10, seed: int | None = None, held_out: bool = False):
-        """A factory of evaluation envs: the tests' positions (``held_out``), else the periodic evaluations'."""
+        """A factory of evaluation envs: the tests' positions (``held_out``), else the periodic evaluations'.
+
+        Without the reward's transforms: evaluations and tests count the terminal event and privileged values,
+        which the reward does not change (the policy reads the env's observations only), so it would cost each
+        step its transforms for nothing.
+        """
         cfg = self.cfg
         seed = cfg.seed + 999 if seed is None else seed
         opts = dict(self.test_options if held_out else self.periodic_options)
         if cfg.protocol == "P1":
             opts["p1_perturbation_deg"] = perturbation
-        return lambda: TransformedEnv(make_env("touch", num_envs=num_envs, seed=seed, vectorized=cfg.vectorized,
-                                               **opts), Compose(*[t.clone() for t in self.reward]))
+        return lambda: make_env("touch", num_envs=num_envs, seed=seed, vectorized=cfg.vectorized, **opts)
 
     def train(self) -> tuple[dict, float]:
         t0 = time.perf_counter()
