@@ -78,7 +78,8 @@ class ReproduceConfig:
     overrides: tuple[str, ...] = param((), "more touch.py overrides for every run (single values), e.g. "
                                            "'overrides=[\"touch.batch_size=64\"]'")
     paper_setting_dir: str = param("", "out_dir of a second grid in the paper's setting (budget=paper), shown "
-                                       "beside this one: summary.json['paper_setting'] (empty: none)")
+                                       "beside this one: summary.json['paper_setting']; several joined by ':' "
+                                       "(e.g. one per protocol; empty: none)")
     run: bool = param(True, "run the multiruns (false: aggregate the runs already under out_dir)")
     aggregate: bool = param(True, "write the results (summary.json, README.md, curves)")
 
@@ -194,7 +195,7 @@ def main(cfg: ReproduceConfig, launcher: Sequence[str] | None = None, command: s
     summary = None
     if cfg.aggregate:
         summary = aggregate(cfg.out_dir, cfg.results_dir, name=cfg.name, command=command, multiruns=shown,
-                            paper_setting_dir=cfg.paper_setting_dir or None)
+                            paper_setting_dir=cfg.paper_setting_dir.split(os.pathsep) if cfg.paper_setting_dir else None)
         for protocol, by_key in summary.items():
             if protocol not in PROTOCOLS:  # the paper setting's and other events' summaries nest deeper
                 continue

@@ -457,11 +457,12 @@ def _curves_and_videos(runs: Sequence[dict], results_dir: Path, *, prefix: str =
 
 
 def aggregate(out_dir: str | Path, results_dir: str | Path, *, name: str = "grid", command: str = "",
-              multiruns: Sequence[str] = (), paper_setting_dir: str | Path | None = None) -> dict:
+              multiruns: Sequence[str] = (),
+              paper_setting_dir: str | Path | Sequence[str | Path] | None = None) -> dict:
     """Read every stage-3 run under ``out_dir``; write summary.json, README.md, curves and videos to ``results_dir``.
 
-    ``paper_setting_dir``: a second grid's ``out_dir`` (the paper's setting, ``budget=paper``), summarised
-    under ``summary["paper_setting"]`` and shown beside this grid's rows.
+    ``paper_setting_dir``: a second grid's ``out_dir`` (the paper's setting, ``budget=paper``), or several (e.g.
+    one per protocol), summarised together under ``summary["paper_setting"]`` and shown beside this grid's rows.
     """
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
@@ -470,10 +471,14 @@ def aggregate(out_dir: str | Path, results_dir: str | Path, *, name: str = "grid
         raise FileNotFoundError(f"no stage-3 results.json under {out_dir}: run the grid first (run=true)")
     summary = summarise(runs)
     if paper_setting_dir:
-        paper_runs = _of_event(load_runs(paper_setting_dir))
-        if not paper_runs:
-            raise FileNotFoundError(f"paper_setting_dir {paper_setting_dir}: no finished touch run (results.json) "
-                                    "under it; give the out_dir of a budget=paper grid, or none")
+        folders = [paper_setting_dir] if isinstance(paper_setting_dir, (str, Path)) else list(paper_setting_dir)
+        paper_runs = []
+        for folder in folders:
+            found = _of_event(load_runs(folder))
+            if not found:
+                raise FileNotFoundError(f"paper_setting_dir {folder}: no finished touch run (results.json) "
+                                        "under it; give the out_dir of a budget=paper grid, or none")
+            paper_runs += found
         summary[PAPER_SETTING] = _summarise_event(paper_runs)
     curves, videos = _curves_and_videos(_of_event(runs), results_dir)
     if paper_setting_dir:

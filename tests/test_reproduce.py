@@ -125,16 +125,21 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
     _fake_run(paper, "r_cam", "P2", 0, 0.9, built=False, episodes=30)
     _fake_run(paper, "r_cam", "P2", 1, 0.9, built=False, episodes=25)  # seeds of different lengths: a range
     (paper / "seed0" / "r_cart_P2_ddpg" / "test_video.mp4").write_bytes(b"mp4")
+    paper_p1 = tmp_path / "paper_p1"  # the paper setting's P1 runs in a folder of their own: joined by ':'
+    _fake_run(paper_p1, "r_cam", "P1", 0, 1.0, built=False)
     out = tmp_path / "results"
     cfg = compose("reproduce", ["name=g", f"out_dir={grid}", f"results_dir={out}", "run=false",
-                                f"paper_setting_dir={paper}"])
+                                f"paper_setting_dir={paper}:{paper_p1}"])
     summary = reproduce.main(cfg, launcher=[], command="python recipes/reproduce.py name=g")
     written = json.loads((out / "summary.json").read_text())
     assert written == json.loads(json.dumps(summary, default=str).replace("NaN", "null"))
     assert set(written) == {"P1", "P2", "push", "paper_setting"} and set(written["P1"]) == {"cam", "cart", "sparse_pen"}
     assert written["paper_setting"]["P2"]["cart"]["test_success"] == [0.96]
+    assert written["paper_setting"]["P1"]["cam"]["test_success"] == [1.0]
     with pytest.raises(FileNotFoundError, match="paper_setting_dir .*no finished touch run"):
         report.aggregate(grid, tmp_path / "r2", paper_setting_dir=tmp_path / "empty")
+    with pytest.raises(FileNotFoundError, match=f"paper_setting_dir {tmp_path / 'empty'}: no finished"):
+        report.aggregate(grid, tmp_path / "r2", paper_setting_dir=[paper, tmp_path / "empty"])
     push = written["push"]["P1"]  # the push experiment's schema: cam, cart, sparse
     assert set(written["push"]) == {"P1"} and set(push) == {"cam", "sparse"}
     assert push["cam"]["test_success"] == [0.5, 0.5, 0.5] and push["cam"]["test_success_perturbed"] == [0.25] * 3
@@ -168,7 +173,7 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
     if importlib.util.find_spec("matplotlib") is not None:
         assert (out / "curves_P1.png").stat().st_size > 1000 and (out / "curves_P2.png").is_file()
         assert "![curves_P1](curves_P1.png)" in readme
-        assert (out / "paper_setting_curves_P2.png").is_file() and not (out / "paper_setting_curves_P1.png").exists()
+        assert (out / "paper_setting_curves_P2.png").is_file() and (out / "paper_setting_curves_P1.png").is_file()
     assert (out / "videos" / "paper_setting_P2_cart_seed0.mp4").read_bytes() == b"mp4"
 
 
