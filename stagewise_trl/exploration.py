@@ -23,13 +23,15 @@ __all__ = ["PerDimGaussianNoise", "NoisyActor", "is_plain_actor", "make_explorat
 
 
 def is_plain_actor(actor: Any) -> bool:
-    """Whether ``actor`` is a ``TensorDictModule`` whose one output is its ``nn.Module`` applied to its in_keys (no
-    sequence, no projection onto a spec): then calling the module on tensors gives the same action, without the
-    module's per-call TensorDict bookkeeping (a measurable share of a step for the paper's small networks)."""
+    """Whether ``actor`` is a ``TensorDictModule`` whose one output is its ``nn.Module`` called on its in_keys in order
+    (no sequence, no keyword or method mapping, no projection onto a spec): then calling the module on tensors gives
+    the same action, without the module's per-call TensorDict bookkeeping (a measurable share of a step for the
+    paper's small networks)."""
     from tensordict.nn import TensorDictModule, TensorDictSequential
 
     return (isinstance(actor, TensorDictModule) and not isinstance(actor, TensorDictSequential)
-            and len(actor.out_keys) == 1 and not getattr(actor, "safe", False))
+            and len(actor.out_keys) == 1 and not getattr(actor, "safe", False) and not getattr(actor, "_kwargs", None)
+            and getattr(actor, "method", None) is None and not getattr(actor, "method_kwargs", None))
 
 
 def touch_sigma(action_dim: int = 7, sigma_trans: float = 0.01, sigma_rot: float = 0.04,

@@ -66,3 +66,22 @@ def test_noisy_actor_equals_sequential():
             noise.load_state_dict(state)
             b = seq(obs.clone())["action"]
         assert torch.equal(a, b)
+
+
+def test_only_an_actor_whose_output_is_its_module_on_its_in_keys_is_called_on_tensors():
+    """is_plain_actor decides where NoisyActor and the evaluations call the network directly: any mapping the
+    TensorDictModule would do between keys and the network (keywords, a method, a projection) keeps it whole."""
+    from tensordict.nn import TensorDictModule
+    from torch import nn
+    from torchrl.modules import Actor
+
+    from stagewise_trl.exploration import is_plain_actor
+
+    net = make_touch_actor(SPEC).module
+    assert is_plain_actor(make_touch_actor(SPEC))
+    assert not is_plain_actor(TensorDictSequential(make_touch_actor(SPEC)))
+    assert not is_plain_actor(Actor(net, in_keys=["q_camera", "q_robot"], spec=SPEC, safe=True))
+    assert not is_plain_actor(TensorDictModule(net, in_keys={"camera": "q_camera", "robot": "q_robot"},
+                                               out_keys=["action"]))
+    assert not is_plain_actor(TensorDictModule(nn.Linear(10, 7), in_keys=["x"], out_keys=["action"], method="forward"))
+    assert not is_plain_actor(TensorDictModule(nn.Linear(10, 14), in_keys=["x"], out_keys=["action", "scale"]))
