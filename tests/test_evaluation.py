@@ -57,6 +57,12 @@ def _policies():
     return {"plain actor": lambda: actor, "policy(td)": lambda: SeededSweepPolicy(spec, seed=1)}
 
 
+def _first_episode_mask(roll: TensorDictBase) -> torch.Tensor:
+    """[robots, steps]: the steps of a stacked rollout up to and including each robot's first done."""
+    done = roll["next", "done"].squeeze(-1)
+    return (done.cumsum(-1) - done.long()) == 0
+
+
 def _reference_rollouts(policy, rounds: int) -> list[TensorDictBase]:
     env = _env()
     env.set_seed(11)
@@ -79,10 +85,8 @@ def test_first_episode_steps_takes_the_rollouts_steps_and_masks_each_robots_firs
         for key in ("q_robot", "q_camera", "done", "palm_touch", ("privileged", "object_pos")):
             stepped = torch.stack([nxt.get(key) for nxt, _ in steps], dim=1)
             assert torch.equal(stepped, roll["next", key]), key  # the second round: the streams continued alike
-        done = roll["next", "done"].squeeze(-1)
-        in_first = (done.cumsum(-1) - done.long()) == 0
-        assert torch.equal(torch.stack([mask for _, mask in steps], dim=1), in_first)
-        assert done.sum() >= 2 * ROBOTS  # later episodes ran: their resets are part of what must match
+        assert torch.equal(torch.stack([mask for _, mask in steps], dim=1), _first_episode_mask(roll))
+        assert roll["next", "done"].sum() >= 2 * ROBOTS  # later episodes ran: their resets are part of what must match
     env.close()
 
 
@@ -93,8 +97,7 @@ def test_episode_success_and_touch_test_count_the_first_episodes_of_the_rollouts
     reference = _reference_rollouts(SeededSweepPolicy(spec, seed=1), rounds)
     succ, length, facing, other = [], [], [], []
     for roll in reference:
-        done = roll["next", "done"].squeeze(-1)
-        first = (done.cumsum(-1) - done.long()) == 0
+        first = _first_episode_mask(roll)
         touch = roll["next", "palm_touch"].squeeze(-1) & first
         face = roll["next", "privileged", "palm_facing_object"].squeeze(-1)
         succ += touch.any(-1).tolist()
