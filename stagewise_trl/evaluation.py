@@ -82,13 +82,15 @@ def nested_key(text: str | tuple) -> Any:
     return parts[0] if len(parts) == 1 else parts
 
 
-def first_episode_steps(env: EnvBase, policy: Callable, max_steps: int):
+def first_episode_steps(env: EnvBase, policy: Callable, max_steps: int, *, stop_after: int | None = None):
     """One rollout of a batched env, step by step, as ``env.rollout(max_steps, policy, break_when_any_done=False)``
     takes it (the same reset and auto-resets, so the same draws and the same episodes), without stacking the steps.
 
     Yields each step's ``next`` entries and the mask of the envs still in their first episode at that step (the
     step that ends it included). Every step is taken even after every first episode has ended: the later
     episodes' resets draw from the envs' random streams, which the next rollout's episodes continue from.
+    ``stop_after=k`` ends the rollout once the first ``k`` envs' first episodes have ended: for the last rollout
+    before the env is reseeded or closed, whose later draws no episode reads (the same counts, fewer steps).
     A plain actor (:func:`~stagewise_trl.exploration.is_plain_actor`) is called on tensors.
     """
     if is_plain_actor(policy):
@@ -112,6 +114,8 @@ def first_episode_steps(env: EnvBase, policy: Callable, max_steps: int):
                 nxt = out.get("next")
         yield nxt, in_first
         in_first = in_first & ~nxt.get("done").reshape(n)
+        if stop_after is not None and not in_first[:stop_after].any():
+            return
 
 
 class EpisodeSuccess:
@@ -163,7 +167,9 @@ class EpisodeSuccess:
                 else:
                     hit = torch.zeros(env.batch_size.numel(), dtype=torch.bool)
                     length = torch.zeros(env.batch_size.numel(), dtype=torch.long)
-                    for nxt, in_first in first_episode_steps(env, policy, self.max_steps):
+                    # the env is reseeded at the next call: its last rollout stops with the episodes it counts
+                    last = episodes - len(successes) if episodes - len(successes) <= len(hit) else None
+                    for nxt, in_first in first_episode_steps(env, policy, self.max_steps, stop_after=last):
                         hit = in_first & nxt.get(self.success_key).reshape(in_first.shape) | hit
                         length = length + in_first
                     successes += hit.tolist()
@@ -378,7 +384,8 @@ def touch_test(policy, env_fn: Callable[[], EnvBase], *, episodes: int, seed: in
         # per robot, over its first episode
         touch, face, true_palm, contact = (torch.zeros(env.batch_size.numel(), dtype=torch.bool) for _ in range(4))
         length = torch.zeros(env.batch_size.numel(), dtype=torch.long)
-        for nxt, in_first in first_episode_steps(env, policy, max_steps):
+        left = episodes - len(succ)  # the env is closed after the test: its last rollout stops with its episodes
+        for nxt, in_first in first_episode_steps(env, policy, max_steps, stop_after=left if left <= len(length) else None):
             now = in_first & nxt.get(success_key).reshape(in_first.shape)
             touch = now | touch
             face = now & nxt.get(("privileged", "palm_facing_object")).reshape(now.shape) | face

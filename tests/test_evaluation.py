@@ -63,9 +63,9 @@ def _first_episode_mask(roll: TensorDictBase) -> torch.Tensor:
     return (done.cumsum(-1) - done.long()) == 0
 
 
-def _reference_rollouts(policy, rounds: int) -> list[TensorDictBase]:
+def _reference_rollouts(policy, rounds: int, seed: int = 11) -> list[TensorDictBase]:
     env = _env()
-    env.set_seed(11)
+    env.set_seed(seed)
     rolls = [env.rollout(ROLLOUT, policy, break_when_any_done=False) for _ in range(rounds)]
     env.close()
     return rolls
@@ -119,3 +119,34 @@ def test_episode_success_and_touch_test_count_the_first_episodes_of_the_rollouts
     assert tested["episode_length"] == periodic["episode_length"]
     assert tested["palm_facing_share"] == pytest.approx(sum(facing) / len(facing))
     assert tested["other_link_contact_rate"] == pytest.approx(sum(other) / episodes)
+
+
+def test_the_last_rollout_stops_with_the_episodes_it_counts_and_changes_no_count():
+    """``stop_after``: the steps stop once the counted robots' first episodes have ended; an evaluation whose last
+    rollout stops so counts what full rollouts count, and so does the next one (the env is reseeded per call)."""
+    spec = _one_robot_spec()
+    reference = _reference_rollouts(SeededSweepPolicy(spec, seed=1), rounds=1)[0]
+    first = _first_episode_mask(reference)
+    env = _env()
+    env.set_seed(11)
+    steps = list(first_episode_steps(env, SeededSweepPolicy(spec, seed=1), ROLLOUT, stop_after=3))
+    env.close()
+    assert len(steps) == int(first[:3].sum(-1).max()) < ROLLOUT  # the step that ended the last of the 3 counted
+    for (nxt, mask), step in zip(steps, range(len(steps))):
+        assert torch.equal(nxt.get("q_robot"), reference["next", "q_robot"][:, step])
+        assert torch.equal(mask, first[:, step])
+
+    episodes = 2 * ROBOTS + 3  # the last of 3 rollouts counts 3 robots
+    evaluation = EpisodeSuccess(_env, max_steps=ROLLOUT)
+    for seed in (11, 12):  # the second evaluation follows an early-stopped one on the same env
+        rolls = _reference_rollouts(SeededSweepPolicy(spec, seed=seed), rounds=3, seed=seed)
+        masks = [_first_episode_mask(roll) for roll in rolls]
+        succ = torch.cat([(roll["next", "palm_touch"].squeeze(-1) & m).any(-1) for roll, m in zip(rolls, masks)])
+        length = torch.cat([m.sum(-1) for m in masks])
+        expected = {"success_rate": succ[:episodes].float().mean().item(),
+                    "episode_length": length[:episodes].float().mean().item()}
+        got = evaluation(SeededSweepPolicy(spec, seed=seed), episodes=episodes, seed=seed)
+        assert got == pytest.approx(expected, abs=1e-12)
+        tested = touch_test(SeededSweepPolicy(spec, seed=seed), _env, episodes=episodes, seed=seed, max_steps=ROLLOUT)
+        assert (tested["success_rate"], tested["episode_length"]) == pytest.approx(tuple(expected.values()), abs=1e-12)
+    evaluation.close()
