@@ -132,7 +132,7 @@ def test_the_last_rollout_stops_with_the_episodes_it_counts_and_changes_no_count
     steps = list(first_episode_steps(env, SeededSweepPolicy(spec, seed=1), ROLLOUT, stop_after=3))
     env.close()
     assert len(steps) == int(first[:3].sum(-1).max()) < ROLLOUT  # the step that ended the last of the 3 counted
-    for (nxt, mask), step in zip(steps, range(len(steps))):
+    for step, (nxt, mask) in enumerate(steps):
         assert torch.equal(nxt.get("q_robot"), reference["next", "q_robot"][:, step])
         assert torch.equal(mask, first[:, step])
 
