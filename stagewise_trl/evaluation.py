@@ -167,8 +167,8 @@ class EpisodeSuccess:
                 else:
                     hit = torch.zeros(env.batch_size.numel(), dtype=torch.bool)
                     length = torch.zeros(env.batch_size.numel(), dtype=torch.long)
-                    # the env is reseeded at the next call: its last rollout stops with the episodes it counts
-                    last = episodes - len(successes) if episodes - len(successes) <= len(hit) else None
+                    left = episodes - len(successes)  # the env is reseeded at the next call: its last rollout
+                    last = left if left <= len(hit) else None  # stops with the episodes it counts
                     for nxt, in_first in first_episode_steps(env, policy, self.max_steps, stop_after=last):
                         hit = in_first & nxt.get(self.success_key).reshape(in_first.shape) | hit
                         length = length + in_first
