@@ -73,7 +73,7 @@ def test_the_benchmarks_that_read_a_trained_stage_run_on_one(tiny_stages):
 
 
 @pytest.mark.slow
-def test_the_hand_eye_refit_runs_on_a_stage_2_artifact(tmp_path):
+def test_the_hand_eye_benchmarks_run_on_a_stage_2_artifact(tmp_path):
     from stagewise_trl.stages.fixation import HandFixationConfig, run_hand_fixation
 
     stage2 = run_hand_fixation(HandFixationConfig(
@@ -83,6 +83,7 @@ def test_the_hand_eye_refit_runs_on_a_stage_2_artifact(tmp_path):
         checkpoint_every_frames=32, buffer_size=500, batch_size=8, channels=4, keypoints=2, wandb_mode="disabled",
         progress=False))
     _assert_runs_and_prints_its_summary_line("hand_eye_refit", "--artifact", stage2["artifact"], "--quick")
+    _assert_runs_and_prints_its_summary_line("hand_eye_targets", "--artifact", stage2["artifact"], "--quick")
 
 
 def test_touch_speed_times_the_recipes_own_p2_stage_3_against_the_papers_learner():

@@ -262,6 +262,22 @@ def test_td3_actor_gradient_is_inverted_like_ddpg():
     assert loss.policy_noise == pytest.approx(0.2 * half) and loss.noise_clip == pytest.approx(0.5 * half)
 
 
+def test_td3_target_noise_share_sets_the_smoothing_and_ddpg_refuses_it():
+    from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update, make_td3_update
+
+    half = float(((SPEC.space.high - SPEC.space.low) / 2).mean())
+    update = make_td3_update(make_touch_actor(SPEC), make_touch_critic(SPEC), SPEC, DDPGConfig(target_noise_share=0.1))
+    assert update.loss.policy_noise == pytest.approx(0.1 * half) and update.loss.noise_clip == pytest.approx(0.25 * half)
+    draws = update.loss.target_noise(torch.zeros(20_000, 7))
+    assert draws.abs().max() <= 0.25 * half + 1e-7 and draws.std() == pytest.approx(0.1 * half, rel=0.05)
+    assert update.hparams()["target_noise_share"] == 0.1
+    assert "target_noise_share" not in make_td3_update(make_touch_actor(SPEC), make_touch_critic(SPEC), SPEC).hparams()
+    with pytest.raises(ValueError, match="target_noise_share=0.1 is TD3's"):
+        make_ddpg_update(make_touch_actor(SPEC), make_touch_critic(SPEC), SPEC, DDPGConfig(target_noise_share=0.1))
+    with pytest.raises(ValueError, match="target_noise_share must be >= 0"):
+        DDPGConfig(target_noise_share=-0.1)
+
+
 # -- torch.compile: the same numbers, and a failed compilation falls back to eager ---------------------
 def _update_pair(compile_second: bool, algorithm: str = "ddpg"):
     import copy

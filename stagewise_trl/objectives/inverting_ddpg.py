@@ -315,20 +315,20 @@ class InvertingGradientTD3Loss(_LeanCache, TD3Loss):
     (:func:`invert_action_in`), inserted between the actor and the (detached) first critic. Delayed
     actor updates are the update object's job (``policy_delay`` in
     :func:`stagewise_trl.objectives.update.make_td3_update`). Target-policy noise is in action units:
-    ``policy_noise`` and ``noise_clip`` default to 0.2 / 0.5 of the action half-range (Fujimoto et
-    al. use 0.2 / 0.5 for actions in [-1, 1]; our choice to scale them to the bounds).
+    ``policy_noise`` and ``noise_clip`` default to ``noise_share`` and 2.5 ``noise_share`` of the action
+    half-range (Fujimoto et al. use 0.2 / 0.5 for actions in [-1, 1]; our choice to scale them to the bounds).
     """
 
     def __init__(self, actor_network: TensorDictModule, qvalue_network: TensorDictModule, *,
                  action_spec: Any = None, low: torch.Tensor | None = None, high: torch.Tensor | None = None,
                  action_key: Any = "action", policy_noise: float | None = None, noise_clip: float | None = None,
-                 fast: bool = True, **kwargs: Any) -> None:
+                 noise_share: float = 0.2, fast: bool = True, **kwargs: Any) -> None:
         holder = nn.Module()
         register_bounds(holder, actor_network, action_spec, low, high, action_key)
         half = float(((holder.action_high - holder.action_low) / 2).mean())
         super().__init__(actor_network, qvalue_network, bounds=(holder.action_low, holder.action_high),
-                         policy_noise=0.2 * half if policy_noise is None else policy_noise,
-                         noise_clip=0.5 * half if noise_clip is None else noise_clip, **kwargs)
+                         policy_noise=noise_share * half if policy_noise is None else policy_noise,
+                         noise_clip=2.5 * noise_share * half if noise_clip is None else noise_clip, **kwargs)
         self.action_key = action_key
         self.register_buffer("action_low", holder.action_low)
         self.register_buffer("action_high", holder.action_high)

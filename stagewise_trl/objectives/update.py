@@ -59,6 +59,9 @@ class DDPGConfig:
                                        "reached linearly over the run (its episodes, else its frames; our choice: 1, "
                                        "constant, as the paper)", legacy=1.0)
     loss_function: str = param("l2", "critic TD loss: l2 | smooth_l1 | l1 (our choice)", legacy="l2")
+    target_noise_share: float = param(0.2, "TD3 only: the target-policy noise's sigma as a share of the action "
+                                           "half-range, clipped at 2.5 sigma (Fujimoto et al.: 0.2 and 0.5 for actions "
+                                           "in [-1, 1]; our choice to scale them to the bounds)", legacy=0.2)
     fast_loss: bool = param(True, "lean tensor path in the loss (same numbers, ~1.5x faster updates; our choice)",
                             legacy=True)
     compile: str = param("false", "torch.compile the update's losses and gradients in one graph: "
@@ -72,6 +75,7 @@ class DDPGConfig:
         require(self.actor_lr > 0 and self.critic_lr > 0, "learning rates must be > 0")
         require(self.critic_weight_decay >= 0, "critic_weight_decay must be >= 0")
         require(0.0 < self.lr_final_share <= 1.0, f"lr_final_share must be in (0, 1], got {self.lr_final_share}")
+        require(self.target_noise_share >= 0.0, f"target_noise_share must be >= 0, got {self.target_noise_share}")
         choice("loss_function", self.loss_function, ("l2", "smooth_l1", "l1"))
         self.compile = str(self.compile).lower()  # a bool from Python or YAML reads as its name
         choice("compile", self.compile, COMPILE_MODES)
@@ -268,7 +272,7 @@ class DDPGUpdate:
 
 # Fields added after the update's resume key was first written: in the key only away from their legacy
 # value, so the checkpoints and stage caches made before them still match.
-_LATER_FIELDS = ("lr_final_share",)
+_LATER_FIELDS = ("lr_final_share", "target_noise_share")
 
 
 def _hparams(config: DDPGConfig) -> dict:
@@ -285,6 +289,9 @@ def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_s
     ``planned_updates``: the run's length, which ``compile=auto`` decides on.
     """
     config = config or DDPGConfig()
+    if config.target_noise_share != DDPGConfig.target_noise_share:
+        raise ValueError(f"target_noise_share={config.target_noise_share} is TD3's target-policy noise; DDPG has none "
+                         "(use algorithm=td3, or leave it at its default 0.2)")
     loss = InvertingGradientDDPGLoss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
                                      fast=config.fast_loss, **loss_kwargs)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
@@ -304,7 +311,7 @@ def make_td3_update(actor: TensorDictModule, critic: TensorDictModule, action_sp
     """
     config = config or DDPGConfig()
     loss = InvertingGradientTD3Loss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
-                                    fast=config.fast_loss, **loss_kwargs)
+                                    fast=config.fast_loss, **{"noise_share": config.target_noise_share, **loss_kwargs})
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
     return DDPGUpdate(loss, actor_lr=config.actor_lr, critic_lr=config.critic_lr, tau=config.tau,
                       critic_weight_decay=config.critic_weight_decay, policy_delay=policy_delay,

@@ -462,10 +462,12 @@ def load_fixation_policy(path: str | Path, target: str = "object", *, image_size
     return actor.eval(), payload
 
 
-def policy_config(payload: dict[str, Any], **overrides: Any) -> ObjectFixationConfig:
-    """The policy's MDP and networks as a stage-1/2 artifact's payload saved them (``overrides`` on top)."""
+def policy_config(payload: dict[str, Any], cls: type[ObjectFixationConfig] | None = None,
+                  **overrides: Any) -> ObjectFixationConfig:
+    """The policy's MDP and networks as a stage-1/2 artifact's payload saved them (``overrides`` on top), as a
+    ``cls`` (default :class:`ObjectFixationConfig`; :class:`HandFixationConfig` for stage 2's env)."""
     env, nets = payload["env"], payload["networks"]
-    return ObjectFixationConfig(**{
+    return (cls or ObjectFixationConfig)(**{
         "image_size": env["image_size"], "action_bound": env["action_bound"], "episode_length": env["episode_length"],
         "policy_image_size": nets["policy_image_size"], "channels": nets["channels"], "keypoints": nets["keypoints"],
         "conv_precision": nets.get("conv_precision", "fp32"),  # as trained (older artifacts: fp32)
