@@ -61,10 +61,12 @@ from stagewise_trl.replay import (
     sample_minibatches,
 )
 
-__all__ = ["TrainerConfig", "OffPolicyTrainer", "Evaluation", "find_nonfinite", "load_policy", "make_replay_buffer",
+__all__ = ["BEST_PICKS", "TrainerConfig", "OffPolicyTrainer", "Evaluation", "find_nonfinite", "load_policy", "make_replay_buffer",
            "resume_key"]
 
 log = logging.getLogger("stagewise_trl.trainer")
+
+BEST_PICKS = ("latest", "window_best")
 
 @dataclasses.dataclass
 class TrainerConfig:
@@ -92,6 +94,10 @@ class TrainerConfig:
                                       "policies are never its best skips their evaluations)", legacy=0)
     best_window: int = param(1, "evaluations averaged into the score the best policy is picked on (our choice: 1, "
                                 "each alone; more tells policies apart beyond one evaluation's noise)", legacy=1)
+    best_pick: str = param("latest", "the policy a new best score keeps: latest (the one just evaluated) | "
+                                     "window_best (of the best_window evaluations behind the score, the policy whose "
+                                     "own evaluation is highest, the latest among ties); the same at best_window=1 "
+                                     "(our choice: latest)", legacy="latest")
     policy_average: float = param(0.0, "weight of each update in an exponential average of the actor's parameters, "
                                        "which is then the policy evaluated, picked as the best and saved as the "
                                        "last (our choice: 0, the actor itself; 1e-3 spans about 1000 updates)",
@@ -127,6 +133,7 @@ class TrainerConfig:
         require(0 <= self.eval_after_frames <= self.total_frames,
                 f"eval_after_frames={self.eval_after_frames} must lie in [0, total_frames={self.total_frames}]")
         require(self.best_window >= 1, f"best_window must be >= 1, got {self.best_window}")
+        choice("best_pick", self.best_pick, BEST_PICKS)
         require(self.total_episodes >= 0 and self.eval_every_episodes >= 0,
                 f"total_episodes and eval_every_episodes must be >= 0, got {self.total_episodes}, "
                 f"{self.eval_every_episodes}")
@@ -231,6 +238,8 @@ class OffPolicyTrainer:
         self.episodes = 0
         self.eval_history: list[dict] = []
         self.best_score = -math.inf
+        # best_pick=window_best: (own score, frames, policy state) of the evaluations the next score averages
+        self.window_policies: list[tuple[float, int, dict]] = []
         self.collapse_warned = False
         self.next_eval = config.eval_every_episodes or config.eval_every_frames  # episodes or frames (config)
         if not config.eval_every_episodes:  # the first evaluation on the schedule at or after eval_after_frames
@@ -256,7 +265,7 @@ class OffPolicyTrainer:
             "frames": self.frames, "update_credit": self.update_credit, "episodes": self.episodes,
             "eval_history": list(self.eval_history),
             "best_score": self.best_score, "next_eval": self.next_eval, "next_checkpoint": self.next_checkpoint,
-            "collapse_warned": self.collapse_warned,
+            "collapse_warned": self.collapse_warned, "window_policies": list(self.window_policies),
             "replay": replay_state(self.replay) if self.config.checkpoint_replay else None,
             "rng": _rng_state(),
             "extra": {name: obj.state_dict() for name, obj in self.extra_state.items()},
@@ -274,6 +283,7 @@ class OffPolicyTrainer:
         self.frames, self.update_credit, self.episodes = int(p["frames"]), float(p["update_credit"]), int(p["episodes"])
         self.eval_history, self.best_score = list(p["eval_history"]), float(p["best_score"])
         self.collapse_warned = bool(p.get("collapse_warned", False))  # older checkpoints: not yet warned
+        self.window_policies = list(p.get("window_policies", []))  # older checkpoints: best_pick=latest only
         self.next_eval, self.next_checkpoint = int(p["next_eval"]), int(p["next_checkpoint"])
         if p["replay"] is not None:
             load_replay_state(self.replay, p["replay"])
@@ -308,10 +318,13 @@ class OffPolicyTrainer:
         window = [h[name] for h in self.eval_history[-(self.config.best_window - 1):]] \
             if self.config.best_window > 1 else []
         score = float(np.mean([*window, float(res[name])]))
+        if self.config.best_pick == "window_best":
+            state = {k: v.detach().clone() for k, v in self.kept_actor.state_dict().items()}
+            self.window_policies = [*self.window_policies, (float(res[name]), self.frames, state)][-self.config.best_window:]
         if score > self.best_score:
             self.best_score = score
-            save_artifact(self.best_policy_path, {"actor": self.kept_actor.state_dict(), name: score,
-                                                  "score_name": name, "frames": self.frames},
+            actor, frames = self._best_of_window()
+            save_artifact(self.best_policy_path, {"actor": actor, name: score, "score_name": name, "frames": frames},
                           kind="policy", config=self.full_config)
         drop = self.best_score - score
         self.eval_history.append({"frames": self.frames, "episodes": self.episodes, **{k: float(v) for k, v in res.items()},
@@ -321,6 +334,14 @@ class OffPolicyTrainer:
         metrics.update({f"eval/best_{name}": self.best_score, "eval/drop_from_best": drop, "eval/score": score})
         self.loggers.log(metrics, self.frames)
         return metrics
+
+    def _best_of_window(self) -> tuple[dict, int]:
+        """The policy a new best score keeps (``best_pick``) and the frames of its evaluation: with window_best, a
+        window whose mean rose because a poor evaluation left it keeps its best member, not the latest."""
+        if self.config.best_pick == "latest":
+            return self.kept_actor.state_dict(), self.frames
+        _, frames, state = max(reversed(self.window_policies), key=lambda entry: entry[0])  # ties: the latest
+        return state, frames
 
     def _warn_if_collapsed(self, score: float, drop: float, *, episodes: int) -> None:
         """Warn once per run, when the score fell ``collapse_drop`` below the best and beyond twice the noise of

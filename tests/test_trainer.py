@@ -135,6 +135,41 @@ def test_the_best_policy_is_picked_on_the_mean_of_the_last_evaluations(tmp_path)
     assert trainer.eval_history[-1]["score"] == pytest.approx(mean)
 
 
+class ScriptedScores:
+    """An evaluation reading its scores off a list: the selection rule under test sees chosen values."""
+
+    score_name, collapse_drop = "success_rate", 0.5
+
+    def __init__(self, scores):
+        self.scores = list(scores)
+
+    def __call__(self, policy, *, episodes, seed):
+        return {"success_rate": self.scores.pop(0)}
+
+
+@pytest.mark.parametrize("pick, kept", [("latest", 4), ("window_best", 2)])
+def test_a_window_whose_mean_rose_as_a_poor_evaluation_left_keeps_its_best_member(tmp_path, pick, kept):
+    # evaluations 0.0 0.0 0.8 0.7 0.1: the mean of 3 peaks at the last one (0.533), as a 0.0 leaves the window;
+    # latest keeps the policy that just read 0.1, window_best the one that read 0.8
+    trainer = make_toy_trainer(_config(tmp_path, best_window=3, best_pick=pick),
+                               evaluation=ScriptedScores([0.0, 0.0, 0.8, 0.7, 0.1]))
+    marker = next(trainer.actor.parameters())
+    for i in range(5):
+        with torch.no_grad():
+            marker.fill_(float(i))  # each evaluation sees a policy of its own
+        trainer.frames = 100 * (i + 1)
+        trainer._run_eval()
+        if i == 3 and pick == "window_best":  # a resumed run keeps the window's policies
+            trainer.save_checkpoint()
+            trainer.window_policies = []
+            trainer.load_checkpoint()
+    assert trainer.best_score == pytest.approx(1.6 / 3)
+    best = load_policy(tmp_path / "run" / "best_policy.pt", trainer.actor)
+    assert float(marker.detach().flatten()[0]) == float(kept) and best["frames"] == 100 * (kept + 1)
+    with pytest.raises(ConfigError, match="best_pick"):
+        _config(tmp_path, best_pick="first")
+
+
 def test_no_evaluation_runs_before_eval_after_frames(tmp_path):
     cfg = _config(tmp_path, total_frames=1000, eval_every_frames=200, eval_after_frames=500, eval_episodes=2)
     summary = make_toy_trainer(cfg).train()

@@ -48,7 +48,7 @@ from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update, make_t
 from stagewise_trl.stages.fixation import privileged_leaves
 from stagewise_trl.tasks import PROTOCOLS, make_env, scene
 from stagewise_trl.tasks.touch import EVENT_FLAGS, PUSH_DIRECTION, PUSH_DISTANCE, TOUCH_EVENTS, check_push
-from stagewise_trl.trainer import OffPolicyTrainer, TrainerConfig, load_policy, make_replay_buffer
+from stagewise_trl.trainer import BEST_PICKS, OffPolicyTrainer, TrainerConfig, load_policy, make_replay_buffer
 from stagewise_trl.transforms import (
     C_CAM,
     CameraSpaceShaping,
@@ -138,6 +138,9 @@ class TouchConfig:
     best_window: int = param(3, "evaluations averaged into the score the best policy is picked on (our choice: 3, "
                                 "60 episodes: one 20-episode evaluation moves by ±0.1 between equal policies)",
                              legacy=1)
+    best_pick: str = param("latest", "the policy a new best score keeps (TrainerConfig.best_pick): latest | "
+                                     "window_best (our choice: latest; the push budget: window_best, its policies "
+                                     "swing between 0 and 1 from one evaluation to the next)", legacy="latest")
     policy_average: float = param(0.0, "weight of each update in the average of the actor's parameters that is "
                                        "evaluated and kept as the best and last policy (our choice: 0, the actor; "
                                        "the trainer's policy_average)", legacy=0.0)
@@ -160,6 +163,7 @@ class TouchConfig:
         choice("algorithm", self.algorithm, ALGORITHMS)
         choice("ball", self.ball, BALLS)
         choice("touch_event", self.touch_event, TOUCH_EVENTS)
+        choice("best_pick", self.best_pick, BEST_PICKS)
         choice("wandb_mode", self.wandb_mode, WANDB_MODES)
         counts = {name: 1 for name in ("train_episodes", "num_envs", "episode_length", "backtrack_buffer",
                                         "eval_every_episodes", "eval_episodes", "window", "threads",
@@ -207,7 +211,7 @@ class TouchConfig:
             init_random_frames=self._frames(self.init_random_episodes) if self.init_random_episodes else 0,
             updates_per_frame=self.updates_per_frame, batch_size=self.batch_size, buffer_size=self.buffer_size,
             eval_every_frames=every, eval_episodes=self.eval_episodes, best_window=self.best_window,
-            policy_average=self.policy_average, checkpoint_every_frames=min(total, 5 * every),
+            best_pick=self.best_pick, policy_average=self.policy_average, checkpoint_every_frames=min(total, 5 * every),
             log_every_frames=every, out_dir=str(Path(self.out_dir) / "train"),
             exp_name=f"touch_{self.reward}_{self.protocol}_{self.algorithm}", wandb_mode=self.wandb_mode,
             wandb_group=self.wandb_group, wandb_project=self.wandb_project, wandb_entity=self.wandb_entity,
