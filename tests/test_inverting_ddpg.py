@@ -272,8 +272,13 @@ def test_td3_target_noise_share_sets_the_smoothing_and_ddpg_refuses_it():
     assert draws.abs().max() <= 0.25 * half + 1e-7 and draws.std() == pytest.approx(0.1 * half, rel=0.05)
     assert update.hparams()["target_noise_share"] == 0.1
     assert "target_noise_share" not in make_td3_update(make_touch_actor(SPEC), make_touch_critic(SPEC), SPEC).hparams()
-    with pytest.raises(ValueError, match="target_noise_share=0.1 is TD3's"):
+    with pytest.raises(ValueError, match="target_noise_share=0.1 is TD3's target-policy noise; ddpg has none"):
         make_ddpg_update(make_touch_actor(SPEC), make_touch_critic(SPEC), SPEC, DDPGConfig(target_noise_share=0.1))
+    from stagewise_trl.stages.touch import TouchConfig
+
+    with pytest.raises(ValueError, match="ddpg has none"):  # at start-up, before any stage trains
+        TouchConfig(algorithm="ddpg", ddpg=DDPGConfig(target_noise_share=0.1))
+    TouchConfig(algorithm="td3", ddpg=DDPGConfig(target_noise_share=0.1))
     with pytest.raises(ValueError, match="target_noise_share must be >= 0"):
         DDPGConfig(target_noise_share=-0.1)
 

@@ -82,6 +82,12 @@ class DDPGConfig:
         require(self.fast_loss or self.compile != "true",
                 "compile=True compiles the lean loss's update: it needs fast_loss=True")
 
+    def check_algorithm(self, algorithm: str) -> None:
+        """Refuse a TD3-only field set away from its default for another algorithm (at start-up, by the stages)."""
+        require(algorithm == "td3" or self.target_noise_share == DDPGConfig.target_noise_share,
+                f"target_noise_share={self.target_noise_share} is TD3's target-policy noise; {algorithm} has none "
+                f"(use algorithm=td3, or leave it at its default {DDPGConfig.target_noise_share})")
+
     def compiles(self, planned_updates: int | None = None) -> bool:
         """Whether the update runs compiled: compile=true, or auto for a run planned long enough."""
         if self.compile == "auto":
@@ -289,9 +295,7 @@ def make_ddpg_update(actor: TensorDictModule, critic: TensorDictModule, action_s
     ``planned_updates``: the run's length, which ``compile=auto`` decides on.
     """
     config = config or DDPGConfig()
-    if config.target_noise_share != DDPGConfig.target_noise_share:
-        raise ValueError(f"target_noise_share={config.target_noise_share} is TD3's target-policy noise; DDPG has none "
-                         "(use algorithm=td3, or leave it at its default 0.2)")
+    config.check_algorithm("ddpg")
     loss = InvertingGradientDDPGLoss(actor, critic, action_spec=action_spec, loss_function=config.loss_function,
                                      fast=config.fast_loss, **loss_kwargs)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)

@@ -164,6 +164,7 @@ class TouchConfig:
         choice("ball", self.ball, BALLS)
         choice("touch_event", self.touch_event, TOUCH_EVENTS)
         choice("best_pick", self.best_pick, BEST_PICKS)
+        self.ddpg.check_algorithm(self.algorithm)
         choice("wandb_mode", self.wandb_mode, WANDB_MODES)
         counts = {name: 1 for name in ("train_episodes", "num_envs", "episode_length", "backtrack_buffer",
                                         "eval_every_episodes", "eval_episodes", "window", "threads",
