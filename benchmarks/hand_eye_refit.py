@@ -37,10 +37,19 @@ from stagewise_trl.models.mlp import HandEyeMLP
 from stagewise_trl.stages.fixation import ARTIFACT_KIND, HandFixationConfig
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_stage2_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--stages`` / ``--artifact``: where a benchmark reads stage 2's artifact (:func:`stage2_artifact`)."""
     parser.add_argument("--stages", default="runs/touch/seed0/stages", help="a seed's stage cache")
     parser.add_argument("--artifact", default="", help="stage 2's artifact (default: <stages>/stage2/hand_fixation.pt)")
+
+
+def stage2_artifact(args: argparse.Namespace) -> Path:
+    return Path(args.artifact) if args.artifact else Path(args.stages) / "stage2" / "hand_fixation.pt"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_stage2_arguments(parser)
     parser.add_argument("--steps", type=int, default=20_000, help="steps of each refit")
     parser.add_argument("--poses", type=int, default=500, help="held-out arm poses of the test (stage 2's: 500)")
     parser.add_argument("--hidden", default="10x5", help="the fresh net's hidden sizes, e.g. 32x32 (default: the paper's)")
@@ -49,8 +58,7 @@ def main() -> None:
     steps, poses = (50, 20) if args.quick else (args.steps, args.poses)
     torch.set_num_threads(1)
 
-    artifact = load_artifact(args.artifact or Path(args.stages) / "stage2" / "hand_fixation.pt",
-                             kind=ARTIFACT_KIND["hand"])
+    artifact = load_artifact(stage2_artifact(args), kind=ARTIFACT_KIND["hand"])
     config, hand_eye = artifact["config"], artifact["payload"]["hand_eye"]
     data = hand_eye["dataset"]
     seed = int(config.get("seed", 0))

@@ -29,9 +29,9 @@ import stagewise_trl  # noqa: F401
 
 # isort: split
 import argparse
-from pathlib import Path
 
 import torch
+from hand_eye_refit import add_stage2_arguments, stage2_artifact  # this folder's scripts: the same arguments
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from stagewise_trl.artifacts import load_artifact
@@ -54,14 +54,13 @@ def offsets(td, keys, centre: float) -> torch.Tensor:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--stages", default="runs/touch/seed0/stages", help="a seed's stage cache")
-    parser.add_argument("--artifact", default="", help="stage 2's artifact (default: <stages>/stage2/hand_fixation.pt)")
+    add_stage2_arguments(parser)
     parser.add_argument("--rollouts", type=int, default=8, help="rollouts of 10 scenes each")
     parser.add_argument("--seed", type=int, default=7, help="the scenes' seed (not a training seed)")
     parser.add_argument("--quick", action="store_true", help="a smoke run: one rollout")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    path = args.artifact or Path(args.stages) / "stage2" / "hand_fixation.pt"
+    path = stage2_artifact(args)
     actor, payload = load_fixation_policy(path, "hand")
     threshold = load_artifact(path, kind=ARTIFACT_KIND["hand"])["config"].get("sample_threshold")
     cfg = policy_config(payload, HandFixationConfig, **({} if threshold is None else {"sample_threshold": threshold}))

@@ -61,8 +61,8 @@ from stagewise_trl.replay import (
     sample_minibatches,
 )
 
-__all__ = ["BEST_PICKS", "TrainerConfig", "OffPolicyTrainer", "Evaluation", "find_nonfinite", "load_policy", "make_replay_buffer",
-           "resume_key"]
+__all__ = ["BEST_PICKS", "TrainerConfig", "OffPolicyTrainer", "Evaluation", "find_nonfinite", "load_policy",
+           "make_replay_buffer", "resume_key"]
 
 log = logging.getLogger("stagewise_trl.trainer")
 
@@ -320,11 +320,13 @@ class OffPolicyTrainer:
         score = float(np.mean([*window, float(res[name])]))
         if self.config.best_pick == "window_best":
             state = {k: v.detach().clone() for k, v in self.kept_actor.state_dict().items()}
-            self.window_policies = [*self.window_policies, (float(res[name]), self.frames, state)][-self.config.best_window:]
+            entry = (float(res[name]), self.frames, state)
+            self.window_policies = [*self.window_policies, entry][-self.config.best_window:]
         if score > self.best_score:
             self.best_score = score
             actor, frames = self._best_of_window()
-            save_artifact(self.best_policy_path, {"actor": actor, name: score, "score_name": name, "frames": frames},
+            save_artifact(self.best_policy_path,
+                          {"actor": actor, name: score, "score_name": name, "frames": frames},
                           kind="policy", config=self.full_config)
         drop = self.best_score - score
         self.eval_history.append({"frames": self.frames, "episodes": self.episodes, **{k: float(v) for k, v in res.items()},
