@@ -257,6 +257,32 @@ def test_random_ball_periodic_evaluations_start_from_positions_neither_trained_n
     assert (gap < 1e-6).all(), gap
 
 
+def test_p1_training_from_a_perturbed_pose_perturbs_the_training_starts_only():
+    import numpy as np
+
+    from stagewise_trl.stages.touch import BallPlan, _TouchRun, make_reward
+    from stagewise_trl.tasks import scene
+
+    _load("touch")
+    cfg = compose("touch", ["reward=r_cart", "protocol=P1", "touch.train_perturbation_deg=3", *TINY_CHAIN]).touch
+    run = _TouchRun(cfg, BallPlan.of(cfg, None), make_reward("r_cart"))
+    try:
+        train, periodic = run.train_env(), run.trainer.evaluation.env_fn()
+        starts = {name: np.rad2deg(torch.cat([env.reset()["q_robot"] for _ in range(3)]).double().numpy())
+                  for name, env in (("train", train), ("periodic", periodic))}
+        exact = np.rad2deg(run.eval_env(0.0, num_envs=2)().reset()["q_robot"].double().numpy())
+    finally:
+        run.trainer.close()
+    assert np.allclose(exact, scene.P1_DEG, atol=1e-4)  # the exact test: P1's pose
+    for name, q in starts.items():  # training and the periodic evaluations: within ±3° of it, and spread
+        offset = q - scene.P1_DEG
+        assert (np.abs(offset) <= 3 + 1e-4).all() and offset.std(0).min() > 0.5, (name, offset)
+    with pytest.raises(ValueError, match=r"train_perturbation_deg.*protocol='P2'.*valid: 0, or protocol='P1'"):
+        compose("touch", ["reward=r_cart", "protocol=P2", "touch.train_perturbation_deg=3", *TINY_CHAIN])
+    with pytest.raises(ValueError, match="p1_perturbation_deg"):
+        compose("touch", ["reward=r_cart", "touch.train_perturbation_deg=-1", *TINY_CHAIN])
+
+
 @pytest.mark.parametrize("overrides, message", [
     (["reward=r_dense"], "unknown reward 'r_dense'; valid: 'r_cam', 'r_cam_oracle', 'r_cart', 'r_sparsePen'"),
     (["protocol=P3"], "unknown protocol 'P3'; valid: 'P1', 'P2'"),

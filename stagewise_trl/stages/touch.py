@@ -118,6 +118,9 @@ class TouchConfig:
                                                 "ball (ours: the shaping brings the palm to the ball and the push "
                                                 "event takes over) | false: the shaping at every step (the "
                                                 "paper's form)", legacy=False)
+    train_perturbation_deg: float = param(0.0, "P1: training episodes start from the P1 joints perturbed by U(±x°), "
+                                               "as the perturbed test's (ours, for touch_event=push) | 0: the exact "
+                                               "P1 pose (the paper)", legacy=0.0)
     ball_pool_size: int = param(64, "ball=random: training positions, each with its own q_fix (our choice)")
     test_ball_positions: int = param(16, "ball=random: held-out test positions (our choice)")
     eval_ball_positions: int = param(0, "ball=random: positions of the periodic evaluations, apart from the training "
@@ -190,7 +193,11 @@ class TouchConfig:
                 f"shaping_off_in_contact lifts a shaping term while the palm is on the ball, for touch_event=push; "
                 f"got touch_event={self.touch_event!r}, reward={self.reward!r} (valid: touch_event='push' with "
                 f"reward in {[r for r in REWARDS if r != 'r_sparsePen']})")
-        make_env("touch", ball_xy=tuple(self.ball_xy), protocol=self.protocol)  # an unreachable ball fails here
+        require(self.train_perturbation_deg == 0 or self.protocol == "P1",
+                f"train_perturbation_deg perturbs P1's fixed initial joints; got {self.train_perturbation_deg!r} with "
+                f"protocol={self.protocol!r} (valid: 0, or protocol='P1', whose joints P2 draws uniformly already)")
+        make_env("touch", ball_xy=tuple(self.ball_xy), protocol=self.protocol,  # an unreachable ball fails here
+                 p1_perturbation_deg=self.train_perturbation_deg)  # a negative perturbation too
         self.trainer_config()
 
     @property
@@ -416,6 +423,8 @@ class _TouchRun:
         self.success_key = EVENT_FLAGS[cfg.touch_event]  # the terminal event is what success counts
         base = cfg.task_options()
         self.train_options, self.test_options = dict(base, **plan.train), dict(base, **plan.test)
+        if cfg.train_perturbation_deg:  # P1 only (TouchConfig); the tests set their own perturbation
+            self.train_options["p1_perturbation_deg"] = cfg.train_perturbation_deg
         self.periodic_options = dict(base, **plan.periodic)
         self.spec = make_env("touch", **self.train_options).action_spec
         torch.manual_seed(cfg.seed)

@@ -92,7 +92,7 @@ class TouchOptions(TaskOptions):
     ball_xy: tuple[float, float] = DEFAULT_BALL_XY  # our choice (m; valid range: check_ball_xy)
     camera_pose: tuple[float, float, float] = DEFAULT_CAMERA_POSE  # our choice until q_fix (rad; head range)
     action_bound_deg: float = ACTION_BOUND_DEG  # our choice: max |Δq_robot| per joint and step (degrees)
-    p1_perturbation_deg: float = 0.0  # our choice: U(±x°) on the P1 initial joints, for P1 test episodes
+    p1_perturbation_deg: float = 0.0  # our choice: U(±x°) on the P1 initial joints (P1's perturbed test; training: touch.train_perturbation_deg)
     render: bool = False  # our choice: also emit pixels_left/right (touch learning needs no images)
     touch_event: str = "palm"  # paper: "palm" (pad contact); ours: "strict" (normal ≤ 45°), "push" (module doc)
     push_distance: float = PUSH_DISTANCE  # our choice (m): the ball's travel that is a push (touch_event="push")
@@ -164,7 +164,7 @@ class TouchTask(SceneTask):
     def sample_initial_arm(self) -> np.ndarray:
         if self.protocol == "P1":
             q = scene.P1_DEG.copy()
-            if self.p1_perturbation > 0:  # test-time perturbation, see README (P1 is deterministic)
+            if self.p1_perturbation > 0:  # P1 is deterministic: its perturbed test (README)
                 q = q + np.rad2deg(self.random.uniform(-self.p1_perturbation, self.p1_perturbation, size=7))
             return np.deg2rad(q)
         half = scene.P2_AMPLITUDE_DEG / 2
