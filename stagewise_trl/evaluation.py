@@ -370,7 +370,11 @@ def touch_test(policy, env_fn: Callable[[], EnvBase], *, episodes: int, seed: in
     ``palm_touch_strict`` for the strict event) at some step; of the touches, the share with the palm
     facing the ball (``privileged/palm_facing_object`` at the touch step) and the share that were
     strict touches (pad contact normal within 45° of the pad's); and the share of episodes in which
-    another link touched the ball. ``progress``: the label of a progress bar over the episodes (none if None).
+    another link touched the ball. The failed episodes are split by what stopped the hand, as shares of all
+    episodes (with ``success_rate`` they sum to 1): ``failed_other_link`` (another link touched the ball: at test
+    no contact trick sets the arm back, and the ball may be knocked away), ``failed_table`` (the hand met the table
+    and no other link the ball), ``failed_free`` (no contact: the episode timed out in free space).
+    ``progress``: the label of a progress bar over the episodes (none if None).
     """
     env = env_fn()
     env.set_seed(seed)
@@ -379,10 +383,11 @@ def touch_test(policy, env_fn: Callable[[], EnvBase], *, episodes: int, seed: in
         from tqdm.auto import tqdm
 
         bar = tqdm(total=episodes, desc=progress, unit="episode", dynamic_ncols=True, leave=False)
-    succ, facing, strict, other, lengths = [], [], [], [], []
+    succ, facing, strict, other, table, lengths = [], [], [], [], [], []
     while len(succ) < episodes:
         # per robot, over its first episode
-        touch, face, true_palm, contact = (torch.zeros(env.batch_size.numel(), dtype=torch.bool) for _ in range(4))
+        touch, face, true_palm, contact, on_table = (torch.zeros(env.batch_size.numel(), dtype=torch.bool)
+                                                     for _ in range(5))
         length = torch.zeros(env.batch_size.numel(), dtype=torch.long)
         left = episodes - len(succ)  # the env is closed after the test: its last rollout stops with its episodes
         for nxt, in_first in first_episode_steps(env, policy, max_steps, stop_after=left if left <= len(length) else None):
@@ -390,25 +395,32 @@ def touch_test(policy, env_fn: Callable[[], EnvBase], *, episodes: int, seed: in
             touch = now | touch
             face = now & nxt.get(("privileged", "palm_facing_object")).reshape(now.shape) | face
             true_palm = now & nxt.get("palm_touch_strict").reshape(now.shape) | true_palm
-            contact = in_first & nxt.get(("privileged", "other_contact_object")).reshape(now.shape) | contact
+            ball_contact = nxt.get(("privileged", "other_contact_object")).reshape(now.shape)
+            contact = in_first & ball_contact | contact
+            on_table = in_first & nxt.get("blocked").reshape(now.shape) & ~ball_contact | on_table  # blocked: either
             length = length + in_first
         succ += touch.tolist()
         facing += [bool(f) if t else None for f, t in zip(face.tolist(), touch.tolist())]
         strict += [bool(f) if t else None for f, t in zip(true_palm.tolist(), touch.tolist())]
         other += contact.tolist()
+        table += on_table.tolist()
         lengths += length.tolist()
         if bar is not None:
             bar.update(min(len(succ), episodes) - bar.n)
     if bar is not None:
         bar.close()
     env.close()
-    succ, other, lengths = succ[:episodes], other[:episodes], lengths[:episodes]
+    succ, other, table, lengths = (np.array(v[:episodes]) for v in (succ, other, table, lengths))
     facing = [f for f in facing[:episodes] if f is not None]
     strict = [f for f in strict[:episodes] if f is not None]
+    failed = ~succ
     return {"episodes": episodes, "success_rate": float(np.mean(succ)),
             "palm_facing_share": float(np.mean(facing)) if facing else float("nan"),
             "strict_touch_share": float(np.mean(strict)) if strict else float("nan"),
-            "other_link_contact_rate": float(np.mean(other)), "episode_length": float(np.mean(lengths))}
+            "other_link_contact_rate": float(np.mean(other)), "episode_length": float(np.mean(lengths)),
+            "failed_other_link": float(np.mean(failed & other)),
+            "failed_table": float(np.mean(failed & ~other & table)),
+            "failed_free": float(np.mean(failed & ~other & ~table))}
 
 
 def random_touch_rate(protocol: str, episodes: int = 200, num_envs: int = 20, seed: int = 1,

@@ -95,9 +95,11 @@ def test_episode_success_and_touch_test_count_the_first_episodes_of_the_rollouts
     spec = _one_robot_spec()
     rounds = 3
     reference = _reference_rollouts(SeededSweepPolicy(spec, seed=1), rounds)
-    succ, length, facing, other = [], [], [], []
+    succ, length, facing, other, table = [], [], [], [], []
     for roll in reference:
         first = _first_episode_mask(roll)
+        ball = roll["next", "privileged", "other_contact_object"].squeeze(-1)
+        table += (roll["next", "blocked"].squeeze(-1) & ~ball & first).any(-1).tolist()
         touch = roll["next", "palm_touch"].squeeze(-1) & first
         face = roll["next", "privileged", "palm_facing_object"].squeeze(-1)
         succ += touch.any(-1).tolist()
@@ -119,6 +121,13 @@ def test_episode_success_and_touch_test_count_the_first_episodes_of_the_rollouts
     assert tested["episode_length"] == periodic["episode_length"]
     assert tested["palm_facing_share"] == pytest.approx(sum(facing) / len(facing))
     assert tested["other_link_contact_rate"] == pytest.approx(sum(other) / episodes)
+    split = {"failed_other_link": [not s and o for s, o in zip(succ, other)],
+             "failed_table": [not s and not o and t for s, o, t in zip(succ, other, table)],
+             "failed_free": [not s and not o and not t for s, o, t in zip(succ, other, table)]}
+    assert all(any(flags) for flags in split.values())  # each kind of failure occurs in these rollouts
+    for key, flags in split.items():
+        assert tested[key] == pytest.approx(sum(flags) / episodes), key
+    assert tested["success_rate"] + sum(tested[k] for k in split) == pytest.approx(1.0)
 
 
 def test_the_last_rollout_stops_with_the_episodes_it_counts_and_changes_no_count():

@@ -526,6 +526,8 @@ def run_chain(cfg: TouchRecipeConfig) -> dict:
         for name, t in tests.items():
             log.info(f"  {which:>4} policy, {name:>14}: {t['success_rate']:6.1%} of {t['episodes']} episodes "
                      f"(palm facing {_share(t['palm_facing_share'])} of touches, other-link contact "
-                     f"{_share(t['other_link_contact_rate'])})")
+                     f"{_share(t['other_link_contact_rate'])}; failed with another link on the ball "
+                     f"{_share(t.get('failed_other_link'))}, on the table {_share(t.get('failed_table'))}, in free space "
+                     f"{_share(t.get('failed_free'))})")
     log.info(f"summary: {out / 'summary.json'}  ({summary['wall_s'] / 60:.1f} min)")
     return summary

@@ -367,7 +367,9 @@ def wandb_summary(results: Mapping[str, Any]) -> dict[str, float | None]:
     for policy, tests in results["test"].items():
         for name, test in tests.items():
             for key, short in (("success_rate", "success"), ("palm_facing_share", "palm_facing"),
-                               ("strict_touch_share", "strict_touch"), ("other_link_contact_rate", "other_link")):
+                               ("strict_touch_share", "strict_touch"), ("other_link_contact_rate", "other_link"),
+                               ("failed_other_link", "failed_other_link"), ("failed_table", "failed_table"),
+                               ("failed_free", "failed_free")):
                 value = test.get(key)
                 out[f"test/{policy}/{name}/{short}"] = None if value is None or value != value else float(value)
     return out
