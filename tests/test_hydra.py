@@ -155,11 +155,13 @@ def test_a_push_in_p1_trains_with_td3_on_its_own_schedule(touch):
     assert (push.algorithm, push.touch.train_episodes, push.touch.ddpg.actor_lr, push.touch.ddpg.tau) == ("td3", 3000, 1e-3, 0.005)
     assert (push.touch.updates_per_frame, push.touch.batch_size, push.touch.num_envs) == (0.25, 128, 16)
     assert (push.touch.ddpg.lr_final_share, push.touch.ddpg.compile, push.touch.policy_average) == (0.1, "true", 0.0)
-    assert (push.touch.eval_every_episodes, push.touch.eval_episodes) == (50, 20)
+    assert (push.touch.eval_every_episodes, push.touch.eval_episodes, push.touch.train_perturbation_deg) == (50, 20, 3.0)
     p2_push = compose("touch", ["touch.touch_event=push", "protocol=P2"])  # P2 keeps P2's setting
     assert (p2_push.touch.train_episodes, p2_push.touch.ddpg.lr_final_share, p2_push.touch.policy_average) == (6000, 0.01, 0.001)
+    assert p2_push.touch.train_perturbation_deg == 0.0  # P2's initial joints are uniform already
     strict = compose("touch", ["touch.touch_event=strict"])  # a touch of another kind stays P1's paper DDPG
     assert (strict.algorithm, strict.touch.train_episodes, strict.touch.batch_size) == ("ddpg", 600, 32)
+    assert strict.touch.train_perturbation_deg == 0.0  # the paper's exact P1 pose
     with pytest.raises(ConfigError, match="unknown touch.touch_event 'poke'; valid: 'palm', 'strict', 'push'"):
         compose("touch", ["touch.touch_event=poke"])
 

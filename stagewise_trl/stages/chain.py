@@ -209,7 +209,10 @@ BUDGETS = {
     # episodes: r_cart 79.7 against 49.3 %, r_cam 34.0 against 37.1 %, the sparse event alone 0 against 68.1 %
     # (perturbed pose, best policy; every push learner swings between 0 and 1: benchmarks/RESULTS.md); the best
     # push policy is the best member of the window whose mean peaked (best_pick=window_best): the latest one, the
-    # rule elsewhere, kept policies that had just read 0.05-0.15 in 3 of the 12 runs of results/' push rows
+    # rule elsewhere, kept policies that had just read 0.05-0.15 in 3 of the 12 runs of results/' push rows; and
+    # its training episodes start from the ±3° perturbed pose its evaluations and perturbed test start from
+    # (train_perturbation_deg=3): from the exact pose alone r_cam's best policy pushed from 58.6 % of those
+    # starts on seeds 0-2, r_cart's from 64.4 %, from perturbed training starts 98.5 and 85.2 %
     # q_fix: the stage-1 policy's gaze at the ball polished by 3 detector-servo iterations: the policy stops
     # 3.7-10.5 deg off the ball on 3 seeds' stages (a bias between its training scenes and the touch scene,
     # where the detector itself is right to 0.1-0.2 px); the servo lands 0.04-0.14 deg off
@@ -226,6 +229,7 @@ BUDGETS = {
                          "eval_episodes": _p1_fixed_ball_or_p2(20, 40, push=20),
                          "policy_average": _p1_fixed_ball_or_p2(0.0, 0.001, push=0.0),
                          "best_pick": _p1_fixed_ball_or_p2("latest", "latest", push="window_best"),
+                         "train_perturbation_deg": _p1_fixed_ball_or_p2(0.0, 0.0, push=3.0),
                          # ball=random: the best policy picked on 16 positions neither trained nor tested on
                          "eval_ball_positions": {"by": "ball", "fixed": 0, "random": 16},
                          "ddpg": {"actor_lr": {"by": "algorithm", "ddpg": 1e-4, "td3": 1e-3},
@@ -251,7 +255,8 @@ BUDGET_HELP = ("budget: laptop (default: stage 0 12 000 renders x 30 cosine epoc
                "0.125 updates of batch 128 per robot-step on 16 robots, compiled, the actor's parameters averaged; "
                "ball=random takes P2's stage-3 setting in P1 as well, its periodic evaluations on 16 positions of "
                "their own; touch_event=push in P1 TD3 for 3000 episodes at 0.25 updates of batch 128, the rates "
-               "decayed to a tenth, the best policy the best of its window) | "
+               "decayed to a tenth, the best policy the best of its window, training from the ±3° perturbed "
+               "pose) | "
                "paper (stage 0 12 000 x 50, "
                "stages 1-2 48 000, touch P1 4000 / P2 40 000 episodes: paper Table II) | tiny (a smoke run of "
                "seconds: CI)")
