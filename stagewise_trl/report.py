@@ -438,7 +438,7 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
 def _curves_and_videos(runs: Sequence[dict], results_dir: Path, *, prefix: str = "",
                        title: str = "") -> tuple[list[str], list[str]]:
     """Per protocol the curves' PNG (``<prefix>curves_<protocol>.png``) and per reward the first seed's test
-    video (``videos/<prefix><protocol>_<key>_seed<k>.mp4``) of one grid's runs of the paper's event."""
+    video (``videos/<prefix><protocol>_<key>_seed<k>.mp4``) of one grid's runs of one terminal event."""
     by: dict[str, dict[str, list[dict]]] = {}
     for (protocol, key), members in _grouped(runs).items():
         by.setdefault(protocol, {})[key] = members
@@ -446,9 +446,10 @@ def _curves_and_videos(runs: Sequence[dict], results_dir: Path, *, prefix: str =
     videos = []
     for protocol, by_key in sorted(by.items()):
         for key, members in by_key.items():
-            first = min(members, key=lambda r: r["results"]["seed"])
-            video = Path(first["dir"]) / "test_video.mp4"
-            if video.is_file():
+            recorded = [r for r in members if (Path(r["dir"]) / "test_video.mp4").is_file()]
+            if recorded:  # the first seed's video, of the runs that recorded one
+                first = min(recorded, key=lambda r: r["results"]["seed"])
+                video = Path(first["dir"]) / "test_video.mp4"
                 dst = results_dir / "videos" / f"{prefix}{protocol}_{key}_seed{first['results']['seed']}.mp4"
                 dst.parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(video, dst)
@@ -481,6 +482,10 @@ def aggregate(out_dir: str | Path, results_dir: str | Path, *, name: str = "grid
             paper_runs += found
         summary[PAPER_SETTING] = _summarise_event(paper_runs)
     curves, videos = _curves_and_videos(_of_event(runs), results_dir)
+    for event in sorted({_event(r["results"]) for r in runs} - {PAPER_EVENT}):  # another task's own figure, videos
+        more = _curves_and_videos(_of_event(runs, event), results_dir, prefix=f"{event}_",
+                                  title=f"touch_event={event}, ")
+        curves, videos = curves + more[0], videos + more[1]
     if paper_setting_dir:
         more = _curves_and_videos(paper_runs, results_dir, prefix=f"{PAPER_SETTING}_", title="the paper's setting, ")
         curves, videos = curves + more[0], videos + more[1]

@@ -125,6 +125,7 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
     _fake_run(paper, "r_cam", "P2", 0, 0.9, built=False, episodes=30)
     _fake_run(paper, "r_cam", "P2", 1, 0.9, built=False, episodes=25)  # seeds of different lengths: a range
     (paper / "seed0" / "r_cart_P2_ddpg" / "test_video.mp4").write_bytes(b"mp4")
+    (grid / "seed0" / "r_cam_P1_ddpg-push" / "test_video.mp4").write_bytes(b"push")
     paper_p1 = tmp_path / "paper_p1"  # the paper setting's P1 runs in a folder of their own: joined by ':'
     _fake_run(paper_p1, "r_cam", "P1", 0, 1.0, built=False)
     out = tmp_path / "results"
@@ -174,7 +175,11 @@ def test_aggregation_writes_the_table_the_summary_and_the_curves(reproduce, tmp_
         assert (out / "curves_P1.png").stat().st_size > 1000 and (out / "curves_P2.png").is_file()
         assert "![curves_P1](curves_P1.png)" in readme
         assert (out / "paper_setting_curves_P2.png").is_file() and (out / "paper_setting_curves_P1.png").is_file()
+        assert (out / "push_curves_P1.png").is_file() and "![push_curves_P1](push_curves_P1.png)" in readme
     assert (out / "videos" / "paper_setting_P2_cart_seed0.mp4").read_bytes() == b"mp4"
+    # the push's video: its own run's (the first seed), never the touch run's of that seed and reward
+    assert (out / "videos" / "push_P1_cam_seed0.mp4").read_bytes() == b"push"
+    assert "- [push_P1_cam_seed0.mp4](videos/push_P1_cam_seed0.mp4)" in readme
 
 
 def test_a_tiny_grid_shares_one_stage_cache_and_is_aggregated(tmp_path):
