@@ -397,7 +397,8 @@ def touch_test(policy, env_fn: Callable[[], EnvBase], *, episodes: int, seed: in
             true_palm = now & nxt.get("palm_touch_strict").reshape(now.shape) | true_palm
             ball_contact = nxt.get(("privileged", "other_contact_object")).reshape(now.shape)
             contact = in_first & ball_contact | contact
-            on_table = in_first & nxt.get("blocked").reshape(now.shape) & ~ball_contact | on_table  # blocked: either
+            # "blocked" is set by the table or by another link on the ball: the table's is the rest
+            on_table = in_first & nxt.get("blocked").reshape(now.shape) & ~ball_contact | on_table
             length = length + in_first
         succ += touch.tolist()
         facing += [bool(f) if t else None for f, t in zip(face.tolist(), touch.tolist())]

@@ -212,7 +212,7 @@ BUDGETS = {
     # rule elsewhere, kept policies that had just read 0.05-0.15 in 3 of the 12 runs of results/' push rows; and
     # its training episodes start from the ±3° perturbed pose its evaluations and perturbed test start from
     # (train_perturbation_deg=3): from the exact pose alone r_cam's best policy pushed from 58.6 % of those
-    # starts on seeds 0-2, r_cart's from 64.4 %, from perturbed training starts 98.5 and 85.2 %
+    # starts on seeds 0-2, r_cart's from 64.4 %, from perturbed training starts 98.4 and 85.2 %
     # q_fix: the stage-1 policy's gaze at the ball polished by 3 detector-servo iterations: the policy stops
     # 3.7-10.5 deg off the ball on 3 seeds' stages (a bias between its training scenes and the touch scene,
     # where the detector itself is right to 0.1-0.2 px); the servo lands 0.04-0.14 deg off

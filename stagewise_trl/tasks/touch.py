@@ -92,7 +92,7 @@ class TouchOptions(TaskOptions):
     ball_xy: tuple[float, float] = DEFAULT_BALL_XY  # our choice (m; valid range: check_ball_xy)
     camera_pose: tuple[float, float, float] = DEFAULT_CAMERA_POSE  # our choice until q_fix (rad; head range)
     action_bound_deg: float = ACTION_BOUND_DEG  # our choice: max |Δq_robot| per joint and step (degrees)
-    p1_perturbation_deg: float = 0.0  # our choice: U(±x°) on the P1 initial joints (P1's perturbed test; training: touch.train_perturbation_deg)
+    p1_perturbation_deg: float = 0.0  # our choice: U(±x°) on the P1 joints (the perturbed test; touch.train_perturbation_deg)
     render: bool = False  # our choice: also emit pixels_left/right (touch learning needs no images)
     touch_event: str = "palm"  # paper: "palm" (pad contact); ours: "strict" (normal ≤ 45°), "push" (module doc)
     push_distance: float = PUSH_DISTANCE  # our choice (m): the ball's travel that is a push (touch_event="push")
