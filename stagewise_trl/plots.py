@@ -81,9 +81,10 @@ def plot_touch_curve(results: dict, path: str | Path) -> Path | None:
 
 
 def plot_grid_curves(summary_runs: dict[str, dict[str, list[dict]]], results_dir: str | Path, *, prefix: str = "",
-                     title: str = "") -> list[str]:
+                     title: str = "", event: str | None = None) -> list[str]:
     """<prefix>curves_<protocol>.png: per reward the mean and min-max over seeds of the training touching
-    frequency; ``title`` opens each figure's title (a second grid's name)."""
+    frequency; ``title`` opens each figure's title (a second grid's name); ``event``: another terminal event's
+    runs (the frequency of that event, no paper figure beside it)."""
     plt = _pyplot()
     if plt is None:
         log.info("no curve PNGs: matplotlib is not installed (bash scripts/setup.sh plots)")
@@ -111,9 +112,11 @@ def plot_grid_curves(summary_runs: dict[str, dict[str, list[dict]]], results_dir
             rnd = sum(randoms) / len(randoms)
             ax.axhline(rnd, color="grey", ls=":", label=f"random policy ({100 * rnd:.1f} %)")
         ax.set_xlabel("training episodes")
-        ax.set_ylabel("touching frequency (sliding window)")
+        measure = "touching frequency" if event is None else f"{event} event frequency"
+        ax.set_ylabel(f"{measure} (sliding window)")
         ax.set_ylim(-0.02, 1.02)
-        ax.set_title(f"{title}{protocol}: touching frequency during training (paper Fig. {4 if protocol == 'P1' else 5})")
+        paper = f" (paper Fig. {4 if protocol == 'P1' else 5})" if event is None else ""
+        ax.set_title(f"{title}{protocol}: {measure} during training{paper}")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper left")
         written.append(str(_save(fig, Path(results_dir) / f"{prefix}curves_{protocol}.png")))

@@ -435,14 +435,14 @@ def write_readme(path: Path, summary: dict, runs: Sequence[dict], *, name: str, 
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
-def _curves_and_videos(runs: Sequence[dict], results_dir: Path, *, prefix: str = "",
-                       title: str = "") -> tuple[list[str], list[str]]:
+def _curves_and_videos(runs: Sequence[dict], results_dir: Path, *, prefix: str = "", title: str = "",
+                       event: str | None = None) -> tuple[list[str], list[str]]:
     """Per protocol the curves' PNG (``<prefix>curves_<protocol>.png``) and per reward the first seed's test
     video (``videos/<prefix><protocol>_<key>_seed<k>.mp4``) of one grid's runs of one terminal event."""
     by: dict[str, dict[str, list[dict]]] = {}
     for (protocol, key), members in _grouped(runs).items():
         by.setdefault(protocol, {})[key] = members
-    curves = plot_grid_curves(by, results_dir, prefix=prefix, title=title)
+    curves = plot_grid_curves(by, results_dir, prefix=prefix, title=title, event=event)
     videos = []
     for protocol, by_key in sorted(by.items()):
         for key, members in by_key.items():
@@ -483,8 +483,7 @@ def aggregate(out_dir: str | Path, results_dir: str | Path, *, name: str = "grid
         summary[PAPER_SETTING] = _summarise_event(paper_runs)
     curves, videos = _curves_and_videos(_of_event(runs), results_dir)
     for event in sorted({_event(r["results"]) for r in runs} - {PAPER_EVENT}):  # another task's own figure, videos
-        more = _curves_and_videos(_of_event(runs, event), results_dir, prefix=f"{event}_",
-                                  title=f"touch_event={event}, ")
+        more = _curves_and_videos(_of_event(runs, event), results_dir, prefix=f"{event}_", event=event)
         curves, videos = curves + more[0], videos + more[1]
     if paper_setting_dir:
         more = _curves_and_videos(paper_runs, results_dir, prefix=f"{PAPER_SETTING}_", title="the paper's setting, ")
