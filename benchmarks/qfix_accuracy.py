@@ -66,20 +66,38 @@ def scene_errors(artifact: Path, autoencoder: Path, iterations: int, scenes: int
     return {"policy": fixation_summary(alone), "servo": fixation_summary(polished)}
 
 
+def add_stage1_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--stages`` / ``--artifact`` / ``--autoencoder``: where a benchmark reads stages 0-1 (:func:`stage1_paths`)."""
+    parser.add_argument("--stages", type=Path, help="a seed's stage cache folder")
+    parser.add_argument("--artifact", type=Path, help="the stage-1 artifact (default: <stages>/stage1/object_fixation.pt, "
+                                                      "else the one stage1-<tag>/ folder's)")
+    parser.add_argument("--autoencoder", type=Path, help="the stage-0 artifact (default <stages>/autoencoder_64.pt)")
+
+
+def stage1_paths(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[Path, Path]:
+    """(stage 1's artifact, stage 0's) from :func:`add_stage1_arguments`' options."""
+    if args.stages is None and (args.artifact is None or args.autoencoder is None):
+        parser.error("give --stages, or both --artifact and --autoencoder")
+    artifact = args.artifact
+    if artifact is None:  # a stage 1 of non-default settings lives in a tagged folder
+        found = [args.stages / "stage1" / "object_fixation.pt"]
+        found = [p for p in found if p.is_file()] or sorted(args.stages.glob("stage1-*/object_fixation.pt"))
+        if len(found) != 1:
+            parser.error(f"{len(found)} stage-1 artifacts under {args.stages} ({[str(p) for p in found]}): "
+                         "name one with --artifact")
+        artifact = found[0]
+    return artifact, args.autoencoder or args.stages / "autoencoder_64.pt"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--stages", type=Path, help="a seed's stage cache folder")
-    parser.add_argument("--artifact", type=Path, help="the stage-1 artifact (default <stages>/stage1/object_fixation.pt)")
-    parser.add_argument("--autoencoder", type=Path, help="the stage-0 artifact (default <stages>/autoencoder_64.pt)")
+    add_stage1_arguments(parser)
     parser.add_argument("--iterations", type=int, default=3, help="servo iterations (the laptop budget's q_fix_servo)")
     parser.add_argument("--held-out", type=int, default=16, help="held-out ball positions of ball=random (0: none)")
     parser.add_argument("--scenes", type=int, default=0, help="object_fixation held-out scenes (0: none)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the starts (the stage's seed)")
     args = parser.parse_args()
-    if args.stages is None and (args.artifact is None or args.autoencoder is None):
-        parser.error("give --stages, or both --artifact and --autoencoder")
-    artifact = args.artifact or args.stages / "stage1" / "object_fixation.pt"
-    autoencoder = args.autoencoder or args.stages / "autoencoder_64.pt"
+    artifact, autoencoder = stage1_paths(parser, args)
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     alone = compute_q_fix(artifact, seed=args.seed)

@@ -70,6 +70,8 @@ def test_the_benchmarks_that_read_a_trained_stage_run_on_one(tiny_stages):
     _assert_runs_and_prints_its_summary_line("qfix_accuracy", "--artifact", tiny_stages["stage1"], "--autoencoder",
                                              tiny_stages["autoencoder"], "--iterations", "1", "--held-out", "2",
                                              "--scenes", "2")
+    _assert_runs_and_prints_its_summary_line("fixation_residual", "--artifact", tiny_stages["stage1"],
+                                             "--autoencoder", tiny_stages["autoencoder"], "--scenes", "3")
 
 
 @pytest.mark.slow

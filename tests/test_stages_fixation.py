@@ -303,3 +303,35 @@ def test_a_policy_that_loses_the_target_fails_its_test_whatever_its_median():
     assert not evaluate_fixation(HandFixationConfig(image_size=32, policy_image_size=16, episode_length=1),
                                  TensorDictModule(lambda q: torch.zeros_like(q), in_keys=["q_camera"],
                                                   out_keys=["action"]), scenes=6, seed=3)["failed"]
+
+
+def test_networks_that_do_not_read_q_camera_ignore_it_and_load_as_trained(tmp_path, autoencoder):
+    from stagewise_trl.artifacts import load_artifact, save_artifact
+    from stagewise_trl.stages.fixation import ARTIFACT_KIND, build_networks
+
+    images = torch.randint(0, 256, (5, 16, 16, 3), dtype=torch.uint8)
+    gaze = TensorDict(pixels_left=images, pixels_right=images.flip(1), q_camera=torch.zeros(5, 3),
+                      action=torch.full((5, 3), 0.05), batch_size=[5])
+    turned = gaze.clone().set("q_camera", torch.full((5, 3), 0.3))
+    runs = {}
+    for choice in ("both", "critic", "none"):
+        cfg = ObjectFixationConfig(out_dir=str(tmp_path / choice), q_camera_input=choice, **TINY)
+        out = run_object_fixation(cfg, autoencoder)
+        assert _finite(out["test"]) and out["networks"]["q_camera_input"] == choice
+        actor, _ = load_fixation_policy(out["artifact"], "object")  # rebuilt with the inputs it trained with
+        _, critic, _ = build_networks(cfg, actor.spec["action"], None)
+        with torch.no_grad():
+            runs[choice] = [(actor(td.clone())["action"], critic(td.clone())["state_action_value"])
+                            for td in (gaze, turned)]
+    # the same images: the same move (and value) wherever the head points, unless the network reads q_camera
+    for choice, (actor_reads, critic_reads) in {"both": (True, True), "critic": (False, True),
+                                                "none": (False, False)}.items():
+        (a0, q0), (a1, q1) = runs[choice]
+        assert torch.equal(a0, a1) != actor_reads and torch.equal(q0, q1) != critic_reads, choice
+    with pytest.raises(ConfigError, match=r"unknown q_camera_input 'actor'; valid: 'both', 'critic', 'none'"):
+        ObjectFixationConfig(q_camera_input="actor")
+    # an artifact from before the option: both networks read q_camera, and it loads so
+    blob = load_artifact(tmp_path / "both" / "object_fixation.pt", kind=ARTIFACT_KIND["object"])
+    del blob["payload"]["networks"]["q_camera_input"]
+    older = save_artifact(tmp_path / "older.pt", blob["payload"], kind=ARTIFACT_KIND["object"], config=blob["config"])
+    assert load_fixation_policy(older, "object")[0].module.reads_q_camera

@@ -242,46 +242,59 @@ class TargetActorNet(nn.Module):
     """pi(observation, q_camera) -> Δq_camera: MLP on [target features, q_camera], linear output.
 
     ``encoder`` turns the observation into the target's features (:class:`TargetEncoder` from the
-    images, detached; :class:`DetectorFeatures` from the detector's outputs)."""
+    images, detached; :class:`DetectorFeatures` from the detector's outputs). ``reads_q_camera=False``:
+    the MLP sees the features only (q_camera is still taken, and ignored): a servo from the image alone,
+    which cannot learn a pull towards the typical gaze of the training scenes."""
 
     def __init__(self, encoder: nn.Module, camera_dim: int = 3, action_dim: int = 3,
-                 hidden: Sequence[int] = (200, 150)) -> None:
+                 hidden: Sequence[int] = (200, 150), reads_q_camera: bool = True) -> None:
         super().__init__()
-        self.encoder = encoder
-        self.pi = MLP(encoder.out_dim + camera_dim, hidden, action_dim)
+        self.encoder, self.reads_q_camera = encoder, bool(reads_q_camera)
+        self.pi = MLP(encoder.out_dim + (camera_dim if self.reads_q_camera else 0), hidden, action_dim)
         _small_last_layer(self.pi, 3e-3)
 
     def forward(self, *observation_and_q_camera):
         *observation, q_camera = observation_and_q_camera
-        return self.pi(torch.cat([self.encoder.features(*observation), q_camera], -1))
+        features = self.encoder.features(*observation)
+        return self.pi(torch.cat([features, q_camera], -1) if self.reads_q_camera else features)
 
 
 class TargetCriticNet(nn.Module):
-    """Q(observation, q_camera, a): MLP on [target features, q_camera, a] (features detached)."""
+    """Q(observation, q_camera, a): MLP on [target features, q_camera, a] (features detached);
+    ``reads_q_camera=False``: on [target features, a] (q_camera taken and ignored)."""
 
     def __init__(self, encoder: nn.Module, camera_dim: int = 3, action_dim: int = 3,
-                 hidden: Sequence[int] = (250, 200)) -> None:
+                 hidden: Sequence[int] = (250, 200), reads_q_camera: bool = True) -> None:
         super().__init__()
-        self.encoder = encoder
-        self.q = MLP(encoder.out_dim + camera_dim + action_dim, hidden, 1)
+        self.encoder, self.reads_q_camera = encoder, bool(reads_q_camera)
+        self.q = MLP(encoder.out_dim + (camera_dim if self.reads_q_camera else 0) + action_dim, hidden, 1)
         _small_last_layer(self.q, 3e-3)
 
     def forward(self, *observation_q_camera_and_action):
         *observation, q_camera, action = observation_q_camera_and_action
-        return self.q(torch.cat([self.encoder.features(*observation), q_camera, action], -1))
+        inputs = [self.encoder.features(*observation), q_camera, action] if self.reads_q_camera else \
+            [self.encoder.features(*observation), action]
+        return self.q(torch.cat(inputs, -1))
+
+
+# Which of the fixation networks read q_camera beside the target's features (``q_camera_input``).
+Q_CAMERA_INPUTS = {"both": (True, True), "critic": (False, True), "none": (False, False)}
 
 
 def make_target_fixation_actor_critic(action_spec: Any, *, image_size: int = 32, channels: int = 16,
                                       keypoints: int = 8, in_keys: Sequence[Any] = _IN,
                                       action_key: Any = "action", actor_hidden: Sequence[int] = (200, 150),
-                                      critic_hidden: Sequence[int] = (250, 200), conv_precision: str = "fp32"
-                                      ) -> tuple[Actor, ValueOperator, TargetEncoder]:
-    """Actor and critic of stages 1-2 sharing one :class:`TargetEncoder` (returned third)."""
+                                      critic_hidden: Sequence[int] = (250, 200), conv_precision: str = "fp32",
+                                      q_camera_input: str = "both") -> tuple[Actor, ValueOperator, TargetEncoder]:
+    """Actor and critic of stages 1-2 sharing one :class:`TargetEncoder` (returned third); ``q_camera_input``:
+    which of them read q_camera (:data:`Q_CAMERA_INPUTS`)."""
+    actor_reads, critic_reads = Q_CAMERA_INPUTS[q_camera_input]
     encoder = TargetEncoder(image_size, channels, keypoints, conv_precision=conv_precision)
     dim = int(action_spec.shape[-1])
-    actor = Actor(TargetActorNet(encoder, 3, dim, actor_hidden), in_keys=list(in_keys), out_keys=[action_key],
-                  spec=action_spec)
-    critic = ValueOperator(TargetCriticNet(encoder, 3, dim, critic_hidden), in_keys=[*in_keys, action_key])
+    actor = Actor(TargetActorNet(encoder, 3, dim, actor_hidden, reads_q_camera=actor_reads),
+                  in_keys=list(in_keys), out_keys=[action_key], spec=action_spec)
+    critic = ValueOperator(TargetCriticNet(encoder, 3, dim, critic_hidden, reads_q_camera=critic_reads),
+                           in_keys=[*in_keys, action_key])
     return actor, critic, encoder
 
 
@@ -289,7 +302,8 @@ def make_detector_fixation_actor_critic(action_spec: Any, *, detector_image_size
                                         position_keys: Sequence[Any], confidence_keys: Sequence[Any],
                                         camera_key: Any = "q_camera", action_key: Any = "action",
                                         actor_hidden: Sequence[int] = (200, 150),
-                                        critic_hidden: Sequence[int] = (250, 200)) -> tuple[Actor, ValueOperator]:
+                                        critic_hidden: Sequence[int] = (250, 200),
+                                        q_camera_input: str = "both") -> tuple[Actor, ValueOperator]:
     """Actor and critic of stages 1-2 on the detector's outputs (``policy_input=detector``).
 
     ``position_keys`` / ``confidence_keys``: the detector's outputs per camera (left, right), e.g.
@@ -298,10 +312,12 @@ def make_detector_fixation_actor_critic(action_spec: Any, *, detector_image_size
     if len(position_keys) != 2 or len(confidence_keys) != 2:
         raise ValueError(f"one position and one confidence key per camera (left, right): got {list(position_keys)}, "
                          f"{list(confidence_keys)}")
+    actor_reads, critic_reads = Q_CAMERA_INPUTS[q_camera_input]
     features = DetectorFeatures(detector_image_size)
     in_keys = [position_keys[0], confidence_keys[0], position_keys[1], confidence_keys[1], camera_key]
     dim = int(action_spec.shape[-1])
-    actor = Actor(TargetActorNet(features, 3, dim, actor_hidden), in_keys=in_keys, out_keys=[action_key],
-                  spec=action_spec)
-    critic = ValueOperator(TargetCriticNet(features, 3, dim, critic_hidden), in_keys=[*in_keys, action_key])
+    actor = Actor(TargetActorNet(features, 3, dim, actor_hidden, reads_q_camera=actor_reads), in_keys=in_keys,
+                  out_keys=[action_key], spec=action_spec)
+    critic = ValueOperator(TargetCriticNet(features, 3, dim, critic_hidden, reads_q_camera=critic_reads),
+                           in_keys=[*in_keys, action_key])
     return actor, critic

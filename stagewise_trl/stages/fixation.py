@@ -11,7 +11,8 @@ The policy (our choice, see :class:`~stagewise_trl.models.TargetEncoder`): a key
 half-resolution images (32x32; the detector keeps 64x64) that outputs where the target is in each
 camera, trained by regression on the detector outputs stored with each transition
 (:class:`~stagewise_trl.objectives.auxiliary.DetectorRegression`), and actor/critic MLPs on top,
-trained by DDPG. The detector is the reward's and the encoder's teacher only: the policy never
+trained by DDPG (``q_camera_input``: stage 1's actor reads the target's features alone, its critic
+q_camera too). The detector is the reward's and the encoder's teacher only: the policy never
 receives its output. ``policy_input=detector`` (ours, beside the paper's pixel policy) feeds the
 same actor/critic MLPs the detector's outputs instead (:class:`~stagewise_trl.models.fixation.
 DetectorFeatures`): no encoder, no images in the replay buffer, and the stage-1 artifact carries the
@@ -45,6 +46,7 @@ from stagewise_trl.models import load_autoencoder
 from stagewise_trl.models.autoencoder import autoencoder_from_payload, autoencoder_payload
 from stagewise_trl.models.fixation import (
     CONV_PRECISIONS,
+    Q_CAMERA_INPUTS,
     make_detector_fixation_actor_critic,
     make_target_fixation_actor_critic,
     resolve_conv_precision,
@@ -83,6 +85,10 @@ class ObjectFixationConfig:
                                         "keypoint encoder) | detector (ours: the reward's detector outputs, position "
                                         "and confidence per camera; still weakly supervised, the detector needs no "
                                         "label)", legacy="pixels")
+    q_camera_input: str = param("critic", "which networks read q_camera beside the target's features: critic (our "
+                                          "choice: the actor servos on the image alone, without a pull towards the "
+                                          "training scenes' typical gaze; benchmarks/RESULTS.md) | both (the state "
+                                          "the paper's MDP holds) | none", legacy="both")
     num_envs: int = param(4, "robots stepped per env call (our choice)")
     episode_length: int = param(30, "steps per fixation episode (our choice; the paper gives none)")
     action_bound: float = param(0.1, "max |Δq_camera| per joint and step, rad (our choice, ≈5.7°)")
@@ -98,9 +104,11 @@ class ObjectFixationConfig:
     batch_size: int = param(32, "minibatch (our choice, = the paper's N_b of the touch stage)")
     buffer_size: int = param(50_000, "replay capacity, transitions of ≈12 KB (our choice)")
     noise_sigma: float = param(0.02, "Gaussian exploration std on Δq_camera, rad (our choice)")
-    ddpg: DDPGConfig = node(lambda: DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4, critic_lr=1e-3),
-                            "the DDPG update (our choice: gamma 0.9, a fixation takes ≤ 15 steps; tau 0.005; "
-                            "actor_lr 3e-4; critic_lr 1e-3)")
+    ddpg: DDPGConfig = node(lambda: DDPGConfig(gamma=0.5, tau=0.005, actor_lr=3e-4, critic_lr=1e-3),
+                            "the DDPG update (our choice: gamma 0.5, a fixation takes 2-3 steps of <= action_bound "
+                            "and each step's reward depends only on where it ends, so a near-greedy value loses "
+                            "nothing and sharpens the action gradient (0.9 before: benchmarks/RESULTS.md); tau "
+                            "0.005; actor_lr 3e-4; critic_lr 1e-3)")
     aux_lr: float = param(1e-3, "encoder Adam learning rate of the detector regression (our choice)")
     keypoints: int = param(8, "soft-argmax keypoints of the encoder (our choice)")
     channels: int = param(8, "conv channels of the encoder (our choice: 16 triples the FLOPs)")
@@ -152,6 +160,7 @@ class ObjectFixationConfig:
         choice("eval_statistic", self.eval_statistic, SCORE_STATISTICS)
         choice("conv_precision", self.conv_precision, CONV_PRECISIONS)
         choice("policy_input", self.policy_input, POLICY_INPUTS)
+        choice("q_camera_input", self.q_camera_input, tuple(Q_CAMERA_INPUTS))
         require(self.ddpg.compile != "true", "ddpg.compile=true does not apply to the fixation stages: their actor "
                                             "and critic share an encoder, which the compiled update does not handle")
         self.trainer_config()  # validates the schedule (multiples of frames_per_batch, ...)
@@ -208,6 +217,10 @@ class HandFixationConfig(ObjectFixationConfig):
     hand_eye_activation: str = param("tanh", "f_η's hidden activation: tanh | relu (our choice; the paper names "
                                              "none; ReLU's 5-unit layer can lose its units for good)",
                                      legacy="relu")
+    ddpg: DDPGConfig = node(lambda: DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4, critic_lr=1e-3),
+                            "the DDPG update (our choice: gamma 0.9; tau 0.005; actor_lr 3e-4; critic_lr 1e-3)")
+    q_camera_input: str = param("both", "which networks read q_camera beside the target's features: both (our "
+                                        "choice for stage 2) | critic | none", legacy="both")
 
     target = "hand"
 
@@ -288,10 +301,11 @@ def build_networks(cfg: ObjectFixationConfig, action_spec, detector):
     if cfg.policy_input == "detector":
         actor, critic = make_detector_fixation_actor_critic(
             action_spec, detector_image_size=cfg.image_size, position_keys=detector.position_keys,
-            confidence_keys=detector.confidence_keys)
+            confidence_keys=detector.confidence_keys, q_camera_input=cfg.q_camera_input)
         return actor, critic, None
     return make_target_fixation_actor_critic(action_spec, image_size=cfg.policy_image_size, channels=cfg.channels,
-                                             keypoints=cfg.keypoints, conv_precision=cfg.conv_precision)
+                                             keypoints=cfg.keypoints, conv_precision=cfg.conv_precision,
+                                             q_camera_input=cfg.q_camera_input)
 
 
 def _policy_detector(cfg: ObjectFixationConfig, detector):
@@ -373,7 +387,7 @@ def _payload(cfg, actor, summary, test, detector) -> dict[str, Any]:
     payload = {"actor": actor.state_dict(),
                "networks": {"policy_image_size": cfg.policy_image_size, "channels": cfg.channels,
                             "keypoints": cfg.keypoints, "conv_precision": resolve_conv_precision(cfg.conv_precision),
-                            "policy_input": cfg.policy_input},
+                            "policy_input": cfg.policy_input, "q_camera_input": cfg.q_camera_input},
                "env": {"task": cfg.task, **cfg.env_options()}, "config": to_dict(cfg),
                "train": {k: summary[k] for k in ("frames", "updates", "episodes", "best_score", "eval_history",
                                                  "wall_s") if k in summary},
@@ -471,7 +485,8 @@ def policy_config(payload: dict[str, Any], cls: type[ObjectFixationConfig] | Non
         "image_size": env["image_size"], "action_bound": env["action_bound"], "episode_length": env["episode_length"],
         "policy_image_size": nets["policy_image_size"], "channels": nets["channels"], "keypoints": nets["keypoints"],
         "conv_precision": nets.get("conv_precision", "fp32"),  # as trained (older artifacts: fp32)
-        "policy_input": nets.get("policy_input", "pixels"), **overrides})
+        "policy_input": nets.get("policy_input", "pixels"),
+        "q_camera_input": nets.get("q_camera_input", "both"), **overrides})  # older artifacts: both read it
 
 
 def fixation_detector(payload: dict[str, Any], target: str, *, source: str = "the artifact"):
