@@ -35,7 +35,12 @@ from qfix_accuracy import add_stage1_arguments, stage1_paths  # this folder's sc
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from stagewise_trl.models.fixation import TargetEncoder
-from stagewise_trl.stages.fixation import load_fixation_policy, make_policy_env, policy_config
+from stagewise_trl.stages.fixation import (
+    TEST_SEED_OFFSET,
+    load_fixation_policy,
+    make_policy_env,
+    policy_config,
+)
 from stagewise_trl.stages.qfix import SERVO_MIN_CONFIDENCE, servo_detector
 
 CAMERAS = ("left", "right")
@@ -44,19 +49,20 @@ CAMERAS = ("left", "right")
 def final_states(artifact: Path, autoencoder: Path, scenes: int, seed: int):
     """(the policy's encoder, the last transition's next state of ``scenes`` noise-free test episodes)."""
     actor, payload = load_fixation_policy(artifact, "object")
-    encoders = [m for m in actor.modules() if isinstance(m, TargetEncoder)]
-    if not encoders:
+    encoder = actor.module.encoder
+    if not isinstance(encoder, TargetEncoder):
         raise SystemExit(f"{artifact}: a detector-fed policy has no encoder; this splits a pixel policy's error")
     cfg = policy_config(payload)
     detector = servo_detector(payload, cfg, autoencoder, str(artifact), 0)
-    env = make_policy_env(cfg, seed=seed + 50_000, num_envs=min(scenes, 10), keep_privileged=True, detector=detector)
-    env.set_seed(seed + 50_000)
+    scene_seed = seed + TEST_SEED_OFFSET
+    env = make_policy_env(cfg, seed=scene_seed, num_envs=min(scenes, 10), keep_privileged=True, detector=detector)
+    env.set_seed(scene_seed)
     ends = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         while sum(len(e) for e in ends) < scenes:
             ends.append(env.rollout(cfg.episode_length, actor, break_when_any_done=False)[:, -1]["next"])
     env.close()
-    return encoders[0], torch.cat(ends)[:scenes], cfg.image_size
+    return encoder, torch.cat(ends)[:scenes], cfg.image_size
 
 
 def main() -> None:

@@ -31,7 +31,12 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
 from stagewise_trl.evaluation import FixationError, fixation_summary
-from stagewise_trl.stages.fixation import load_fixation_policy, make_policy_env, policy_config
+from stagewise_trl.stages.fixation import (
+    TEST_SEED_OFFSET,
+    load_fixation_policy,
+    make_policy_env,
+    policy_config,
+)
 from stagewise_trl.stages.qfix import (
     compute_q_fix,
     compute_q_fix_pool,
@@ -48,7 +53,7 @@ def scene_errors(artifact: Path, autoencoder: Path, iterations: int, scenes: int
     steps = payload["env"]["episode_length"]
     cfg = policy_config(payload, episode_length=servo_episode_length(steps, iterations))
     detector = servo_detector(payload, cfg, autoencoder, str(artifact), iterations)
-    scene_seed = seed + 50_000
+    scene_seed = seed + TEST_SEED_OFFSET
     evaluation = FixationError(lambda: make_policy_env(cfg, seed=scene_seed, num_envs=min(scenes, 10),
                                                        keep_privileged=True, detector=detector),
                                target="object", max_steps=steps, image_size=cfg.image_size)
@@ -80,8 +85,8 @@ def stage1_paths(parser: argparse.ArgumentParser, args: argparse.Namespace) -> t
         parser.error("give --stages, or both --artifact and --autoencoder")
     artifact = args.artifact
     if artifact is None:  # a stage 1 of non-default settings lives in a tagged folder
-        found = [args.stages / "stage1" / "object_fixation.pt"]
-        found = [p for p in found if p.is_file()] or sorted(args.stages.glob("stage1-*/object_fixation.pt"))
+        default = args.stages / "stage1" / "object_fixation.pt"
+        found = [default] if default.is_file() else sorted(args.stages.glob("stage1-*/object_fixation.pt"))
         if len(found) != 1:
             parser.error(f"{len(found)} stage-1 artifacts under {args.stages} ({[str(p) for p in found]}): "
                          "name one with --artifact")

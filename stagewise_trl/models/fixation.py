@@ -272,8 +272,8 @@ class TargetCriticNet(nn.Module):
 
     def forward(self, *observation_q_camera_and_action):
         *observation, q_camera, action = observation_q_camera_and_action
-        inputs = [self.encoder.features(*observation), q_camera, action] if self.reads_q_camera else \
-            [self.encoder.features(*observation), action]
+        features = self.encoder.features(*observation)
+        inputs = [features, q_camera, action] if self.reads_q_camera else [features, action]
         return self.q(torch.cat(inputs, -1))
 
 

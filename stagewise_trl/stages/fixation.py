@@ -63,7 +63,7 @@ from stagewise_trl.transforms.images import DownsampleImages
 
 __all__ = ["ObjectFixationConfig", "HandFixationConfig", "run_object_fixation", "run_hand_fixation",
            "load_fixation_policy", "policy_config", "fixation_detector", "make_policy_env", "evaluate_fixation",
-           "privileged_leaves", "POLICY_INPUTS"]
+           "privileged_leaves", "POLICY_INPUTS", "TEST_SEED_OFFSET"]
 
 log = logging.getLogger("stagewise_trl.stages.fixation")
 
@@ -71,6 +71,13 @@ TASK = {"object": "object_fixation", "hand": "hand_fixation"}
 ARTIFACT_KIND = {"object": "object_fixation_policy", "hand": "hand_fixation_policy"}
 RECIPE = {"object": "python recipes/fixate_object.py", "hand": "python recipes/fixate_hand.py"}
 POLICY_INPUTS = ("pixels", "detector")
+# The final test's held-out scenes: seed + this (our choice), far from the training and evaluation streams.
+TEST_SEED_OFFSET = 50_000
+
+
+def _fixation_ddpg(gamma: float) -> DDPGConfig:
+    """The fixation stages' DDPG update (our choice): tau 0.005, actor_lr 3e-4, critic_lr 1e-3; gamma per stage."""
+    return DDPGConfig(gamma=gamma, tau=0.005, actor_lr=3e-4, critic_lr=1e-3)
 
 
 @dataclasses.dataclass
@@ -104,7 +111,7 @@ class ObjectFixationConfig:
     batch_size: int = param(32, "minibatch (our choice, = the paper's N_b of the touch stage)")
     buffer_size: int = param(50_000, "replay capacity, transitions of ≈12 KB (our choice)")
     noise_sigma: float = param(0.02, "Gaussian exploration std on Δq_camera, rad (our choice)")
-    ddpg: DDPGConfig = node(lambda: DDPGConfig(gamma=0.5, tau=0.005, actor_lr=3e-4, critic_lr=1e-3),
+    ddpg: DDPGConfig = node(lambda: _fixation_ddpg(gamma=0.5),
                             "the DDPG update (our choice: gamma 0.5, a fixation takes 2-3 steps of <= action_bound "
                             "and each step's reward depends only on where it ends, so a near-greedy value loses "
                             "nothing and sharpens the action gradient (0.9 before: benchmarks/RESULTS.md); tau "
@@ -217,8 +224,8 @@ class HandFixationConfig(ObjectFixationConfig):
     hand_eye_activation: str = param("tanh", "f_η's hidden activation: tanh | relu (our choice; the paper names "
                                              "none; ReLU's 5-unit layer can lose its units for good)",
                                      legacy="relu")
-    ddpg: DDPGConfig = node(lambda: DDPGConfig(gamma=0.9, tau=0.005, actor_lr=3e-4, critic_lr=1e-3),
-                            "the DDPG update (our choice: gamma 0.9; tau 0.005; actor_lr 3e-4; critic_lr 1e-3)")
+    ddpg: DDPGConfig = node(lambda: _fixation_ddpg(gamma=0.9),
+                            "the DDPG update (our choice: gamma 0.9; the rest as stage 1's)")
     q_camera_input: str = param("both", "which networks read q_camera beside the target's features: both (our "
                                         "choice for stage 2) | critic | none", legacy="both")
 
@@ -406,7 +413,8 @@ def run_object_fixation(cfg: ObjectFixationConfig, autoencoder_path: str | Path)
 
     def build() -> dict[str, Any]:
         actor, summary = _train(cfg, detector, run_config=config)
-        test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + 50_000, detector=detector)
+        test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + TEST_SEED_OFFSET,
+                                 detector=detector)
         return _payload(cfg, actor, summary, test, detector)
 
     out = cached_stage(cfg.artifact_path, kind=ARTIFACT_KIND["object"], config=config, build=build,
@@ -434,7 +442,8 @@ def run_hand_fixation(cfg: HandFixationConfig) -> dict[str, Any]:
                         len(learner), cfg.hand_eye_batch)
             final_loss = float("nan")
         fitted = hand_eye_error_deg(learner.model, poses=cfg.hand_eye_test_poses, seed=cfg.seed + 60_000)
-        test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + 50_000, detector=detector)
+        test = evaluate_fixation(cfg, actor, scenes=cfg.test_scenes, seed=cfg.seed + TEST_SEED_OFFSET,
+                                 detector=detector)
         payload = _payload(cfg, actor, summary, test, detector)
         payload.update(hand_eye={"model": learner.model.state_dict(), "activation": cfg.hand_eye_activation,
                                  "dataset": {"q_robot": learner.q_robot, "q_camera": learner.q_camera},
