@@ -111,11 +111,11 @@ class ObjectFixationConfig:
     batch_size: int = param(32, "minibatch (our choice, = the paper's N_b of the touch stage)")
     buffer_size: int = param(50_000, "replay capacity, transitions of ≈12 KB (our choice)")
     noise_sigma: float = param(0.02, "Gaussian exploration std on Δq_camera, rad (our choice)")
-    ddpg: DDPGConfig = node(lambda: _fixation_ddpg(gamma=0.5),
-                            "the DDPG update (our choice: gamma 0.5, a fixation takes 2-3 steps of <= action_bound "
+    ddpg: DDPGConfig = node(lambda: _fixation_ddpg(gamma=0.2),
+                            "the DDPG update (our choice: gamma 0.2, a fixation takes 2-3 steps of <= action_bound "
                             "and each step's reward depends only on where it ends, so a near-greedy value loses "
-                            "nothing and sharpens the action gradient (0.9 before: benchmarks/RESULTS.md); tau "
-                            "0.005; actor_lr 3e-4; critic_lr 1e-3)")
+                            "nothing and sharpens the action gradient (0.9, then 0.5 before: benchmarks/RESULTS.md); "
+                            "tau 0.005; actor_lr 3e-4; critic_lr 1e-3)")
     aux_lr: float = param(1e-3, "encoder Adam learning rate of the detector regression (our choice)")
     keypoints: int = param(8, "soft-argmax keypoints of the encoder (our choice)")
     channels: int = param(8, "conv channels of the encoder (our choice: 16 triples the FLOPs)")
