@@ -238,11 +238,17 @@ def _minutes(xs: Sequence[float | None]) -> str:
     return "—" if not xs else f"{sum(xs) / len(xs) / 60:.1f} min"
 
 
-def git_commit() -> str:
+def git_commit(where: str | Path | None = None) -> str:
+    """The short commit of the checkout holding ``where`` (default: this package), ``-dirty`` when its tracked
+    files differ from that commit (the run is then not that commit's)."""
+    here = Path(where) if where is not None else Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
-                             text=True, timeout=10)
-        return out.stdout.strip() or "unknown"
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
+        commit = out.stdout.strip()
+        if not commit:
+            return "unknown"
+        changed = subprocess.run(["git", "diff", "--quiet", "HEAD", "--"], cwd=here, capture_output=True, timeout=10)
+        return commit + ("-dirty" if changed.returncode == 1 else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 

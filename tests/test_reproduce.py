@@ -234,3 +234,21 @@ def test_the_chain_config_composes_from_the_package_alone():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["240", "3", "runs/touch/seed3/r_cam_P1_ddpg_tiny"]
+
+
+def test_the_recorded_commit_says_when_the_checkout_differs_from_it(tmp_path):
+    def git(*args):
+        subprocess.run(["git", "-c", "user.email=t@t", "-c", "user.name=t", *args], cwd=tmp_path, check=True,
+                       capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "code.py").write_text("a = 1\n")
+    git("add", "code.py")
+    git("commit", "-q", "-m", "first")
+    clean = report.git_commit(tmp_path)
+    assert len(clean) >= 7 and not clean.endswith("-dirty")
+    (tmp_path / "notes.txt").write_text("untracked: not part of any run\n")
+    assert report.git_commit(tmp_path) == clean
+    (tmp_path / "code.py").write_text("a = 2\n")
+    assert report.git_commit(tmp_path) == clean + "-dirty"
+    assert report.git_commit(tmp_path / "no_such_folder") == "unknown"
