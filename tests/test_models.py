@@ -220,3 +220,24 @@ def test_auxiliary_update_passes_the_runs_progress_to_the_rl_update_and_keeps_it
     joint.set_progress(1.0)
     assert [g["lr"] for g in joint.update.optimizer.param_groups] == pytest.approx([0.5e-4, 0.5e-3])
     assert joint.optimizer.param_groups[0]["lr"] == joint.lr
+
+
+def test_auxiliary_rate_decays_linearly_with_the_runs_progress_and_enters_the_hparams_only_when_it_decays():
+    from stagewise_trl.models.fixation import make_target_fixation_actor_critic
+    from stagewise_trl.objectives.auxiliary import AuxiliaryUpdate, DetectorRegression
+    from stagewise_trl.objectives.update import DDPGConfig, make_ddpg_update
+
+    spec = Bounded(low=-0.1, high=0.1, shape=(3,))
+    actor, critic, encoder = make_target_fixation_actor_critic(spec)
+    constant = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, DDPGConfig()), DetectorRegression(encoder),
+                               lr=3e-3)
+    decayed = AuxiliaryUpdate(make_ddpg_update(actor, critic, spec, DDPGConfig()), DetectorRegression(encoder),
+                              lr=3e-3, lr_final_share=0.25)
+    for progress, share in ((0.0, 1.0), (0.5, 0.625), (1.0, 0.25), (1.5, 0.25)):
+        decayed.set_progress(progress)
+        constant.set_progress(progress)
+        assert decayed.optimizer.param_groups[0]["lr"] == pytest.approx(3e-3 * share)
+        assert constant.optimizer.param_groups[0]["lr"] == pytest.approx(3e-3)
+    assert "aux_lr_final_share" not in constant.hparams() and decayed.hparams()["aux_lr_final_share"] == 0.25
+    with pytest.raises(ValueError, match=r"lr_final_share must be in \(0, 1\], got 0.0"):
+        AuxiliaryUpdate(constant.update, DetectorRegression(encoder), lr_final_share=0.0)

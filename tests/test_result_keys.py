@@ -33,7 +33,7 @@ LEGACY = ["stage1.ball_share=0", "touch.best_window=1", "touch.ddpg.lr_final_sha
           "stage2.hand_eye_final_lr_share=1.0",
           *(f"{stage}.{key}=0" for stage in ("stage1", "stage2") for key in ("eval_from_share", "random_policy_scenes")),
           "stage1.policy_input=pixels", "stage2.policy_input=pixels", "stage1.ddpg.gamma=0.9",
-          "stage1.q_camera_input=both"]
+          "stage1.q_camera_input=both", "stage1.policy_average=0"]
 OVERRIDES = {"laptop_P1_ddpg": LEGACY, "paper_P2_td3": ["budget=paper", "protocol=P2", "algorithm=td3", *LEGACY]}
 load_recipe("touch")  # registers the recipe's config for compose()
 

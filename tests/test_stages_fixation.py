@@ -16,6 +16,7 @@ from stagewise_trl.models.fixation import resolve_conv_precision
 from stagewise_trl.stages import autoencoder as stage0
 from stagewise_trl.stages.cache import StageArtifactError
 from stagewise_trl.stages.fixation import (
+    ARTIFACT_KIND,
     HandFixationConfig,
     ObjectFixationConfig,
     load_fixation_policy,
@@ -278,6 +279,11 @@ def test_a_field_added_later_keeps_older_artifacts_at_its_default():
     # conv_precision: the key holds the resolved precision; fp32 is what older artifacts trained with
     assert "conv_precision" not in _stage_config(ObjectFixationConfig(conv_precision="fp32"))
     assert _stage_config(ObjectFixationConfig(conv_precision="bf16"))["conv_precision"] == "bf16"
+    # aux_lr_final_share: a constant auxiliary rate (1.0) is what older artifacts trained with
+    assert "aux_lr_final_share" not in _stage_config(ObjectFixationConfig())
+    assert _stage_config(ObjectFixationConfig(aux_lr_final_share=0.1))["aux_lr_final_share"] == 0.1
+    with pytest.raises(ConfigError, match=r"aux_lr_final_share must lie in \(0, 1\], got 0.0"):
+        ObjectFixationConfig(aux_lr_final_share=0.0)
     resolved = _stage_config(ObjectFixationConfig(conv_precision="auto")).get("conv_precision", "fp32")
     assert resolved == resolve_conv_precision("auto")
     with pytest.raises(ConfigError, match="unknown conv_precision 'fp16'; valid: 'auto', 'fp32', 'bf16'"):
@@ -335,3 +341,26 @@ def test_networks_that_do_not_read_q_camera_ignore_it_and_load_as_trained(tmp_pa
     del blob["payload"]["networks"]["q_camera_input"]
     older = save_artifact(tmp_path / "older.pt", blob["payload"], kind=ARTIFACT_KIND["object"], config=blob["config"])
     assert load_fixation_policy(older, "object")[0].module.reads_q_camera
+
+
+def test_stage_1_with_a_parameter_average_keeps_the_average_encoder_included(tmp_path, autoencoder):
+    from stagewise_trl.artifacts import load_artifact
+    from stagewise_trl.stages.fixation import _stage_config
+
+    plain = ObjectFixationConfig(out_dir=str(tmp_path / "plain"), policy_average=0.0,
+                                 **{**TINY, "eval_every_frames": 6400})
+    averaged = dataclasses.replace(plain, out_dir=str(tmp_path / "avg"), policy_average=0.2)
+    assert "policy_average" not in _stage_config(plain) and _stage_config(averaged)["policy_average"] == 0.2
+    assert ObjectFixationConfig().policy_average == 1e-3 and HandFixationConfig().policy_average == 0.0
+    with pytest.raises(ConfigError, match=r"policy_average must lie in \[0, 1\), got 1.0"):
+        dataclasses.replace(plain, policy_average=1.0)
+    runs = {name: run_object_fixation(cfg, autoencoder) for name, cfg in (("plain", plain), ("avg", averaged))}
+    # without evaluations the stage keeps the last policy: the average (the encoder's weights too), not the actor
+    for name, out in runs.items():
+        last = load_artifact(tmp_path / name / "train" / "last_policy.pt", kind="policy")["payload"]["actor"]
+        kept = load_artifact(out["artifact"], kind=ARTIFACT_KIND["object"])["payload"]["actor"]
+        assert kept.keys() == last.keys() and all(torch.equal(kept[k], last[k]) for k in kept)
+    plain_actor = load_artifact(runs["plain"]["artifact"], kind=ARTIFACT_KIND["object"])["payload"]["actor"]
+    averaged_actor = load_artifact(runs["avg"]["artifact"], kind=ARTIFACT_KIND["object"])["payload"]["actor"]
+    encoder = [k for k in plain_actor if "encoder" in k]
+    assert encoder and not all(torch.equal(plain_actor[k], averaged_actor[k]) for k in encoder)

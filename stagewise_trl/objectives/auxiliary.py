@@ -24,7 +24,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from stagewise_trl.models.cache import feature_scope
-from stagewise_trl.objectives.update import NonFiniteError
+from stagewise_trl.objectives.update import NonFiniteError, linear_decay
 
 __all__ = ["DetectorRegression", "AuxiliaryUpdate"]
 
@@ -95,12 +95,17 @@ class AuxiliaryUpdate:
         aux_loss: a module returning ``{"loss_aux": ..., <more 0-dim metrics>}``; its parameters are
             what the auxiliary optimizer trains (e.g. the shared encoder).
         lr: the auxiliary Adam learning rate (our choice: 1e-3).
+        lr_final_share: the auxiliary rate at the end of training as a share of ``lr``, reached linearly
+            with the trainer's progress (1.0: constant, our choice).
     """
 
-    def __init__(self, update: Any, aux_loss: nn.Module, *, lr: float = 1e-3) -> None:
+    def __init__(self, update: Any, aux_loss: nn.Module, *, lr: float = 1e-3, lr_final_share: float = 1.0) -> None:
         if lr <= 0:
             raise ValueError(f"lr must be > 0, got {lr}")
+        if not 0.0 < lr_final_share <= 1.0:
+            raise ValueError(f"lr_final_share must be in (0, 1], got {lr_final_share}")
         self.update, self.aux_loss, self.lr = update, aux_loss, float(lr)
+        self.lr_final_share = float(lr_final_share)
         self.optimizer = torch.optim.Adam(list(aux_loss.parameters()), lr=lr)
 
     @property
@@ -124,10 +129,13 @@ class AuxiliaryUpdate:
         return out
 
     def set_progress(self, progress: float) -> None:
-        self.update.set_progress(progress)  # the RL update's decay; the auxiliary rate stays
+        self.update.set_progress(progress)  # the RL update's decay, then the auxiliary rate's own
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.lr * linear_decay(self.lr_final_share, progress)
 
     def hparams(self) -> dict:
-        return {**self.update.hparams(), "aux_lr": self.lr, "aux": type(self.aux_loss).__name__}
+        decay = {"aux_lr_final_share": self.lr_final_share} if self.lr_final_share != 1.0 else {}  # keys from before
+        return {**self.update.hparams(), "aux_lr": self.lr, **decay, "aux": type(self.aux_loss).__name__}
 
     def state_dict(self) -> dict:
         return {"update": self.update.state_dict(), "aux_optimizer": self.optimizer.state_dict()}

@@ -30,7 +30,7 @@ from stagewise_trl.objectives.inverting_ddpg import (
 from stagewise_trl.objectives.whole_update import WholeDDPGStep, WholeTD3Step
 
 __all__ = ["Update", "NonFiniteError", "DDPGConfig", "DDPGUpdate", "make_ddpg_update", "make_td3_update",
-           "COMPILE_MODES", "COMPILE_MIN_UPDATES"]
+           "COMPILE_MODES", "COMPILE_MIN_UPDATES", "linear_decay"]
 
 log = logging.getLogger("stagewise_trl.objectives.update")
 
@@ -40,6 +40,11 @@ COMPILE_MODES = ("auto", "true", "false")
 # inductor's disk cache warm, ~20 s cold (TD3: two graphs); a touch run ends early when it touches, so
 # only runs planned well past that are sure to repay it.
 COMPILE_MIN_UPDATES = 100_000
+
+
+def linear_decay(final_share: float, progress: float) -> float:
+    """The factor on a learning rate decayed linearly from 1 to ``final_share`` as progress goes 0 -> 1."""
+    return 1.0 - (1.0 - final_share) * min(max(float(progress), 0.0), 1.0)
 
 
 class NonFiniteError(RuntimeError):
@@ -260,7 +265,7 @@ class DDPGUpdate:
         """The run's progress in [0, 1] (the trainer's, before each update phase): sets the decayed learning rates."""
         if self.lr_final_share == 1.0:
             return
-        factor = 1.0 - (1.0 - self.lr_final_share) * min(max(float(progress), 0.0), 1.0)
+        factor = linear_decay(self.lr_final_share, progress)
         for group, base in zip(self.optimizer.param_groups, self._base_lrs, strict=True):
             group["lr"] = base * factor
 

@@ -117,11 +117,18 @@ class ObjectFixationConfig:
                             "nothing and sharpens the action gradient (0.9, then 0.5 before: benchmarks/RESULTS.md); "
                             "tau 0.005; actor_lr 3e-4; critic_lr 1e-3)")
     aux_lr: float = param(1e-3, "encoder Adam learning rate of the detector regression (our choice)")
+    aux_lr_final_share: float = param(1.0, "the detector regression's rate at the end of training as a share of "
+                                           "aux_lr, reached linearly (our choice: 1.0, constant)", legacy=1.0)
     keypoints: int = param(8, "soft-argmax keypoints of the encoder (our choice)")
     channels: int = param(8, "conv channels of the encoder (our choice: 16 triples the FLOPs)")
     conv_precision: str = param("fp32", "the encoder's convolutions: fp32 | bf16 | auto (= bf16 where the CPU has "
                                         "it natively). Our choice: fp32 (bf16 speeds the updates, not the "
                                         "collection that bounds the stage)", legacy="fp32")
+    policy_average: float = param(1e-3, "weight of each update in the average of the actor's parameters (encoder "
+                                        "included) that is evaluated and kept, the trainer's policy_average (our "
+                                        "choice: 1e-3, about the last 1000 of ≈ 11 000 updates; sharper on 4 seeds "
+                                        "of 5 and the target lost less often on every seed: benchmarks/RESULTS.md; "
+                                        "0: the actor itself)", legacy=0.0)
     eval_every_frames: int = param(6_000, "frames between noise-free evaluations (our choice)")
     eval_episodes: int = param(80, "episodes per periodic evaluation (our choice: picks the best policy)")
     eval_from_share: float = param(0.5, "evaluations from this share of total_frames on (our choice: the middle; "
@@ -163,6 +170,8 @@ class ObjectFixationConfig:
         require(0.0 <= self.max_lost_share <= 1.0, f"max_lost_share must lie in [0, 1], got {self.max_lost_share}")
         require(self.action_bound > 0 and self.noise_sigma >= 0 and self.aux_lr > 0,
                 "action_bound and aux_lr must be > 0, noise_sigma >= 0")
+        require(0.0 < self.aux_lr_final_share <= 1.0,
+                f"aux_lr_final_share must lie in (0, 1], got {self.aux_lr_final_share}")
         choice("wandb_mode", self.wandb_mode, WANDB_MODES)
         choice("eval_statistic", self.eval_statistic, SCORE_STATISTICS)
         choice("conv_precision", self.conv_precision, CONV_PRECISIONS)
@@ -187,7 +196,7 @@ class ObjectFixationConfig:
             log_every_frames=self.frames_per_batch * 10, out_dir=str(Path(self.out_dir) / "train"),
             exp_name=f"fixate_{self.target}", wandb_mode=self.wandb_mode, wandb_group=self.wandb_group,
             wandb_project=self.wandb_project, wandb_entity=self.wandb_entity,
-            seed=self.seed, num_threads=self.threads, progress=self.progress)
+            seed=self.seed, num_threads=self.threads, progress=self.progress, policy_average=self.policy_average)
 
     def env_options(self) -> dict[str, Any]:
         """The MDP's options, shared by every fixation task (ball_fixation too)."""
@@ -228,6 +237,8 @@ class HandFixationConfig(ObjectFixationConfig):
                             "the DDPG update (our choice: gamma 0.9; the rest as stage 1's)")
     q_camera_input: str = param("both", "which networks read q_camera beside the target's features: both (our "
                                         "choice for stage 2) | critic | none", legacy="both")
+    policy_average: float = param(0.0, "weight of each update in the average of the actor's parameters that is "
+                                       "evaluated and kept (our choice for stage 2: 0, the actor itself)", legacy=0.0)
 
     target = "hand"
 
@@ -365,7 +376,8 @@ def _train(cfg: ObjectFixationConfig, detector, on_batch=(), run_config=None):
     if encoder is not None:  # the pixel policy's encoder learns where the detector sees the target
         update = AuxiliaryUpdate(update, DetectorRegression(encoder, position_keys=detector.position_keys,
                                                             confidence_keys=detector.confidence_keys,
-                                                            detector_image_size=cfg.image_size), lr=cfg.aux_lr)
+                                                            detector_image_size=cfg.image_size), lr=cfg.aux_lr,
+                                lr_final_share=cfg.aux_lr_final_share)
     evaluation = FixationError(lambda: make_policy_env(cfg, seed=cfg.seed + 777, keep_privileged=True,
                                                        detector=_policy_detector(cfg, detector)),
                                target=cfg.target, max_steps=cfg.episode_length, image_size=cfg.image_size,
@@ -381,6 +393,8 @@ def _train(cfg: ObjectFixationConfig, detector, on_batch=(), run_config=None):
     trainer.close()
     if Path(summary.get("best_policy") or "").is_file():
         load_policy(summary["best_policy"], actor)  # the best evaluated policy, not the last
+    else:
+        actor.load_state_dict(trainer.kept_actor.state_dict())  # unevaluated: the last (averaged) policy
     return actor, summary
 
 
