@@ -393,8 +393,8 @@ def _train(cfg: ObjectFixationConfig, detector, on_batch=(), run_config=None):
     trainer.close()
     if Path(summary.get("best_policy") or "").is_file():
         load_policy(summary["best_policy"], actor)  # the best evaluated policy, not the last
-    else:
-        actor.load_state_dict(trainer.kept_actor.state_dict())  # unevaluated: the last (averaged) policy
+    elif trainer.kept_actor is not actor:  # unevaluated, averaged: the last average, as the trainer kept it
+        actor.load_state_dict(trainer.kept_actor.state_dict())
     return actor, summary
 
 
