@@ -17,6 +17,7 @@ ROOT = Path(__file__).parents[1]
 
 # the benchmarks that need no artifact
 QUICK_RUNS = {
+    "collect_overlap": ["--quick"],
     "env_speed": ["--quick"],
     "eval_speed": ["--quick"],
     "fixation_speed": ["--quick", "--robots", ""],

@@ -26,14 +26,14 @@ V1 = json.loads((Path(__file__).parent / "data" / "result_keys_v1.json").read_te
 # before the ball share), touch.best_window=1 (the best policy picked on each evaluation alone), the fixation
 # stages' eval_from_share=0 (evaluations from the start) and random_policy_scenes=0 (the floor on every
 # test scene), touch.ddpg.lr_final_share=1 (constant rates, P1's before its decay), stage 1's gamma 0.9 with
-# q_camera read by actor and critic; and stage 2's D and f_η as they were (threshold 1.8, then 5000 steps of
-# batch 32 at the constant rate)
+# q_camera read by actor and critic, the actor itself kept and its detector regression at 1e-3; and stage 2's
+# D and f_η as they were (threshold 1.8, then 5000 steps of batch 32 at the constant rate)
 LEGACY = ["stage1.ball_share=0", "touch.best_window=1", "touch.ddpg.lr_final_share=1",
           "stage2.sample_threshold=1.8", "stage2.hand_eye_final_steps=5000", "stage2.hand_eye_final_batch=32",
           "stage2.hand_eye_final_lr_share=1.0",
           *(f"{stage}.{key}=0" for stage in ("stage1", "stage2") for key in ("eval_from_share", "random_policy_scenes")),
           "stage1.policy_input=pixels", "stage2.policy_input=pixels", "stage1.ddpg.gamma=0.9",
-          "stage1.q_camera_input=both", "stage1.policy_average=0"]
+          "stage1.q_camera_input=both", "stage1.policy_average=0", "stage1.aux_lr=0.001"]
 OVERRIDES = {"laptop_P1_ddpg": LEGACY, "paper_P2_td3": ["budget=paper", "protocol=P2", "algorithm=td3", *LEGACY]}
 load_recipe("touch")  # registers the recipe's config for compose()
 
