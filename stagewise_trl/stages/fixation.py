@@ -117,8 +117,8 @@ class ObjectFixationConfig:
                             "nothing and sharpens the action gradient (0.9, then 0.5 before: benchmarks/RESULTS.md); "
                             "tau 0.005; actor_lr 3e-4; critic_lr 1e-3)")
     aux_lr: float = param(5e-3, "encoder Adam learning rate of the detector regression (our choice: 5e-3 for "
-                                "stage 1, with the average below sharper than 1e-3 on five seeds of five, the "
-                                "target lost in 0-7 % of the scenes against 0-11.5 %; 2e-3, 3e-3 and 1e-2 "
+                                "stage 1, with the average below sharper than 1e-3 on five paired seeds of six, "
+                                "the target lost in 0-7 % of the scenes against 0-11.5 %; 2e-3, 3e-3 and 1e-2 "
                                 "between or behind: benchmarks/RESULTS.md)")
     aux_lr_final_share: float = param(1.0, "the detector regression's rate at the end of training as a share of "
                                            "aux_lr, reached linearly (our choice: 1.0, constant)", legacy=1.0)
