@@ -243,7 +243,7 @@ class HandFixationConfig(ObjectFixationConfig):
     policy_average: float = param(0.0, "weight of each update in the average of the actor's parameters that is "
                                        "evaluated and kept (our choice for stage 2: 0, the actor itself)", legacy=0.0)
     aux_lr: float = param(1e-3, "encoder Adam learning rate of the detector regression (our choice for stage 2: "
-                                "1e-3; its fixations sit at the hand detector's own scatter)")
+                                "1e-3; 5e-3 with an average left f_eta no better on 3 seeds: benchmarks/RESULTS.md)")
 
     target = "hand"
 
