@@ -10,7 +10,7 @@ from __future__ import annotations
 import collections
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -23,6 +23,7 @@ from stagewise_trl.checks import check_choice
 from stagewise_trl.exploration import is_plain_actor
 from stagewise_trl.tasks.scene import CAMERAS
 from stagewise_trl.transforms import DifferenceDetector
+from stagewise_trl.transforms._offline import require_keys
 
 
 class Evaluation(Protocol):
@@ -207,18 +208,28 @@ class FixationError:
         image_size: the rendered camera size the privileged projections refer to (default: the
             size of the ``pixels_left`` the policy sees).
         statistic: ``"median"`` or ``"mean"`` over episodes, for the score.
+        confidence_keys: the detector confidences the env writes (a detector among its transforms), or
+            None. With them each episode is marked *sure* when the detector's first-frame confidence
+            reaches ``min_confidence`` in a camera (the fixation reward's own threshold), and the summary
+            adds the errors over the sure episodes: where the detector gives the policy nothing to fixate,
+            no policy trained on its reward can be expected to (``benchmarks/RESULTS.md``).
     """
 
     score_name = "neg_fixation_error_px"
 
     def __init__(self, env_fn: Callable[[], EnvBase], target: str = "object", max_steps: int = 30,
                  within_px: float = 2.0, collapse_drop: float = 5.0, image_size: int | None = None,
-                 statistic: str = "median") -> None:
+                 statistic: str = "median", confidence_keys: Sequence[str] | None = None,
+                 min_confidence: float = 0.5) -> None:
         if target not in ("object", "hand"):
             raise ValueError(f"unknown target {target!r}; valid: 'object', 'hand'")
         self.statistic = check_choice("statistic", statistic, SCORE_STATISTICS)
         if max_steps < 1 or within_px <= 0 or collapse_drop <= 0:
             raise ValueError("max_steps must be >= 1, within_px and collapse_drop > 0")
+        if not 0.0 <= min_confidence <= 1.0:
+            raise ValueError(f"min_confidence must lie in [0, 1], got {min_confidence}")
+        self.confidence_keys = None if confidence_keys is None else list(confidence_keys)
+        self.min_confidence = float(min_confidence)
         self.env_fn, self.target = env_fn, target
         self.max_steps, self.within_px, self.collapse_drop = int(max_steps), float(within_px), float(collapse_drop)
         # the rendered camera size, which the privileged projections refer to (the policy may see
@@ -239,6 +250,7 @@ class FixationError:
         first: dict[str, list] = {c: [] for c in CAMERAS}
         last: dict[str, list] = {c: [] for c in CAMERAS}
         lost: list[torch.Tensor] = []
+        sure: list[torch.Tensor] = []
         size = None
         done_episodes = 0  # each rollout adds one episode per sub-env, not one
         with torch.no_grad():
@@ -257,9 +269,16 @@ class FixationError:
                     last[c].append(end)
                     out_of_view |= ~seen
                 lost.append(out_of_view)
-        return {**{f"initial_{c}": torch.cat(first[c])[:episodes] for c in CAMERAS},
-                **{f"final_{c}": torch.cat(last[c])[:episodes] for c in CAMERAS},
-                "final_lost": torch.cat(lost)[:episodes]}
+                if self.confidence_keys is not None:
+                    require_keys(roll[:, 0], self.confidence_keys, "FixationError (its env's detector)")
+                    start_conf = torch.cat([roll[:, 0].get(k).reshape(roll.shape[0], -1) for k in self.confidence_keys], -1)
+                    sure.append(start_conf.ge(self.min_confidence).any(-1))
+        out = {**{f"initial_{c}": torch.cat(first[c])[:episodes] for c in CAMERAS},
+               **{f"final_{c}": torch.cat(last[c])[:episodes] for c in CAMERAS},
+               "final_lost": torch.cat(lost)[:episodes]}
+        if sure:
+            out["initial_sure"] = torch.cat(sure)[:episodes]
+        return out
 
     def __call__(self, policy, *, episodes: int, seed: int) -> dict[str, float]:
         errors = self.final_errors(policy, episodes=episodes, seed=seed)
@@ -300,6 +319,16 @@ def fixation_summary(errors: dict[str, torch.Tensor], within_px: float = 2.0,
     out["final_mean_px"] = float(per_episode.mean())
     if "final_lost" in errors:  # the target ended out of view in a camera
         out["lost_share"] = float(errors["final_lost"].float().mean())
+    if "initial_sure" in errors:  # the same errors over the episodes whose detector was sure at the start
+        sure = errors["initial_sure"]
+        out["sure_share"] = float(sure.float().mean())
+        if bool(sure.any()):
+            for c in CAMERAS:
+                e = errors[f"final_{c}"][sure]
+                out[f"sure_final_median_px_{c}"] = float(e.median())
+                out[f"sure_final_p90_px_{c}"] = float(e.quantile(0.9))
+            if "final_lost" in errors:
+                out["sure_lost_share"] = float(errors["final_lost"][sure].float().mean())
     median = check_choice("statistic", statistic, SCORE_STATISTICS) == "median"
     out["neg_fixation_error_px"] = -float(per_episode.median() if median else per_episode.mean())
     return out

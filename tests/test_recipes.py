@@ -59,6 +59,8 @@ def test_touch_recipe_runs_the_whole_chain_and_reuses_its_stages(tmp_path, caplo
     assert record["command"].startswith("python ")  # what made the page (here pytest's own command line)
     assert record["stages"]["0"]["train_time_s"] > 0 and not record["stages"]["1"]["reused"]
     assert record["stages"]["2"]["median_px_left"] == written["stages"]["2"]["test"]["final_median_px_left"]
+    assert record["stages"]["1"]["sure_share"] == written["stages"]["1"]["test"]["sure_share"]  # stage 1's split
+    assert "sure_share" not in record["stages"]["2"]  # stage 2's detector needs finger moves: no first-frame split
     assert record["stages"]["q_fix"]["error_deg"] == summary["stages"]["q_fix"]["error_deg"]
     assert record["stages"]["3"]["test_success"]["last"]["exact"] == test["exact"]["success_rate"]
     # stage 2 trained in a second process, beside stage 1: stages 0-2 took less than their sum

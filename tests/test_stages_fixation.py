@@ -56,6 +56,7 @@ def test_stage_1_runs_end_to_end_and_is_cached(tmp_path, autoencoder):
     test = out["test"]
     assert test["scenes"] == 4 and set(test) >= {"policy", "initial_gaze", "random_policy"}
     assert _finite(test) and 0 <= test["policy"]["final_median_px_left"] <= 23
+    assert 0 <= test["policy"]["sure_share"] <= 1  # stage 1's test marks the scenes its detector was sure of
     assert out["train"]["frames"] == 64 and out["train"]["eval_history"]
     assert (tmp_path / "s1" / "train" / "logs").is_dir()
     again = run_object_fixation(cfg, autoencoder)
@@ -266,6 +267,54 @@ def test_the_mean_score_counts_a_lost_target_which_the_median_ignores():
         fixation_summary(errors, statistic="p90")
     with pytest.raises(ConfigError, match="eval_statistic"):
         ObjectFixationConfig(eval_statistic="p90")
+
+
+def test_the_sure_split_reports_the_errors_of_the_scenes_the_detector_was_sure_of():
+    from stagewise_trl.evaluation import fixation_summary
+
+    # 5 scenes: the detector sure of 3 at the start (fixated within 1-3 px), unsure of 2 (one lost)
+    final = torch.tensor([1.0, 2.0, 3.0, 20.0, 44.5])
+    errors = {**{f"{when}_{c}": final for when in ("final", "initial") for c in ("left", "right")},
+              "final_lost": torch.tensor([False, False, False, False, True]),
+              "initial_sure": torch.tensor([True, True, True, False, False])}
+    out = fixation_summary(errors)
+    assert out["sure_share"] == pytest.approx(0.6) and out["sure_lost_share"] == 0.0
+    assert out["sure_final_median_px_left"] == 2.0 == out["sure_final_median_px_right"]
+    assert out["sure_final_p90_px_left"] == pytest.approx(torch.tensor([1.0, 2.0, 3.0]).quantile(0.9).item())
+    assert out["final_median_px_left"] == 3.0 and out["lost_share"] == pytest.approx(0.2)  # all scenes, as before
+    none_sure = fixation_summary({**errors, "initial_sure": torch.zeros(5, dtype=torch.bool)})
+    assert none_sure["sure_share"] == 0.0 and "sure_final_median_px_left" not in none_sure
+    assert "sure_share" not in fixation_summary({k: v for k, v in errors.items() if k != "initial_sure"})
+
+
+def test_fixation_error_marks_sure_scenes_from_the_detectors_first_frame():
+    from torchrl.envs import TransformedEnv
+
+    from stagewise_trl.evaluation import FixationError
+    from stagewise_trl.tasks import make_env
+    from stagewise_trl.transforms import DifferenceDetector
+
+    detector = DifferenceDetector()
+
+    def env_fn():
+        return TransformedEnv(make_env("hand_fixation", num_envs=2, image_size=16, episode_length=2, seed=5),
+                              detector.clone())
+
+    keys = detector.confidence_keys
+    errors = FixationError(env_fn, target="hand", max_steps=2, confidence_keys=keys,
+                           min_confidence=0.0).final_errors(None, episodes=3, seed=1)
+    assert errors["initial_sure"].tolist() == [True] * 3  # every confidence reaches 0
+    first = env_fn()
+    first.set_seed(1)
+    start = first.reset()
+    expected = torch.cat([start[k].reshape(2, -1) for k in keys], -1).ge(0.5).any(-1)
+    sure = FixationError(env_fn, target="hand", max_steps=2, confidence_keys=keys).final_errors(None, episodes=2, seed=1)
+    assert sure["initial_sure"].tolist() == expected.tolist()
+    with pytest.raises(KeyError, match=r"FixationError \(its env's detector\): missing input key"):
+        FixationError(lambda: make_env("hand_fixation", num_envs=2, image_size=16, episode_length=2, seed=5),
+                      target="hand", max_steps=2, confidence_keys=keys).final_errors(None, episodes=2, seed=1)
+    with pytest.raises(ValueError, match=r"min_confidence must lie in \[0, 1\], got 1.5"):
+        FixationError(env_fn, target="hand", min_confidence=1.5)
 
 
 def test_a_field_added_later_keeps_older_artifacts_at_its_default():

@@ -284,6 +284,10 @@ def _log_fixation_test(test: dict) -> None:
     log.info(f"        {verdict}test median {p['final_median_px_left']:.2f} / {p['final_median_px_right']:.2f} px, "
              f"p90 {p['final_p90_px_left']:.1f} / {p['final_p90_px_right']:.1f} px (left / right) on "
              f"{test['scenes']} scenes" + (f", target lost in {lost:.0%}" if lost is not None else ""))
+    if "sure_share" in p and "sure_final_median_px_left" in p:  # stage 1: the scenes its detector was sure of
+        log.info(f"        on the {p['sure_share']:.0%} of scenes the detector was sure of at the start: median "
+                 f"{p['sure_final_median_px_left']:.2f} / {p['sure_final_median_px_right']:.2f} px, p90 "
+                 f"{p['sure_final_p90_px_left']:.1f} / {p['sure_final_p90_px_right']:.1f} px")
 
 
 def _fixation_record(stage: dict) -> dict:
@@ -291,7 +295,10 @@ def _fixation_record(stage: dict) -> dict:
     return {"reused": stage["reused"], "wall_s": stage["wall_s"], "train_wall_s": stage.get("train_wall_s"),
             **{f"{stat}_px_{cam}": test[f"final_{stat}_px_{cam}"] for stat in ("median", "p90")
                for cam in ("left", "right")},
-            "within_2px_both": test.get("within_2px_both"), "lost_share": stage.get("lost_share")}
+            "within_2px_both": test.get("within_2px_both"), "lost_share": stage.get("lost_share"),
+            # stage 1 (artifacts from before the split have none): the errors where its detector was sure
+            **{key: test[key] for key in ("sure_share", "sure_lost_share", *(f"sure_final_{stat}_px_{cam}"
+               for stat in ("median", "p90") for cam in ("left", "right"))) if key in test}}
 
 
 def chain_record(summary: dict) -> dict:

@@ -341,12 +341,16 @@ def _policy_detector(cfg: ObjectFixationConfig, detector):
 def evaluate_fixation(cfg: ObjectFixationConfig, actor, *, scenes: int, seed: int, detector=None) -> dict[str, Any]:
     """Final fixation error (px) on ``scenes`` held-out scenes: the policy, the initial gaze, a random policy.
 
-    ``detector``: the one a ``policy_input=detector`` policy reads (copied into the test envs)."""
+    ``detector``: the stage's detector (copied into the test envs). A ``policy_input=detector`` policy
+    reads it; on stage 1 it also marks the scenes it is sure of at the start (``sure_*`` errors)."""
     from torchrl.envs import ExplorationType, set_exploration_type
 
+    scores_sure = cfg.target == "object" and detector is not None
+    env_detector = detector.clone() if scores_sure else _policy_detector(cfg, detector)
     evaluation = FixationError(lambda: make_policy_env(cfg, seed=seed, num_envs=min(scenes, 10), keep_privileged=True,
-                                                       detector=_policy_detector(cfg, detector)),
-                               target=cfg.target, max_steps=cfg.episode_length, image_size=cfg.image_size)
+                                                       detector=env_detector),
+                               target=cfg.target, max_steps=cfg.episode_length, image_size=cfg.image_size,
+                               confidence_keys=detector.confidence_keys if scores_sure else None)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         learned = evaluation.final_errors(actor, episodes=scenes, seed=seed)
     # uniform actions over the bounds: the floor, on the first random_policy_scenes of the same scenes
