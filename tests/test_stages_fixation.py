@@ -287,6 +287,16 @@ def test_the_sure_split_reports_the_errors_of_the_scenes_the_detector_was_sure_o
     assert "sure_share" not in fixation_summary({k: v for k, v in errors.items() if k != "initial_sure"})
 
 
+def test_the_sure_probe_is_left_out_where_it_did_not_see_the_tests_scenes(autoencoder, caplog):
+    from stagewise_trl.stages.fixation import _sure_at_start, make_detector
+
+    cfg = ObjectFixationConfig(**TINY)
+    detector = make_detector(cfg, autoencoder)
+    probe = _sure_at_start(cfg, detector, scenes=3, seed=4, learned={f"initial_{c}": torch.full((3,), -1.0)
+                                                                      for c in ("left", "right")})
+    assert probe == {} and "did not see the test's scenes" in caplog.text
+
+
 def test_fixation_error_marks_sure_scenes_from_the_detectors_first_frame():
     from torchrl.envs import TransformedEnv
 

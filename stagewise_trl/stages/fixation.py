@@ -345,14 +345,13 @@ def evaluate_fixation(cfg: ObjectFixationConfig, actor, *, scenes: int, seed: in
     reads it; on stage 1 it also marks the scenes it is sure of at the start (``sure_*`` errors)."""
     from torchrl.envs import ExplorationType, set_exploration_type
 
-    scores_sure = cfg.target == "object" and detector is not None
-    env_detector = detector.clone() if scores_sure else _policy_detector(cfg, detector)
     evaluation = FixationError(lambda: make_policy_env(cfg, seed=seed, num_envs=min(scenes, 10), keep_privileged=True,
-                                                       detector=env_detector),
-                               target=cfg.target, max_steps=cfg.episode_length, image_size=cfg.image_size,
-                               confidence_keys=detector.confidence_keys if scores_sure else None)
+                                                       detector=_policy_detector(cfg, detector)),
+                               target=cfg.target, max_steps=cfg.episode_length, image_size=cfg.image_size)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         learned = evaluation.final_errors(actor, episodes=scenes, seed=seed)
+    if cfg.target == "object" and detector is not None:
+        learned.update(_sure_at_start(cfg, detector, scenes=scenes, seed=seed, learned=learned))
     # uniform actions over the bounds: the floor, on the first random_policy_scenes of the same scenes
     random = evaluation.final_errors(None, episodes=min(cfg.random_policy_scenes or scenes, scenes), seed=seed)
     evaluation.close()
@@ -374,6 +373,26 @@ def evaluate_fixation(cfg: ObjectFixationConfig, actor, *, scenes: int, seed: in
             "policy": {k: v for k, v in policy.items() if not k.startswith("initial_")},
             "initial_gaze": initial,
             "random_policy": {k: v for k, v in rand.items() if not k.startswith("initial_")}}
+
+
+def _sure_at_start(cfg: ObjectFixationConfig, detector, *, scenes: int, seed: int, learned: dict) -> dict:
+    """``initial_sure`` of the test's scenes: the detector's first-frame confidence reaches 0.5 in a camera.
+
+    The same scenes one step long, so the detector runs on their first frames only (on every test step
+    it cost the test ≈ 10-20 s of its 25); checked to be the test's scenes by their initial errors, and
+    left out, with a warning, where they are not (the test's figures do not depend on it)."""
+    probe = FixationError(lambda: make_policy_env(dataclasses.replace(cfg, episode_length=1), seed=seed,
+                                                  num_envs=min(scenes, 10), keep_privileged=True,
+                                                  detector=detector.clone()),
+                          target=cfg.target, max_steps=1, image_size=cfg.image_size,
+                          confidence_keys=detector.confidence_keys)
+    first = probe.final_errors(None, episodes=scenes, seed=seed)
+    probe.close()
+    if not all(torch.equal(first[f"initial_{c}"], learned[f"initial_{c}"]) for c in ("left", "right")):
+        log.warning("%s: the sure-scene probe did not see the test's scenes; the test reports no sure_* errors",
+                    cfg.task)
+        return {}
+    return {"initial_sure": first["initial_sure"]}
 
 
 # -- the stages ------------------------------------------------------------------------------------------
