@@ -381,11 +381,11 @@ def _sure_at_start(cfg: ObjectFixationConfig, detector, *, scenes: int, seed: in
     The same scenes one step long, so the detector runs on their first frames only (on every test step
     it cost the test ≈ 10-20 s of its 25); checked to be the test's scenes by their initial errors, and
     left out, with a warning, where they are not (the test's figures do not depend on it)."""
-    probe = FixationError(lambda: make_policy_env(dataclasses.replace(cfg, episode_length=1), seed=seed,
-                                                  num_envs=min(scenes, 10), keep_privileged=True,
-                                                  detector=detector.clone()),
-                          target=cfg.target, max_steps=1, image_size=cfg.image_size,
-                          confidence_keys=detector.confidence_keys)
+    env = make_policy_env(dataclasses.replace(cfg, episode_length=1), seed=seed, num_envs=min(scenes, 10),
+                          keep_privileged=True, detector=detector.clone())
+    reward = next(t for t in env.transform.transforms if isinstance(t, FixationReward))  # its threshold is "sure"
+    probe = FixationError(lambda: env, target=cfg.target, max_steps=1, image_size=cfg.image_size,
+                          confidence_keys=detector.confidence_keys, min_confidence=reward.min_confidence)
     first = probe.final_errors(None, episodes=scenes, seed=seed)
     probe.close()
     if not all(torch.equal(first[f"initial_{c}"], learned[f"initial_{c}"]) for c in ("left", "right")):
