@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 
-from stagewise_trl.checks import check_choice
+from stagewise_trl.checks import check_choice, check_real
 from stagewise_trl.exploration import is_plain_actor
 from stagewise_trl.tasks.scene import CAMERAS
 from stagewise_trl.transforms import DifferenceDetector
@@ -226,10 +226,8 @@ class FixationError:
         self.statistic = check_choice("statistic", statistic, SCORE_STATISTICS)
         if max_steps < 1 or within_px <= 0 or collapse_drop <= 0:
             raise ValueError("max_steps must be >= 1, within_px and collapse_drop > 0")
-        if not 0.0 <= min_confidence <= 1.0:
-            raise ValueError(f"min_confidence must lie in [0, 1], got {min_confidence}")
         self.confidence_keys = None if confidence_keys is None else list(confidence_keys)
-        self.min_confidence = float(min_confidence)
+        self.min_confidence = check_real("min_confidence", min_confidence, ge=0.0, le=1.0)
         self.env_fn, self.target = env_fn, target
         self.max_steps, self.within_px, self.collapse_drop = int(max_steps), float(within_px), float(collapse_drop)
         # the rendered camera size, which the privileged projections refer to (the policy may see

@@ -323,7 +323,7 @@ def test_fixation_error_marks_sure_scenes_from_the_detectors_first_frame():
     with pytest.raises(KeyError, match=r"FixationError \(its env's detector\): missing input key"):
         FixationError(lambda: make_env("hand_fixation", num_envs=2, image_size=16, episode_length=2, seed=5),
                       target="hand", max_steps=2, confidence_keys=keys).final_errors(None, episodes=2, seed=1)
-    with pytest.raises(ValueError, match=r"min_confidence must lie in \[0, 1\], got 1.5"):
+    with pytest.raises(ValueError, match=r"min_confidence must be a finite number in \[0, 1\], got 1.5"):
         FixationError(env_fn, target="hand", min_confidence=1.5)
 
 

@@ -284,7 +284,7 @@ def _log_fixation_test(test: dict) -> None:
     log.info(f"        {verdict}test median {p['final_median_px_left']:.2f} / {p['final_median_px_right']:.2f} px, "
              f"p90 {p['final_p90_px_left']:.1f} / {p['final_p90_px_right']:.1f} px (left / right) on "
              f"{test['scenes']} scenes" + (f", target lost in {lost:.0%}" if lost is not None else ""))
-    if "sure_share" in p and "sure_final_median_px_left" in p:  # stage 1: the scenes its detector was sure of
+    if "sure_final_median_px_left" in p:  # stage 1: the scenes its detector was sure of
         log.info(f"        on the {p['sure_share']:.0%} of scenes the detector was sure of at the start: median "
                  f"{p['sure_final_median_px_left']:.2f} / {p['sure_final_median_px_right']:.2f} px, p90 "
                  f"{p['sure_final_p90_px_left']:.1f} / {p['sure_final_p90_px_right']:.1f} px")
